@@ -1,0 +1,251 @@
+"""Occupancy maps: the ROS map_server format, a small ASCII format for tests, inflation and closures.
+
+Grid convention: `occupied[row, col]`, row 0 is the row at the map origin's y (the bottom of the PGM
+image; images are flipped on load), col 0 at the origin's x. A world point (x, y) lies in cell
+(row, col) = (floor((y - oy) / res), floor((x - ox) / res)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from shared.model import Point, ValidationError
+
+
+@dataclass(frozen=True, slots=True)
+class Rect:
+    """An axis-aligned rectangle in world coordinates (metres)."""
+
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+
+    def __post_init__(self) -> None:
+        if not (self.x1 > self.x0 and self.y1 > self.y0):
+            raise ValidationError(f"rectangle needs x1 > x0 and y1 > y0, got {self}")
+
+    def contains(self, p: Point) -> bool:
+        return self.x0 <= p[0] <= self.x1 and self.y0 <= p[1] <= self.y1
+
+    def to_list(self) -> list[float]:
+        return [self.x0, self.y0, self.x1, self.y1]
+
+    @classmethod
+    def from_list(cls, v) -> "Rect":
+        try:
+            x0, y0, x1, y1 = (float(a) for a in v)
+        except (TypeError, ValueError):
+            raise ValidationError(f"a rectangle is [x0, y0, x1, y1], got {v!r}") from None
+        return cls(x0, y0, x1, y1)
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyMap:
+    """A static occupancy grid plus temporary closures. `version` changes whenever what is blocked does."""
+
+    occupied: np.ndarray  # bool [rows, cols]
+    resolution: float
+    origin: Point = (0.0, 0.0)
+    stations: dict = field(default_factory=dict)  # kind -> {name: (x, y)}
+    closures: tuple[Rect, ...] = ()
+    version: int = 0
+    name: str = "map"
+    _blocked: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        occ = np.asarray(self.occupied, dtype=bool)
+        if occ.ndim != 2 or occ.size == 0:
+            raise ValidationError("an occupancy map needs a non-empty 2-D grid")
+        if not (self.resolution > 0):
+            raise ValidationError(f"map resolution must be > 0, got {self.resolution}")
+        object.__setattr__(self, "occupied", occ)
+        blocked = occ.copy()
+        for r in self.closures:
+            blocked[self._rect_slices(r)] = True
+        object.__setattr__(self, "_blocked", blocked)
+
+    # --- geometry -------------------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.occupied.shape
+
+    @property
+    def width(self) -> float:
+        return self.occupied.shape[1] * self.resolution
+
+    @property
+    def height(self) -> float:
+        return self.occupied.shape[0] * self.resolution
+
+    @property
+    def blocked(self) -> np.ndarray:
+        """Occupied cells and closed rectangles (read-only view)."""
+        v = self._blocked.view()
+        v.flags.writeable = False
+        return v
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        ox, oy = self.origin
+        return ox, oy, ox + self.width, oy + self.height
+
+    def cell_of(self, p: Point) -> tuple[int, int]:
+        ox, oy = self.origin
+        return (int(math.floor((p[1] - oy) / self.resolution)), int(math.floor((p[0] - ox) / self.resolution)))
+
+    def cells_of(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+        rows = np.floor((pts[:, 1] - self.origin[1]) / self.resolution).astype(np.int64)
+        cols = np.floor((pts[:, 0] - self.origin[0]) / self.resolution).astype(np.int64)
+        return rows, cols
+
+    def center_of(self, row: int, col: int) -> Point:
+        ox, oy = self.origin
+        return (ox + (col + 0.5) * self.resolution, oy + (row + 0.5) * self.resolution)
+
+    def in_bounds(self, p: Point) -> bool:
+        r, c = self.cell_of(p)
+        return 0 <= r < self.shape[0] and 0 <= c < self.shape[1]
+
+    def is_free(self, p: Point, radius: float = 0.0) -> bool:
+        if not self.in_bounds(p):
+            return False
+        r, c = self.cell_of(p)
+        return not self.inflated(radius)[r, c]
+
+    def check_point(self, p: Point, what: str, radius: float = 0.0) -> None:
+        """Raise a ValidationError naming `what` if p is outside the map or inside an obstacle."""
+        if not self.in_bounds(p):
+            x0, y0, x1, y1 = self.bounds()
+            raise ValidationError(
+                f"{what} ({p[0]:g}, {p[1]:g}) is outside the map [{x0:g}..{x1:g}] x [{y0:g}..{y1:g}]"
+            )
+        if self._blocked[self.cell_of(p)]:
+            raise ValidationError(f"{what} ({p[0]:g}, {p[1]:g}) is inside an obstacle")
+        if radius > 0 and not self.is_free(p, radius):
+            raise ValidationError(
+                f"{what} ({p[0]:g}, {p[1]:g}) is closer than the robot radius {radius:g} m to an obstacle"
+            )
+
+    # --- inflation ------------------------------------------------------------------------------
+    def inflated(self, radius: float) -> np.ndarray:
+        """Cells a disc of `radius` centred there would overlap (blocked or off the map). Cached."""
+        key = round(float(radius), 6)
+        cache = self.__dict__.setdefault("_inflated_cache", {})
+        grid = cache.get(key)
+        if grid is None:
+            if key <= 0:
+                grid = self._blocked.copy()
+            else:
+                # The map border counts as a wall: pad with blocked cells before the transform.
+                padded = np.pad(~self._blocked, 1, constant_values=False)
+                dist = ndimage.distance_transform_edt(padded)[1:-1, 1:-1] * self.resolution
+                # A cell is blocked when the nearest blocked cell centre is within radius + half a cell.
+                grid = dist < key + 0.5 * self.resolution
+            grid.flags.writeable = False
+            cache[key] = grid
+        return grid
+
+    # --- changes ----------------------------------------------------------------------------------
+    def with_closures(self, closures, version: int | None = None) -> "OccupancyMap":
+        """The same static map with `closures` (the full current set) blocked, under a new version."""
+        closures = tuple(closures)
+        return OccupancyMap(
+            self.occupied, self.resolution, self.origin, self.stations, closures,
+            self.version + 1 if version is None else version, self.name,
+        )
+
+    def _rect_slices(self, r: Rect) -> tuple[slice, slice]:
+        ox, oy = self.origin
+        c0 = max(0, int(math.floor((r.x0 - ox) / self.resolution)))
+        c1 = min(self.shape[1], int(math.ceil((r.x1 - ox) / self.resolution)))
+        r0 = max(0, int(math.floor((r.y0 - oy) / self.resolution)))
+        r1 = min(self.shape[0], int(math.ceil((r.y1 - oy) / self.resolution)))
+        return slice(r0, r1), slice(c0, c1)
+
+    # --- formats --------------------------------------------------------------------------------
+    @classmethod
+    def from_ascii(cls, text: str, resolution: float = 1.0, origin: Point = (0.0, 0.0), name: str = "ascii") -> "OccupancyMap":
+        """'#' is occupied, anything else free; the first line is the top row (largest y)."""
+        lines = [ln for ln in text.strip("\n").splitlines() if ln.strip()]
+        if not lines:
+            raise ValidationError("ASCII map is empty")
+        width = max(len(ln) for ln in lines)
+        grid = np.array([[ch == "#" for ch in ln.ljust(width, "#")] for ln in lines], dtype=bool)
+        return cls(grid[::-1].copy(), resolution, origin, name=name)
+
+    @classmethod
+    def load(cls, yaml_path: str | Path) -> "OccupancyMap":
+        """Load a ROS map_server map (map.yaml plus its PGM/PNG image), including jitfleet `stations`."""
+        import yaml
+        from PIL import Image
+
+        yaml_path = Path(yaml_path)
+        try:
+            meta = yaml.safe_load(yaml_path.read_text())
+        except OSError as e:
+            raise ValidationError(f"cannot read map file {yaml_path}: {e.strerror}") from None
+        except yaml.YAMLError as e:
+            raise ValidationError(f"map file {yaml_path} is not valid YAML: {e}") from None
+        if not isinstance(meta, dict):
+            raise ValidationError(f"map file {yaml_path} must be a YAML mapping")
+        for key in ("image", "resolution", "origin"):
+            if key not in meta:
+                raise ValidationError(f"map file {yaml_path}: missing '{key}'")
+        image_path = (yaml_path.parent / meta["image"]).resolve()
+        try:
+            img = Image.open(image_path)
+            img.load()
+        except (OSError, ValueError) as e:
+            raise ValidationError(f"map image {image_path}: {e}") from None
+        if img.mode not in ("L", "1", "I", "I;16"):
+            img = img.convert("L")
+        pixels = np.asarray(img, dtype=float)
+        maxval = 255.0 if pixels.max(initial=0) <= 255 else float(pixels.max())
+        negate = int(meta.get("negate", 0))
+        occ_p = pixels / maxval if negate else (maxval - pixels) / maxval
+        # Trinary: occupied above occupied_thresh, free below free_thresh, unknown between. Planning
+        # never drives through unknown cells, so everything that is not free counts as occupied.
+        free_thresh = float(meta.get("free_thresh", 0.196))
+        occupied = ~(occ_p < free_thresh)
+        origin = meta["origin"]
+        stations = {
+            kind: {n: (float(p[0]), float(p[1])) for n, p in (named or {}).items()}
+            for kind, named in (meta.get("stations") or {}).items()
+        }
+        return cls(occupied[::-1].copy(), float(meta["resolution"]), (float(origin[0]), float(origin[1])),
+                   stations, name=yaml_path.stem)
+
+    def save(self, yaml_path: str | Path) -> None:
+        """Write map.yaml + PGM in the ROS map_server format (static occupancy only, not closures)."""
+        import yaml
+        from PIL import Image
+
+        yaml_path = Path(yaml_path)
+        pgm = yaml_path.with_suffix(".pgm")
+        img = np.where(self.occupied[::-1], 0, 254).astype(np.uint8)
+        Image.fromarray(img, mode="L").save(pgm)
+        meta = {
+            "image": pgm.name,
+            "resolution": self.resolution,
+            "origin": [self.origin[0], self.origin[1], 0.0],
+            "negate": 0,
+            "occupied_thresh": 0.65,
+            "free_thresh": 0.196,
+            "mode": "trinary",
+        }
+        if self.stations:
+            meta["stations"] = {k: {n: list(p) for n, p in v.items()} for k, v in self.stations.items()}
+        yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))
+
+    def station_points(self, kind: str) -> dict[str, Point]:
+        return dict(self.stations.get(kind, {}))
+
+
+def default_map_path() -> Path:
+    return Path(__file__).resolve().parent.parent / "deploy" / "maps" / "warehouse.yaml"
