@@ -34,6 +34,7 @@ SQRT2 = math.sqrt(2.0)
 class DistanceOracle(Protocol):
     def distances(self, source: Point, targets) -> np.ndarray: ...
     def distance(self, a: Point, b: Point) -> float: ...
+    def matrix(self, sources, targets) -> np.ndarray: ...
     def path(self, a: Point, b: Point) -> list[Point] | None: ...
 
 
@@ -46,6 +47,11 @@ class Euclidean:
 
     def distance(self, a: Point, b: Point) -> float:
         return math.hypot(a[0] - b[0], a[1] - b[1])
+
+    def matrix(self, sources, targets) -> np.ndarray:
+        s = np.asarray(sources, dtype=float).reshape(-1, 2)
+        t = np.asarray(targets, dtype=float).reshape(-1, 2)
+        return np.hypot(s[:, None, 0] - t[None, :, 0], s[:, None, 1] - t[None, :, 1])
 
     def path(self, a: Point, b: Point) -> list[Point]:
         return [tuple(a), tuple(b)]
@@ -189,6 +195,24 @@ class GridPaths:
 
     def distance(self, a: Point, b: Point) -> float:
         return float(self.distances(a, [b])[0])
+
+    def matrix(self, sources, targets) -> np.ndarray:
+        """Distances from each source to each target: one (cached) field per distinct source cell."""
+        tn = self.nodes_of(targets)
+        sn = self.nodes_of(sources)
+        out = np.full((len(sn), len(tn)), np.inf)
+        ok = tn >= 0
+        rows_of: dict[int, np.ndarray] = {}
+        for i, s in enumerate(sn):
+            if s < 0:
+                continue
+            row = rows_of.get(int(s))
+            if row is None:
+                row = np.full(len(tn), np.inf)
+                row[ok] = self.field_of_node(int(s))[tn[ok]]
+                rows_of[int(s)] = row
+            out[i] = row
+        return out
 
     # --- paths -----------------------------------------------------------------------------------
     def path(self, a: Point, b: Point) -> list[Point] | None:

@@ -1,0 +1,154 @@
+"""Cost rows of the paper's Eq. 2-5 (DESIGN §1), per robot (first task) and per class (subsequent tasks).
+
+Values in a cost matrix: a finite distance where the move is feasible, `kappa` where it is infeasible
+(late or missing skills), `inf` where T_j is not after T_k. A `Problem` bundles what the solvers need:
+robots, tasks, classes and the matrices, plus the raw first-task distances and lateness used to explain
+rejections.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.maps import OccupancyMap
+from shared.model import Fleet, Mode, Robot, RobotClass, Task
+from shared.paths import DistanceOracle, oracle_for
+
+KAPPA = 1.0e6  # the finite "infeasible" cost; any entry >= kappa is infeasible
+
+
+def _task_arrays(tasks: list[Task]):
+    P = np.array([t.pickup for t in tasks], dtype=float).reshape(-1, 2)
+    D = np.array([t.delivery for t in tasks], dtype=float).reshape(-1, 2)
+    tD = np.array([t.delivery_time for t in tasks], dtype=float)
+    tl = np.array([t.load_time for t in tasks], dtype=float)
+    tu = np.array([t.unload_time for t in tasks], dtype=float)
+    return P, D, tD, tl, tu
+
+
+def task_legs(tasks: list[Task], oracle: DistanceOracle) -> np.ndarray:
+    """d(P_j, D_j) for every task."""
+    return np.array([oracle.distance(t.pickup, t.delivery) for t in tasks], dtype=float)
+
+
+def skills_mask(skills, tasks: list[Task]) -> np.ndarray:
+    s = set(skills)
+    return np.array([t.skills <= s for t in tasks], dtype=bool)
+
+
+@dataclass(slots=True)
+class FirstRow:
+    cost: np.ndarray  # [M] d1, or kappa
+    distance: np.ndarray  # [M] raw d1 (inf = unreachable)
+    late: np.ndarray  # [M] seconds by which the robot would miss tD_j going there first (<= 0: on time)
+
+
+def first_row(robot: Robot, tasks: list[Task], oracle: DistanceOracle, now: float,
+              speed_factor: float = 1.0, kappa: float = KAPPA, legs: np.ndarray | None = None) -> FirstRow:
+    """Robot i's first-task row: d1 = d(p_i, P_j) + d(P_j, D_j); kappa if late or missing skills."""
+    if not tasks:
+        z = np.zeros(0)
+        return FirstRow(z, z, z)
+    P, D, tD, tl, _ = _task_arrays(tasks)
+    legs = task_legs(tasks, oracle) if legs is None else legs
+    d1 = oracle.distances(robot.pose, P) + legs
+    v = robot.speed * speed_factor
+    with np.errstate(invalid="ignore"):
+        late = robot.available(now) + d1 / v + tl - tD
+    ok = skills_mask(robot.skills, tasks) & np.isfinite(d1) & (late <= 1e-9)
+    return FirstRow(np.where(ok, d1, kappa), d1, late)
+
+
+def subsequent_rows(cls: RobotClass, tasks: list[Task], rows, oracle: DistanceOracle,
+                    speed_factor: float = 1.0, kappa: float = KAPPA,
+                    legs: np.ndarray | None = None) -> np.ndarray:
+    """Class rows C^s[k, :] for k in `rows`: d2 = d(D_k, P_j) + d(P_j, D_j).
+
+    inf where slack = tD_j - (tD_k + tu_k + tl_j) <= 0 or the class cannot do T_k at all (the row can
+    never be used); kappa where d2 / V > slack or the class lacks T_j's skills; d2 otherwise.
+    """
+    rows = np.asarray(list(rows), dtype=np.int64)
+    M = len(tasks)
+    if M == 0 or rows.size == 0:
+        return np.zeros((rows.size, M))
+    P, D, tD, tl, tu = _task_arrays(tasks)
+    legs = task_legs(tasks, oracle) if legs is None else legs
+    if hasattr(oracle, "matrix"):
+        dd = oracle.matrix(D[rows], P)
+    else:
+        dd = np.vstack([oracle.distances(tuple(D[k]), P) for k in rows])
+    d2 = dd + legs[None, :]
+    slack = tD[None, :] - (tD[rows, None] + tu[rows, None] + tl[None, :])
+    v = cls.speed * speed_factor
+    can = skills_mask(cls.skills, tasks)
+    with np.errstate(invalid="ignore"):
+        feasible = can[None, :] & np.isfinite(d2) & (d2 / v <= slack + 1e-9)
+    out = np.where(feasible, d2, kappa)
+    out[slack <= 0] = np.inf
+    out[~can[rows], :] = np.inf
+    return out
+
+
+@dataclass(slots=True)
+class Problem:
+    """One assignment problem: who can do what, at what cost (DESIGN §1)."""
+
+    robots: list[Robot]  # candidates: active and rest robots (failed ones are left out)
+    tasks: list[Task]
+    first: np.ndarray  # [N, M]
+    subsequent: list[np.ndarray]  # per class: [M, M]
+    kappa: float = KAPPA
+    now: float = 0.0
+    speed_factor: float = 1.0
+    first_distance: np.ndarray | None = None  # raw d1 for explanations (None when costs were given)
+    first_late: np.ndarray | None = None
+    oracles: list | None = None  # per class, for the verifier (None: verify against the matrices)
+    fleet: Fleet = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.fleet = Fleet(self.robots)
+        N, M = len(self.robots), len(self.tasks)
+        if self.first.shape != (N, M):
+            raise ValueError(f"first-task matrix must be {N}x{M}, got {self.first.shape}")
+        if len(self.subsequent) != len(self.fleet.classes):
+            raise ValueError(
+                f"need one subsequent matrix per robot class ({len(self.fleet.classes)}), got {len(self.subsequent)}"
+            )
+        for s in self.subsequent:
+            if s.shape != (M, M):
+                raise ValueError(f"subsequent matrices must be {M}x{M}, got {s.shape}")
+
+    @property
+    def classes(self) -> list[RobotClass]:
+        return self.fleet.classes
+
+    def robot_class_index(self) -> np.ndarray:
+        return np.array([self.fleet.class_of[r.id] for r in self.robots], dtype=np.int64)
+
+    def is_rest(self) -> np.ndarray:
+        return np.array([r.mode == Mode.REST for r in self.robots], dtype=bool)
+
+
+def build_problem(robots: list[Robot], tasks: list[Task], now: float = 0.0,
+                  omap: OccupancyMap | None = None, speed_factor: float = 1.0,
+                  kappa: float = KAPPA) -> Problem:
+    """All matrices from path distances on `omap` (inflated per class radius) or the open plane."""
+    robots = [r for r in robots if r.mode != Mode.FAILED]
+    fleet = Fleet(robots)
+    oracles = [oracle_for(omap, c.radius) for c in fleet.classes]
+    legs = [task_legs(tasks, o) for o in oracles]
+    N, M = len(robots), len(tasks)
+    first = np.empty((N, M))
+    dist = np.empty((N, M))
+    late = np.empty((N, M))
+    for i, r in enumerate(robots):
+        c = fleet.class_of[r.id]
+        row = first_row(r, tasks, oracles[c], now, speed_factor, kappa, legs[c])
+        first[i], dist[i], late[i] = row.cost, row.distance, row.late
+    subsequent = [
+        subsequent_rows(c, tasks, range(M), oracles[ci], speed_factor, kappa, legs[ci])
+        for ci, c in enumerate(fleet.classes)
+    ]
+    return Problem(robots, tasks, first, subsequent, kappa, now, speed_factor, dist, late, oracles)
