@@ -1,0 +1,134 @@
+"""Process plumbing shared by every jitfleet process, the launcher and the integration tests.
+
+- `StopFlag`: SIGTERM and SIGINT set it; a process loop runs `while not stop.is_set()`.
+- `ready(name, **info)`: the one readiness line a process prints on stdout once it can do its job.
+- `Child`: a subprocess started with `subprocess.Popen` (never fork after opening Zenoh) whose stdout
+  is read by a thread, so that callers can wait for its readiness line with a deadline, and which is
+  stopped with SIGTERM, then SIGKILL after a grace period.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+READY = "READY"
+
+
+class StopFlag:
+    def __init__(self, install: bool = True) -> None:
+        self._ev = threading.Event()
+        if install and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._handler)
+            signal.signal(signal.SIGINT, self._handler)
+
+    def _handler(self, signum, frame) -> None:
+        self._ev.set()
+
+    def set(self) -> None:
+        self._ev.set()
+
+    def is_set(self) -> bool:
+        return self._ev.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._ev.wait(timeout)
+
+
+def ready(name: str, **info) -> None:
+    """Print `READY <name> key=value ...` on stdout, flushed: the line launchers and tests wait for."""
+    extra = " ".join(f"{k}={v}" for k, v in info.items())
+    print(f"{READY} {name} {extra}".rstrip(), flush=True)
+
+
+class Child:
+    """A child process whose output lines are collected; `wait_ready` waits for its READY line."""
+
+    def __init__(self, name: str, args: list[str], env: dict | None = None, cwd: str | None = None,
+                 echo: bool = False) -> None:
+        self.name = name
+        self.args = args
+        self.lines: list[str] = []
+        self._q: "queue.Queue[str | None]" = queue.Queue()
+        self.echo = echo
+        full_env = dict(os.environ)
+        full_env.setdefault("PYTHONUNBUFFERED", "1")
+        if env:
+            full_env.update(env)
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env=full_env, cwd=cwd, start_new_session=True, bufsize=1)
+        self._reader = threading.Thread(target=self._read, daemon=True, name=f"read-{name}")
+        self._reader.start()
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            line = line.rstrip("\n")
+            self.lines.append(line)
+            self._q.put(line)
+            if self.echo:
+                print(f"[{self.name}] {line}", file=sys.stderr, flush=True)
+        self._q.put(None)
+
+    def wait_for(self, predicate, timeout: float) -> str:
+        """The first new output line satisfying `predicate`; TimeoutError or RuntimeError if none comes."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"{self.name}: no matching line within {timeout:g} s; last output: "
+                                   f"{self.lines[-5:]}")
+            try:
+                line = self._q.get(timeout=left)
+            except queue.Empty:
+                continue
+            if line is None:
+                raise RuntimeError(f"{self.name} exited with {self.proc.wait()} before the expected line; "
+                                   f"last output: {self.lines[-10:]}")
+            if predicate(line):
+                return line
+
+    def wait_ready(self, timeout: float = 20.0) -> str:
+        return self.wait_for(lambda ln: ln.startswith(READY), timeout)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            os.kill(self.proc.pid, sig)
+
+    def stop(self, grace: float = 5.0) -> int:
+        """SIGTERM, wait up to `grace` seconds, then SIGKILL the whole process group."""
+        if self.alive():
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(grace)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                self.proc.wait(5)
+        self._reader.join(2)
+        return self.proc.returncode
+
+
+def python_module(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", module, *args]
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
