@@ -1,0 +1,560 @@
+"""`jitfleet agent`: one robot as one process (issue 4).
+
+- A Zenoh client with a short lease (`--lease-ms`, 1000 by default) so that a frozen agent is noticed in
+  about a second; a liveliness token on keys.alive(id) for as long as the process lives.
+- Publishes its spec (`Register`) when it starts and whenever the coordinator says `Hello`.
+- Spawns its body in the world (sim2d's control queryable) unless `--no-world`; then it integrates
+  its own kinematic body and reads time from the wall (for benchmarks of the planning round).
+- Each `PlanRequest`: its own first-task row on its own inflated map (with the availability the request
+  gives it) plus its shard of its class's subsequent rows -> `CostRows` on keys.plan_rows(id).
+- Each `Assignment`: its chain from the links (paper Algorithm 2), handed to the executor.
+- Drives the body with the path follower every control period (world time), from the world's poses
+  (its neighbours' too, for local avoidance) and the world clock; reports on keys.agent_report(id);
+  answers status queries on keys.agent_status(id).
+
+Zenoh callbacks only decode and enqueue; one loop does all the work. SIGTERM/SIGINT stop it cleanly and
+the session is always closed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from shared.maps import OccupancyMap, Rect, default_map_path
+from shared.model import Mode, Robot, RobotClass, Task, ValidationError
+from shared.keys import DEFAULT_NS, Keys
+
+log = logging.getLogger("jitfleet.agent")
+
+SENSE = 4.0  # m: neighbours closer than this are passed to local avoidance
+
+
+@dataclass
+class AgentConfig:
+    id: str
+    connect: str = "tcp/127.0.0.1:7447"
+    ns: str = DEFAULT_NS
+    map: str = str(default_map_path())
+    pose: tuple[float, float] = (2.0, 2.0)
+    speed: float = 1.0
+    accel: float = 1.0
+    radius: float = 0.3
+    skills: list[str] = field(default_factory=list)
+    mode: str = "active"
+    charger: tuple[float, float] | None = None
+    lease_ms: int = 1000
+    world: bool = True
+    control_dt: float = 0.1  # world seconds between two velocity commands
+    margin: float = 2.0  # world seconds: aim to be at the delivery point this early
+    spawn_timeout: float = 20.0  # wall seconds to wait for the world to spawn the body / send a clock
+
+
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected x,y (two numbers), got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return (x, y)
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def parse_args(argv) -> AgentConfig:
+    ap = argparse.ArgumentParser(prog="jitfleet agent", description="Run one robot agent.")
+    ap.add_argument("--id", required=True, help="robot id (unique in the fleet)")
+    ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="router endpoint")
+    ap.add_argument("--ns", default=DEFAULT_NS, help="fleet namespace (keys under jitfleet/<ns>/)")
+    ap.add_argument("--map", default=str(default_map_path()), help="occupancy map YAML (default: bundled warehouse)")
+    ap.add_argument("--pose", type=_pair, default=None, help="spawn pose x,y (default: its charger)")
+    ap.add_argument("--speed", type=_positive, default=1.0, help="maximum speed, m/s")
+    ap.add_argument("--accel", type=_positive, default=1.0, help="maximum acceleration, m/s^2")
+    ap.add_argument("--radius", type=_positive, default=0.3, help="footprint radius, m")
+    ap.add_argument("--skills", default="", help="comma-separated skills, e.g. heavy,cold")
+    ap.add_argument("--mode", choices=("active", "rest"), default="active",
+                    help="start active, or at rest (a restarted robot rejoins as rest)")
+    ap.add_argument("--charger", type=_pair, default=None,
+                    help="where it rests, x,y (default: the map's nearest charging station)")
+    ap.add_argument("--lease-ms", type=int, default=1000, help="Zenoh lease announced by this agent")
+    ap.add_argument("--world", dest="world", action="store_true", default=True,
+                    help="drive a body in the sim2d world (default)")
+    ap.add_argument("--no-world", dest="world", action="store_false",
+                    help="no world: integrate a kinematic body and use the wall clock")
+    ap.add_argument("--margin", type=float, default=2.0, help="arrive this many world seconds before delivery")
+    ap.add_argument("--control-dt", type=_positive, default=0.1, help="world seconds between velocity commands")
+    a = ap.parse_args(argv)
+    skills = sorted({s.strip() for s in a.skills.split(",") if s.strip()})
+    return AgentConfig(id=a.id, connect=a.connect, ns=a.ns, map=a.map, pose=a.pose, speed=a.speed, accel=a.accel,
+                       radius=a.radius, skills=skills, mode=a.mode, charger=a.charger, lease_ms=a.lease_ms,
+                       world=a.world, control_dt=a.control_dt, margin=a.margin)
+
+
+def nearest_charger(omap: OccupancyMap, pose) -> tuple[float, float] | None:
+    st = omap.station_points("charging")
+    if not st:
+        return None
+    return min(st.values(), key=lambda p: math.hypot(p[0] - pose[0], p[1] - pose[1]))
+
+
+# --- costing (pure: unit-testable without Zenoh) -------------------------------------------------
+def cost_rows(cfg: AgentConfig, req, oracle, map_version: int):
+    """This robot's CostRows for a PlanRequest, or None if it is not a candidate of that plan."""
+    import numpy as np
+
+    from shared.costs import KAPPA, first_row, subsequent_rows, task_legs
+    from shared.msgs_fleet import CostRows
+
+    t0 = time.perf_counter()
+    av = req.robots.get(cfg.id)
+    if av is None:
+        return None
+    tasks = [m.task() for m in req.tasks]
+    legs = task_legs(tasks, oracle) if tasks else np.zeros(0)
+    robot = Robot(cfg.id, tuple(av.pose), cfg.speed, cfg.radius, frozenset(cfg.skills),
+                  Mode(av.mode) if av.mode in ("active", "rest") else Mode.ACTIVE, av.time)
+    fr = first_row(robot, tasks, oracle, req.t_ref, req.speed_factor, KAPPA, legs)
+    shard = [k for k in req.shards.get(cfg.id, []) if 0 <= k < len(tasks)]
+    rows = {}
+    if shard:
+        cls = RobotClass(cfg.speed, cfg.radius, tuple(cfg.skills))
+        mat = subsequent_rows(cls, tasks, shard, oracle, req.speed_factor, KAPPA, legs)
+        rows = {int(k): mat[i].tolist() for i, k in enumerate(shard)}
+    return CostRows(plan_id=req.plan_id, robot=cfg.id, map_version=map_version, first=fr.cost.tolist(),
+                    first_distance=fr.distance.tolist(), first_late=fr.late.tolist(), rows=rows, kappa=KAPPA,
+                    compute_ms=(time.perf_counter() - t0) * 1e3)
+
+
+def chain_for(robot: str, asg) -> tuple[list[Task], set[str]]:
+    """This robot's chain (paper Algorithm 2) and the task ids the assignment gives to other robots."""
+    from shared.msgs_fleet import chain_from_links
+
+    by_id = {m.id: m for m in asg.tasks}
+    ids = chain_from_links(robot, asg.first, asg.next)
+    chain = [by_id[i].task() for i in ids if i in by_id]
+    elsewhere: set[str] = set()
+    for other in asg.first:
+        if other != robot:
+            elsewhere.update(chain_from_links(other, asg.first, asg.next))
+    return chain, elsewhere
+
+
+class KinematicBody:
+    """The body of a world-less agent: velocity tracks the command within the speed and accel limits."""
+
+    def __init__(self, pose, speed: float, accel: float) -> None:
+        self.x, self.y = pose
+        self.vx = self.vy = 0.0
+        self.speed, self.accel = speed, accel
+
+    def apply(self, cmd, dt: float) -> None:
+        vx, vy = cmd
+        s = math.hypot(vx, vy)
+        if s > self.speed:
+            vx, vy = vx / s * self.speed, vy / s * self.speed
+        dvx, dvy = vx - self.vx, vy - self.vy
+        dv = math.hypot(dvx, dvy)
+        lim = self.accel * dt
+        if dv > lim:
+            dvx, dvy = dvx / dv * lim, dvy / dv * lim
+        self.vx += dvx
+        self.vy += dvy
+        self.x += self.vx * dt
+        self.y += self.vy * dt
+
+
+# --- the process -------------------------------------------------------------------------------
+class Agent:
+    def __init__(self, cfg: AgentConfig, session, stop) -> None:
+        from robot_agent.executor import Executor, default_follower_factory
+        from shared.clock import WallClock, WorldClock
+        from shared.paths import oracle_for
+
+        self.cfg = cfg
+        self.session = session
+        self.stop = stop
+        self.keys = Keys(cfg.ns)
+        self.base_map = OccupancyMap.load(cfg.map)
+        self.map = self.base_map
+        if cfg.charger is None:
+            cfg.charger = nearest_charger(self.base_map, cfg.pose or (0.0, 0.0)) or (cfg.pose or (0.0, 0.0))
+        if cfg.pose is None:
+            cfg.pose = cfg.charger
+        self.map.check_point(cfg.pose, f"agent {cfg.id}: spawn pose")
+        self.map.check_point(cfg.charger, f"agent {cfg.id}: charger")
+        self.oracle = oracle_for(self.map, cfg.radius)
+        self.make_follower = lambda omap: default_follower_factory(cfg.speed, cfg.accel, cfg.radius, omap,
+                                                                   dt=cfg.control_dt)
+        self.executor = Executor(cfg.id, self.oracle, cfg.charger, self.make_follower(self.map),
+                                 margin=cfg.margin, pose=cfg.pose, rest=cfg.mode == "rest")
+        self.clock = WorldClock() if cfg.world else WallClock()
+        self.q: "queue.Queue[tuple]" = queue.Queue()
+        self._poses_lock = threading.Lock()
+        self._poses = None  # latest WorldPoses
+        self._poses_pending = False
+        self.pose = tuple(cfg.pose)
+        self.velocity = (0.0, 0.0)
+        self.neighbours: list = []
+        self.body = None if cfg.world else KinematicBody(cfg.pose, cfg.speed, cfg.accel)
+        self.last_cmd_t = -math.inf
+        self.last_state_wall = 0.0
+        self.plans_seen = 0
+        self.rows_sent = 0
+        self.decl = []  # every declared entity, kept alive for the process's life
+
+    # --- callbacks: decode and enqueue only -------------------------------------------------------
+    def _cb(self, tag, *types):
+        from shared.wire import WireError, decode
+
+        def cb(sample):
+            try:
+                self.q.put((tag, decode(sample.payload.to_bytes(), *types)))
+            except WireError as e:
+                self.q.put(("bad", f"{sample.key_expr}: {e}"))
+            except Exception as e:  # never let a callback die silently
+                self.q.put(("bad", f"{sample.key_expr}: {type(e).__name__}: {e}"))
+        return cb
+
+    def _on_poses(self, sample):
+        from shared.msgs_world import WorldPoses
+        from shared.wire import WireError, decode
+
+        try:
+            msg = decode(sample.payload.to_bytes(), WorldPoses)
+        except WireError as e:
+            self.q.put(("bad", f"poses: {e}"))
+            return
+        with self._poses_lock:
+            self._poses = msg
+            pending, self._poses_pending = self._poses_pending, True
+        if not pending:
+            self.q.put(("poses", None))
+
+    def _on_clock(self, sample):
+        from shared.msgs_world import WorldClock as ClockMsg
+        from shared.wire import WireError, decode
+
+        try:
+            m = decode(sample.payload.to_bytes(), ClockMsg)
+        except WireError as e:
+            self.q.put(("bad", f"clock: {e}"))
+            return
+        self.clock.update(m.t, m.speed)
+
+    # --- setup ---------------------------------------------------------------------------------
+    def declare(self) -> None:
+        from shared.msgs_fleet import Assignment, Hello, PlanRequest
+        from shared.msgs_world import MapChange
+
+        s, k, cfg = self.session, self.keys, self.cfg
+        self.token = s.liveliness().declare_token(k.alive(cfg.id))
+        self.pub_report = s.declare_publisher(k.agent_report(cfg.id))
+        self.pub_rows = s.declare_publisher(k.plan_rows(cfg.id))
+        self.pub_register = s.declare_publisher(k.agent_register(cfg.id))
+        self.pub_cmd = s.declare_publisher(k.world_cmd(cfg.id)) if cfg.world else None
+        self.decl += [
+            self.token, self.pub_report, self.pub_rows, self.pub_register,
+            s.declare_subscriber(k.plan_request, self._cb("plan", PlanRequest, Hello)),
+            s.declare_subscriber(k.assignment, self._cb("assignment", Assignment)),
+            s.declare_queryable(k.agent_status(cfg.id), lambda q: self.q.put(("status", q))),
+        ]
+        if cfg.world:
+            self.decl += [
+                s.declare_subscriber(k.world_poses, self._on_poses),
+                s.declare_subscriber(k.world_clock, self._on_clock),
+                s.declare_subscriber(k.world_map, self._cb("map", MapChange)),
+            ]
+
+    def spawn(self) -> None:
+        """Ask the world for a body at the spawn pose; a stale body of the same id is replaced."""
+        from shared.msgs_world import ControlReply, RemoveRobot, SpawnRobot
+        from shared.wire import WireError, decode, encode
+
+        cfg = self.cfg
+        req = SpawnRobot(cfg.id, cfg.pose[0], cfg.pose[1], cfg.radius, cfg.speed, cfg.accel)
+        deadline = time.monotonic() + cfg.spawn_timeout
+        replaced = False
+        last = "no answer from the world's control queryable"
+        while time.monotonic() < deadline and not self.stop.is_set():
+            reply = None
+            for r in self.session.get(self.keys.world_control, payload=encode(req), timeout=3.0):
+                if r.ok is not None:
+                    try:
+                        reply = decode(r.ok.payload.to_bytes(), ControlReply)
+                    except WireError as e:
+                        last = f"bad reply from the world: {e}"
+                else:
+                    last = f"world error: {r.err.payload.to_bytes()[:200]!r}"
+            if reply is not None:
+                if reply.ok:
+                    return
+                last = f"world refused the spawn: {reply.reason}"
+                if not replaced and "exist" in reply.reason.lower():
+                    replaced = True
+                    list(self.session.get(self.keys.world_control, payload=encode(RemoveRobot(cfg.id)), timeout=3.0))
+                    continue
+                raise RuntimeError(last)
+            self.stop.wait(0.2)
+        raise RuntimeError(f"agent {cfg.id}: cannot spawn its body: {last}")
+
+    def register(self) -> None:
+        from shared.msgs_fleet import Register
+        from shared.wire import encode
+
+        cfg = self.cfg
+        self.pub_register.put(encode(Register(cfg.id, tuple(cfg.pose), cfg.speed, cfg.accel, cfg.radius,
+                                              list(cfg.skills), cfg.mode, tuple(cfg.charger), os.getpid())))
+
+    # --- reports -------------------------------------------------------------------------------
+    def mode(self) -> str:
+        from robot_agent.executor import Phase
+
+        ex = self.executor
+        if ex.committed is None and not ex.queue and ex.phase in (Phase.TO_REST, Phase.RESTING):
+            return "rest"
+        if ex.committed is None and not ex.queue and ex.phase == Phase.IDLE and self.cfg.mode == "rest" \
+                and ex.plan_id == 0:
+            return "rest"
+        return "active"
+
+    def availability(self):
+        from shared.msgs_fleet import Availability
+
+        pose, t, committed = self.executor.availability(self.clock.now())
+        return Availability(tuple(pose), float(t), self.mode(), committed)
+
+    def report(self, kind: str, task=None, detail: str = "", t: float | None = None) -> None:
+        from shared.msgs_fleet import AgentReport
+        from shared.wire import encode
+
+        rep = AgentReport(self.cfg.id, kind, self.clock.now() if t is None else t, tuple(self.pose), task,
+                          self.executor.plan_id, self.availability(), detail)
+        self.pub_report.put(encode(rep))
+        if kind not in ("state",):
+            log.info("%s %s %s %s", kind, task or "", detail, f"t={rep.t:.2f}")
+
+    def flush_events(self) -> None:
+        for ev in self.executor.drain():
+            detail = ev.detail
+            if ev.kind == "delivered":
+                detail = f"{ev.detail}; actual={ev.data.get('actual', ev.t):.3f}"
+            self.report(ev.kind, ev.task, detail, t=ev.t)
+
+    # --- handlers ------------------------------------------------------------------------------
+    def on_plan(self, msg) -> None:
+        from shared.msgs_fleet import Hello
+        from shared.wire import encode
+
+        if isinstance(msg, Hello):
+            self.register()
+            return
+        self.plans_seen += 1
+        rows = cost_rows(self.cfg, msg, self.oracle, self.map.version)
+        if rows is not None:
+            self.pub_rows.put(encode(rows))
+            self.rows_sent += 1
+
+    def on_assignment(self, asg) -> None:
+        chain, elsewhere = chain_for(self.cfg.id, asg)
+        if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.cfg.id in asg.rest):
+            if self.cfg.id in asg.rest and not chain:
+                self.executor.go_rest()
+            self.flush_events()
+            self.report("state", None, f"plan {asg.plan_id}: chain {self.executor.chain_ids()}")
+
+    def on_map(self, m) -> None:
+        from shared.paths import oracle_for
+
+        if m.version == self.map.version:
+            return
+        try:
+            rects = [Rect.from_list(c) for c in m.closures]
+        except ValidationError as e:
+            log.warning("bad map change: %s", e)
+            return
+        self.map = self.base_map.with_closures(rects, m.version)
+        self.oracle = oracle_for(self.map, self.cfg.radius)
+        self.executor.set_oracle(self.oracle, self.map, self.make_follower(self.map))
+        self.flush_events()
+        self.report("state", None, f"map version {m.version}: {len(rects)} closure(s)")
+
+    def on_status(self, q) -> None:
+        from robot_agent.messages import AgentStatus
+        from shared.wire import encode
+
+        ex = self.executor
+        st = AgentStatus(self.cfg.id, self.mode(), ex.phase.value, self.clock.now(), tuple(self.pose),
+                         ex.committed.id if ex.committed else None, ex.loaded, ex.chain_ids(), ex.plan_id,
+                         self.map.version, self.cfg.world, os.getpid(), len(ex.delivered), self.plans_seen,
+                         self.rows_sent)
+        try:
+            q.reply(self.keys.agent_status(self.cfg.id), encode(st))
+        finally:
+            q.drop()
+
+    # --- control -------------------------------------------------------------------------------
+    def take_poses(self):
+        with self._poses_lock:
+            msg, self._poses, self._poses_pending = self._poses, None, False
+        return msg
+
+    def control(self, t: float) -> None:
+        """One control step at world time t: executor -> velocity -> body."""
+        from robot_agent.avoidance import Neighbour
+        from shared.msgs_world import VelocityCmd
+        from shared.wire import encode
+
+        cmd = self.executor.step(self.pose, self.velocity, self.neighbours, t)
+        self.last_cmd_t = t
+        if self.pub_cmd is not None:
+            self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, float(cmd[0]), float(cmd[1]), t)))
+        else:
+            self.body.apply(cmd, self.cfg.control_dt)
+            self.pose = (self.body.x, self.body.y)
+            self.velocity = (self.body.vx, self.body.vy)
+        self.flush_events()
+
+    def on_poses(self) -> None:
+        from robot_agent.avoidance import Neighbour
+
+        msg = self.take_poses()
+        if msg is None:
+            return
+        me = None
+        nbrs = []
+        for r in msg.robots:
+            if r.id == self.cfg.id:
+                me = r
+        if me is None:
+            return
+        for r in msg.robots:
+            if r.id != self.cfg.id and (r.x - me.x) ** 2 + (r.y - me.y) ** 2 <= SENSE * SENSE:
+                nbrs.append(Neighbour(r.x, r.y, 0.0 if r.failed else r.vx, 0.0 if r.failed else r.vy, r.radius, r.id))
+        self.pose = (me.x, me.y)
+        self.velocity = (me.vx, me.vy)
+        self.neighbours = nbrs
+        if msg.t - self.last_cmd_t >= self.cfg.control_dt * 0.999 or msg.t < self.last_cmd_t:
+            self.control(msg.t)
+
+    def wall_timeout(self) -> float:
+        """Wall seconds until the next thing to do without new input (a timed step or a state report)."""
+        speed = self.clock.speed if self.clock.speed > 0 else 1.0
+        out = 1.0
+        if not self.cfg.world:
+            out = self.cfg.control_dt / speed - (time.monotonic() - self._last_tick_wall)
+        dl = self.executor.next_deadline()
+        if dl is not None:
+            out = min(out, (dl - self.clock.now()) / speed)
+        return max(0.0, min(out, 1.0))
+
+    def loop(self) -> None:
+        self._last_tick_wall = time.monotonic()
+        handlers = {"plan": self.on_plan, "assignment": self.on_assignment, "map": self.on_map,
+                    "status": self.on_status}
+        while not self.stop.is_set():
+            try:
+                tag, item = self.q.get(timeout=self.wall_timeout())
+            except queue.Empty:
+                tag, item = None, None
+            if tag == "poses":
+                self.on_poses()
+            elif tag == "bad":
+                log.warning("bad message: %s", item)
+            elif tag is not None:
+                try:
+                    handlers[tag](item)
+                except Exception:  # one bad message must not kill the robot
+                    log.exception("error handling %s", tag)
+            now = self.clock.now()
+            if not self.cfg.world:
+                if time.monotonic() - self._last_tick_wall >= self.cfg.control_dt / max(self.clock.speed, 1e-9) - 1e-4:
+                    self._last_tick_wall = time.monotonic()
+                    self.control(now)
+            else:
+                dl = self.executor.next_deadline()
+                if dl is not None and now >= dl and now > self.last_cmd_t:
+                    self.control(now)  # deliver at the exact time, between two poses samples
+            if time.monotonic() - self.last_state_wall >= 1.0:
+                self.last_state_wall = time.monotonic()
+                self.report("state")
+
+    def halt(self) -> None:
+        from shared.msgs_world import VelocityCmd
+        from shared.wire import encode
+
+        if self.pub_cmd is not None:
+            try:
+                self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, 0.0, 0.0, self.clock.now())))
+            except Exception:
+                pass
+
+
+def run(cfg: AgentConfig) -> int:
+    from deploy.process import StopFlag, ready
+    from deploy.zsession import open_client
+
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s agent {cfg.id} %(levelname)s %(message)s")
+    stop = StopFlag()
+    try:
+        OccupancyMap.load(cfg.map)
+    except ValidationError as e:
+        print(f"jitfleet agent {cfg.id}: {e}", file=sys.stderr)
+        return 2
+    try:
+        session = open_client(cfg.connect, cfg.lease_ms)
+    except Exception as e:
+        print(f"jitfleet agent {cfg.id}: cannot connect to {cfg.connect}: {e}", file=sys.stderr)
+        return 1
+    agent = None
+    try:
+        try:
+            agent = Agent(cfg, session, stop)
+        except ValidationError as e:
+            print(f"jitfleet agent {cfg.id}: {e}", file=sys.stderr)
+            return 2
+        agent.declare()
+        if cfg.world:
+            try:
+                agent.spawn()
+            except RuntimeError as e:
+                print(f"jitfleet agent {cfg.id}: {e}", file=sys.stderr)
+                return 1
+            if not agent.clock.wait_until_synced(cfg.spawn_timeout):
+                print(f"jitfleet agent {cfg.id}: no world clock on {agent.keys.world_clock}", file=sys.stderr)
+                return 1
+        if cfg.mode == "rest":
+            agent.executor.go_rest()
+        agent.register()
+        ready("agent", id=cfg.id, pid=os.getpid(), mode=cfg.mode, world=int(cfg.world))
+        agent.flush_events()
+        agent.loop()
+        return 0
+    finally:
+        if agent is not None:
+            agent.halt()
+        session.close()
+
+
+def main(argv=None) -> int:
+    return run(parse_args(sys.argv[1:] if argv is None else argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
