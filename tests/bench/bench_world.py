@@ -1,0 +1,223 @@
+"""sim2d benchmark: world speed and just-in-time driving, pure (no Zenoh).
+
+    .venv/bin/python -m tests.bench.bench_world            # markdown table on stdout
+    .venv/bin/python -m tests.bench.bench_world --quick    # shorter runs (a smoke check)
+
+1. Simulated seconds per wall second with 1, 10 and 50 robots on the bundled map: the pure World and the
+   Follower (pure pursuit + ORCA) driving random station-to-station legs, one command per robot per
+   control period (0.1 s, 5 Pymunk sub-steps).
+2. A 10-minute (simulated) random task stream with 20 robots: each robot repeatedly takes a task
+   (pick-up point P, delivery point D, delivery time tD), drives to P, loads for `LOAD` s, drives to D
+   aiming to arrive `MARGIN` s early, waits, delivers at the first control tick at or after tD, unloads for
+   `UNLOAD` s. tD = departure from P + d(P, D) / (PLAN_FACTOR * V) + a random slack in [0, 10] s, i.e. the
+   planning speed is a fraction of the robot's maximum (DESIGN §1). A delivery is on time if the robot
+   arrived before tD and delivered within 0.5 s of it. A station serves one robot at a time (a robot
+   only heads for a station no other robot is using or heading to).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+
+from robot_agent.avoidance import WallField
+from robot_agent.follower import Follower, travel_time
+from shared.maps import OccupancyMap, default_map_path
+from shared.paths import GridPaths
+from sim2d.harness import control_tick
+from sim2d.world import RobotSpec, World
+
+RADIUS, VMAX, AMAX = 0.3, 1.0, 1.0
+PLAN_FACTOR = 0.5
+LOAD, UNLOAD = 3.0, 2.0
+MARGIN = 2.0  # seconds early, at least
+MARGIN_SHARE = 1.0  # ... and this share of the leg's slack (tD - now - time at full speed)
+PLAN_INFLATE = 0.2  # paths keep this much clearance beyond the radius
+ON_TIME_WINDOW = 0.5
+DT, SUBSTEPS = 0.1, 5
+FOLLOWER_KW: dict = {}
+
+
+@dataclass
+class Agent:
+    rid: str
+    state: str = "idle"  # idle | to_pick | loading | to_drop | waiting | unloading
+    follower: Follower | None = None
+    target: str | None = None  # station name held
+    held: set = field(default_factory=set)
+    until: float = 0.0
+    t_deliver: float = 0.0
+    arrived: float | None = None
+    drop: str | None = None
+
+
+@dataclass
+class Result:
+    robots: int
+    sim_s: float
+    wall_s: float
+    deliveries: int = 0
+    on_time: int = 0
+    late: list = field(default_factory=list)
+    rr: int = 0
+    rw: int = 0
+    stuck: int = 0
+
+    @property
+    def rate(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+def spawn_points(omap: OccupancyMap, n: int) -> list[tuple[float, float]]:
+    pts = list(omap.station_points("charging").values())
+    if n > len(pts):  # more robots than chargers: a lattice in the open area at the top
+        grid = omap.inflated(RADIUS + 0.3)
+        y = 20.0
+        while len(pts) < n and y < omap.height - 0.5:
+            x = 7.0
+            while len(pts) < n and x < omap.width - 0.5:
+                if not grid[omap.cell_of((x, y))]:
+                    pts.append((x, y))
+                x += 1.5
+            y += 1.5
+    if n > len(pts):
+        raise SystemExit(f"cannot place {n} robots")
+    return pts[:n]
+
+
+def run_stream(n_robots: int, sim_s: float, seed: int = 1) -> Result:
+    omap = OccupancyMap.load(default_map_path())
+    planner = GridPaths(omap, RADIUS + PLAN_INFLATE)
+    walls = WallField(omap)
+    rng = random.Random(seed)
+    pickups = omap.station_points("pickup")
+    drops = {**omap.station_points("packing"), **pickups}
+    world = World(omap, dt=DT, substeps=SUBSTEPS)
+    agents: dict[str, Agent] = {}
+    followers: dict[str, Follower] = {}
+    held: dict[str, str] = {}  # station -> robot
+    for i, p in enumerate(spawn_points(omap, n_robots)):
+        rid = f"r{i:02d}"
+        world.add_robot(RobotSpec(rid, RADIUS, VMAX, AMAX), p)
+        agents[rid] = Agent(rid)
+    res = Result(n_robots, sim_s, 0.0)
+
+    def pos(rid):
+        x, y, _, _ = world.pose(rid)
+        return (x, y)
+
+    def go(a: Agent, station: str, pt, deadline=None):
+        path = planner.path(pos(a.rid), pt)
+        if path is None:
+            return False
+        f = Follower(path, VMAX, AMAX, RADIUS, 0.1, dt=DT, walls=walls, **FOLLOWER_KW)
+        if deadline is not None:
+            slack = deadline - world.time - travel_time(f.length, VMAX, AMAX)
+            f.arrive_by(deadline, max(MARGIN, MARGIN_SHARE * slack))
+        a.follower = f
+        followers[a.rid] = f
+        return True
+
+    def release_far(a: Agent):
+        # let go of stations the robot has left (more than a diameter away)
+        p = pos(a.rid)
+        for st in list(a.held):
+            if st != a.target and math.dist(p, drops[st]) > 2 * RADIUS + 0.3:
+                a.held.discard(st)
+                held.pop(st, None)
+
+    def take(a: Agent, names) -> str | None:
+        free = [s for s in names if s not in held]
+        if not free:
+            return None
+        s = rng.choice(free)
+        held[s] = a.rid
+        a.held.add(s)
+        a.target = s
+        return s
+
+    t0 = time.perf_counter()
+    while world.time < sim_s - 1e-9:
+        t = world.time
+        for a in agents.values():
+            release_far(a)
+            f = a.follower
+            if a.state == "idle":
+                s = take(a, pickups)
+                if s is not None and go(a, s, pickups[s]):
+                    a.state = "to_pick"
+            elif a.state == "to_pick" and f.done:
+                a.state, a.until = "loading", t + LOAD
+            elif a.state == "loading" and t >= a.until - 1e-9:
+                s = take(a, [d for d in drops if d != a.target])
+                if s is None:
+                    continue
+                d = planner.distance(pos(a.rid), drops[s])
+                a.t_deliver = t + d / (PLAN_FACTOR * VMAX) + rng.uniform(0.0, 10.0)
+                a.arrived = None
+                if go(a, s, drops[s], a.t_deliver):
+                    a.state = "to_drop"
+            elif a.state == "to_drop" and f.done:
+                a.arrived = f.arrived_at
+                a.state = "waiting"
+            if a.state == "waiting" and t >= a.t_deliver - 1e-9:
+                res.deliveries += 1
+                if a.arrived is not None and a.arrived <= a.t_deliver and t - a.t_deliver <= ON_TIME_WINDOW:
+                    res.on_time += 1
+                else:
+                    res.late.append((a.rid, a.t_deliver, a.arrived, t))
+                a.state, a.until = "unloading", t + UNLOAD
+            elif a.state == "unloading" and t >= a.until - 1e-9:
+                a.target = None  # the drop station is released once the robot has left it
+                a.state = "idle"
+        control_tick(world, followers)
+    res.wall_s = time.perf_counter() - t0
+    # deliveries still pending past their time count as late
+    for a in agents.values():
+        if a.state == "to_drop" and world.time > a.t_deliver + ON_TIME_WINDOW:
+            res.deliveries += 1
+            res.stuck += 1
+            res.late.append((a.rid, a.t_deliver, None, world.time))
+    res.rr = world.counts["robot-robot"]
+    res.rw = world.counts["robot-wall"] + world.counts["robot-failed"]
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="bench_world", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="short runs (smoke check)")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    speed_s = 20.0 if args.quick else 120.0
+    stream_s = 60.0 if args.quick else 600.0
+    print("| robots | simulated s | wall s | simulated s / wall s |")
+    print("|---:|---:|---:|---:|")
+    for n in (1, 10, 50):
+        r = run_stream(n, speed_s, seed=args.seed)
+        print(f"| {n} | {r.sim_s:.0f} | {r.wall_s:.2f} | {r.rate:.0f}x |")
+    sys.stdout.flush()
+    r = run_stream(20, stream_s, seed=args.seed)
+    share = 100.0 * r.on_time / r.deliveries if r.deliveries else 0.0
+    print()
+    print("| task stream | robots | simulated s | wall s | sim/wall | deliveries | on time | robot-robot contacts | robot-wall contacts |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| random, seed {args.seed} | 20 | {r.sim_s:.0f} | {r.wall_s:.1f} | {r.rate:.0f}x | {r.deliveries} | "
+          f"{r.on_time} ({share:.1f} %) | {r.rr} | {r.rw} |")
+    if r.late:
+        print(f"\nlate deliveries (robot, tD): {r.late[:10]}{' ...' if len(r.late) > 10 else ''}")
+    ok = share >= 99.5 and r.rr == 0 and r.rate >= 20
+    print(f"\ntargets (>= 99.5 % on time, 0 robot-robot contacts, >= 20x with 20 robots): {'met' if ok else 'NOT met'}")
+    return 0 if ok else 1
+
+
+def run(report=None) -> int:
+    """Entry point for a bench runner: `report` is ignored, the table goes to stdout."""
+    return main([])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
