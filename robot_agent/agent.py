@@ -306,12 +306,38 @@ class Agent:
                     return
                 last = f"world refused the spawn: {reply.reason}"
                 if not replaced and "exist" in reply.reason.lower():
+                    # a restart: the old body (failed, or not yet marked so) is replaced by this agent's,
+                    # where the old one stands (the same robot rebooted)
                     replaced = True
+                    old = self.world_body()
                     list(self.session.get(self.keys.world_control, payload=encode(RemoveRobot(cfg.id)), timeout=3.0))
+                    if old is not None:
+                        req.x, req.y = old.x, old.y
+                        cfg.pose = (old.x, old.y)
+                        self.pose = cfg.pose
+                        self.executor.pose = cfg.pose
+                    log.info("replaced a stale body of %s at (%.2f, %.2f)", cfg.id, req.x, req.y)
                     continue
                 raise RuntimeError(last)
             self.stop.wait(0.2)
         raise RuntimeError(f"agent {cfg.id}: cannot spawn its body: {last}")
+
+    def world_body(self):
+        """This robot's body in the world's status, or None."""
+        from shared.msgs_world import StatusRequest, WorldStatus
+        from shared.wire import WireError, decode, encode
+
+        for r in self.session.get(self.keys.world_status, payload=encode(StatusRequest()), timeout=3.0):
+            if r.ok is None:
+                continue
+            try:
+                st = decode(r.ok.payload.to_bytes(), WorldStatus)
+            except WireError:
+                continue
+            for b in st.robots:
+                if b.id == self.cfg.id:
+                    return b
+        return None
 
     def register(self) -> None:
         from shared.msgs_fleet import Register
