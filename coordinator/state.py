@@ -1,0 +1,859 @@
+"""The coordinator's state machine: robots, tasks, planning rounds, reports. Pure: no Zenoh, no SQLite.
+
+Every method takes the times it needs (`now` = fleet/world time, `wall` = monotonic wall seconds), so
+the whole machine is driven by tests exactly as by the service. Outputs are collected, not sent:
+`drain_events()` gives the FleetEvents to publish, `drain_dirty()` the task ids to persist.
+
+A planning round (DESIGN §1, shared/msgs_fleet.py):
+
+    rnd = st.begin_round(now, wall, speed)     # -> Round with .request (PlanRequest) or None
+    st.add_rows(cost_rows, wall)               # per agent; stale/unknown/malformed rows -> error text
+    if st.round_ready(wall): res = st.finish_round(now, wall)   # -> RoundResult (assignment, replies)
+
+Open tasks are accepted/planned ones that no robot has started; committed tasks (started, picked) stay
+with their robot, whose availability becomes (D_k, tD_k + tu_k). A submission is not accepted until a
+verified plan includes it: `submit()` validates and queues it for the next round, whose result carries
+the SubmitReply. A plan never drops an accepted task to admit a new one.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+from coordinator.solver import solve
+from shared.costs import KAPPA, Problem, build_problem, subsequent_rows
+from shared.maps import OccupancyMap, Rect
+from shared.model import Fleet, Mode, Robot, RobotClass, Task, ValidationError
+from shared.msgs_fleet import (AgentReport, Assignment, Availability, CostRows, FleetEvent, PlanRequest,
+                               Register, SubmitReply, SubmitTask, TaskMsg)
+from shared.paths import oracle_for
+from shared.plan import Plan, RejectCode, Rejection
+from shared.verify import PlanRejected, verify
+
+log = logging.getLogger("jitfleet.coordinator")
+
+
+class TaskState(str, Enum):
+    ACCEPTED = "accepted"  # accepted, waiting for a plan that gives it a robot
+    PLANNED = "planned"  # in the last plan's chain of some robot, not started
+    STARTED = "started"  # the robot is on its way to the pick-up (committed)
+    PICKED = "picked"  # the item is on board (committed)
+    DELIVERED = "delivered"
+    LATE = "late"
+    FAILED = "failed"
+    REJECTED = "rejected"
+
+
+OPEN = frozenset({TaskState.ACCEPTED, TaskState.PLANNED})
+COMMITTED = frozenset({TaskState.STARTED, TaskState.PICKED})
+TERMINAL = frozenset({TaskState.DELIVERED, TaskState.LATE, TaskState.FAILED, TaskState.REJECTED})
+
+
+class Trigger(str, Enum):
+    NEW_TASK = "new_task"
+    ROBOT_LOST = "robot_lost"
+    ROBOT_JOINED = "robot_joined"
+    DELIVERY_OFF_PLAN = "delivery_off_plan"
+    MAP_CHANGE = "map_change"
+    CONFLICT = "conflict"
+    TASK_REOPENED = "task_reopened"
+    RETRY = "retry"
+    STALE_PLAN = "stale_plan"
+    STARTUP = "startup"
+
+
+@dataclass(slots=True)
+class TaskRec:
+    task: Task
+    state: TaskState
+    robot: str | None = None
+    planned: dict[str, float] = field(default_factory=dict)
+    actual: float | None = None  # actual delivery time
+    reason: str = ""
+    code: str = ""
+    accepted_at: float = 0.0
+    plan_id: int = 0
+
+    def status(self) -> dict[str, Any]:
+        return {"state": self.state.value, "robot": self.robot, "delivery_time": self.task.delivery_time,
+                "pickup": list(self.task.pickup), "delivery": list(self.task.delivery),
+                "skills": sorted(self.task.skills), "planned": dict(self.planned), "actual": self.actual,
+                "reason": self.reason, "code": self.code, "plan_id": self.plan_id}
+
+
+@dataclass(slots=True)
+class RobotRec:
+    id: str
+    spec: Register | None = None  # None until the agent registers (e.g. known from the ledger only)
+    mode: Mode = Mode.REST
+    live: bool = False
+    pose: tuple[float, float] = (0.0, 0.0)
+    last_seen: float | None = None  # fleet time of the last message from the agent
+    last_report: str = ""
+    reported: Availability | None = None  # the agent's own availability, if it sent one
+    committed: str | None = None
+    loaded: str | None = None  # task whose item is on board
+    chain: list[str] = field(default_factory=list)  # planned, uncommitted tasks in order
+    failed_reason: str = ""
+
+    @property
+    def candidate(self) -> bool:
+        return self.live and self.spec is not None and self.mode != Mode.FAILED
+
+    def robot_class(self) -> RobotClass:
+        s = self.spec
+        return RobotClass(s.speed, s.radius, tuple(sorted(s.skills)))
+
+    def status(self) -> dict[str, Any]:
+        s = self.spec
+        return {"mode": self.mode.value, "live": self.live, "pose": list(self.pose),
+                "current": self.committed, "loaded": self.loaded, "chain": list(self.chain),
+                "last_seen": self.last_seen, "last_report": self.last_report,
+                "speed": s.speed if s else None, "radius": s.radius if s else None,
+                "skills": sorted(s.skills) if s else [], "failed_reason": self.failed_reason}
+
+
+@dataclass(slots=True)
+class Pending:
+    """A submission waiting for the plan that decides it."""
+
+    task: Task
+    token: Any  # opaque to the state machine: the service's handle for the reply
+    wall: float  # when it arrived
+
+
+@dataclass(slots=True)
+class Round:
+    plan_id: int
+    request: PlanRequest
+    tasks: list[Task]
+    robots: dict[str, Robot]  # candidates as planned: pose and availability at t_ref
+    expected: set[str]
+    rows: dict[str, CostRows]
+    pending: list[Pending]
+    started_wall: float
+    deadline_wall: float
+    triggers: set[Trigger]
+    lost: set[str] = field(default_factory=set)  # candidates that failed during the round
+
+
+@dataclass(slots=True)
+class RoundResult:
+    plan_id: int
+    assignment: Assignment | None
+    plan: Plan | None
+    replies: list[tuple[Any, SubmitReply]]
+    discarded: bool = False
+    missing: list[str] = field(default_factory=list)
+    rows_ms: float = 0.0
+    solve_ms: float = 0.0
+    local_rows: int = 0  # rows the coordinator computed itself
+    error: str = ""
+
+
+class Utilisation:
+    """Time spent with n robots active (for the paper's RUF(n)), and active time per robot."""
+
+    def __init__(self) -> None:
+        self.since: float | None = None
+        self._t: float | None = None
+        self._active: frozenset[str] = frozenset()
+        self.by_n: dict[int, float] = {}
+        self.by_robot: dict[str, float] = {}
+
+    def mark(self, t: float, active) -> None:
+        active = frozenset(active)
+        if self._t is None:
+            self.since = self._t = t
+        elif t > self._t:
+            dt = t - self._t
+            n = len(self._active)
+            self.by_n[n] = self.by_n.get(n, 0.0) + dt
+            for r in self._active:
+                self.by_robot[r] = self.by_robot.get(r, 0.0) + dt
+            self._t = t
+        self._active = active
+
+    def summary(self, now: float) -> dict[str, Any]:
+        self.mark(now, self._active)
+        total = sum(self.by_n.values())
+        mean = sum(n * s for n, s in self.by_n.items()) / total if total > 0 else float(len(self._active))
+        return {"since": self.since, "seconds": total, "active_now": len(self._active),
+                "seconds_by_active": {str(n): round(s, 3) for n, s in sorted(self.by_n.items())},
+                "fraction_by_active": {str(n): round(s / total, 4) for n, s in sorted(self.by_n.items())}
+                if total > 0 else {},
+                "robot_active_seconds": {r: round(s, 3) for r, s in sorted(self.by_robot.items())},
+                "mean_active": round(mean, 4)}
+
+
+class CoordinatorState:
+    def __init__(self, omap: OccupancyMap | None = None, *, method: str = "lexicographic",
+                 speed_factor: float = 0.8, row_deadline: float = 0.5, tolerance: float = 1.0,
+                 first_plan_id: int = 1, initial_delay: float | None = None, ewma_alpha: float = 0.3,
+                 submit_timeout: float = 4.0, retry_limit: int = 3) -> None:
+        self.map = omap
+        self.map_version = omap.version if omap is not None else 0
+        self._base_map = omap
+        self.method = method
+        self.speed_factor = speed_factor
+        self.row_deadline = row_deadline
+        self.tolerance = tolerance  # seconds: |actual - tD| above this is late (or early)
+        self.next_plan_id = first_plan_id
+        self.delay_wall = row_deadline * 0.5 if initial_delay is None else initial_delay  # EWMA
+        self.alpha = ewma_alpha
+        self.submit_timeout = submit_timeout
+        self.retry_limit = retry_limit
+        self.robots: dict[str, RobotRec] = {}
+        self.tasks: dict[str, TaskRec] = {}
+        self.pending: list[Pending] = []
+        self.triggers: set[Trigger] = set()
+        self.round: Round | None = None
+        self.last_plan: dict[str, Any] = {}
+        self.event_counts: dict[str, int] = {}
+        self.util = Utilisation()
+        self._events: list[FleetEvent] = []
+        self._dirty: set[str] = set()
+        self._task_seq = 0
+        self._retries = 0
+        self.stale_rows = 0
+        self.discarded_rounds = 0
+
+    # --- outputs -----------------------------------------------------------------------------
+    def event(self, t: float, kind: str, robot: str | None = None, task: str | None = None, detail: str = "",
+              **data) -> FleetEvent:
+        ev = FleetEvent(t, kind, robot, task, detail, data)
+        self._events.append(ev)
+        self.event_counts[kind] = self.event_counts.get(kind, 0) + 1
+        return ev
+
+    def drain_events(self) -> list[FleetEvent]:
+        out, self._events = self._events, []
+        return out
+
+    def drain_dirty(self) -> list[TaskRec]:
+        out = [self.tasks[t] for t in sorted(self._dirty) if t in self.tasks]
+        self._dirty.clear()
+        return out
+
+    def _set(self, rec: TaskRec, state: TaskState, **changes) -> None:
+        rec.state = state
+        for k, v in changes.items():
+            setattr(rec, k, v)
+        self._dirty.add(rec.task.id)
+
+    def _trigger(self, why: Trigger) -> None:
+        self.triggers.add(why)
+
+    def _mark_util(self, now: float) -> None:
+        self.util.mark(now, [r.id for r in self.robots.values() if r.live and r.mode == Mode.ACTIVE])
+
+    # --- restore from the ledger -------------------------------------------------------------------
+    def restore(self, recs: list[TaskRec]) -> None:
+        """Reload tasks after a restart: planned ones are open again; committed ones keep their robot."""
+        for rec in recs:
+            self.tasks[rec.task.id] = rec
+            if rec.state == TaskState.PLANNED:
+                rec.state, rec.robot = TaskState.ACCEPTED, None
+            if rec.state in COMMITTED and rec.robot:
+                r = self.robots.setdefault(rec.robot, RobotRec(rec.robot))
+                r.committed = rec.task.id
+                if rec.state == TaskState.PICKED:
+                    r.loaded = rec.task.id
+        if any(r.state in OPEN for r in self.tasks.values()):
+            self._trigger(Trigger.STARTUP)
+
+    def reconcile_absent(self, now: float) -> None:
+        """After the start-up grace period: robots holding committed tasks that never came back failed."""
+        for r in list(self.robots.values()):
+            if not r.live and r.mode != Mode.FAILED and (r.committed or r.loaded):
+                self.robot_lost(r.id, now, "did not come back after the coordinator restarted")
+
+    # --- robots ------------------------------------------------------------------------------
+    def on_alive(self, rid: str, alive: bool, now: float) -> None:
+        """Liveliness: PUT (alive) or DELETE (lost -> failure handling)."""
+        r = self.robots.get(rid)
+        if alive:
+            if r is None:
+                r = self.robots[rid] = RobotRec(rid)
+            was = r.candidate
+            rejoin = r.mode == Mode.FAILED
+            if rejoin:
+                r.mode, r.failed_reason = Mode.REST, ""  # a restarted agent rejoins as rest
+            r.live, r.last_seen = True, now
+            self._joined(r, was, now, rejoin)
+        elif r is not None and r.live:
+            self.robot_lost(rid, now, "its liveliness token vanished")
+
+    def _joined(self, r: RobotRec, was: bool, now: float, rejoin: bool) -> None:
+        if r.candidate and not was:
+            detail = "restarted agent rejoins as rest" if rejoin else f"mode {r.mode.value}"
+            self.event(now, "robot_joined", r.id, detail=detail)
+            self._trigger(Trigger.ROBOT_JOINED)
+        self._mark_util(now)
+
+    def needs_register(self, rid: str) -> bool:
+        r = self.robots.get(rid)
+        return r is None or r.spec is None
+
+    def on_register(self, reg: Register, now: float) -> str | None:
+        """An agent's spec. Returns an error text for an invalid one."""
+        try:
+            Robot.from_dict({"id": reg.robot, "pose": list(reg.pose), "speed": reg.speed, "radius": reg.radius,
+                             "skills": list(reg.skills), "mode": reg.mode})
+        except ValidationError as e:
+            return f"register from {reg.robot!r}: {e}"
+        if reg.mode == Mode.FAILED.value:
+            return f"register from {reg.robot!r}: mode must be active or rest"
+        r = self.robots.get(reg.robot)
+        if r is None:
+            r = self.robots[reg.robot] = RobotRec(reg.robot)
+        was = r.candidate
+        first_spec = r.spec is None
+        changed = first_spec or (r.spec.speed, r.spec.radius, sorted(r.spec.skills)) != \
+            (reg.speed, reg.radius, sorted(reg.skills))
+        r.spec = reg
+        rejoin = r.mode == Mode.FAILED
+        if rejoin:
+            r.mode, r.failed_reason = Mode.REST, ""  # a restarted agent rejoins as rest
+        elif first_spec:
+            r.mode = Mode(reg.mode)
+        if first_spec and not r.committed:
+            r.pose = tuple(reg.pose)
+        r.last_seen = now
+        if was and changed:
+            self._trigger(Trigger.ROBOT_JOINED)
+        self._joined(r, was, now, rejoin)
+        return None
+
+    def robot_lost(self, rid: str, now: float, why: str) -> None:
+        """Mark a robot failed: unloaded tasks back to open, a loaded one failed with the reason."""
+        r = self.robots.get(rid)
+        if r is None:
+            return
+        r.live = False
+        if r.mode == Mode.FAILED:
+            return
+        r.mode = Mode.FAILED
+        r.failed_reason = why
+        self.event(now, "robot_failed", rid, detail=why)
+        for rec in self.tasks.values():
+            if rec.robot != rid:
+                continue
+            if rec.state == TaskState.PICKED or rec.task.id == r.loaded:
+                reason = f"robot {rid} failed with the item on board"
+                self._set(rec, TaskState.FAILED, reason=reason, code="robot_failed")
+                self.event(now, "task_failed", rid, rec.task.id, reason)
+            elif rec.state in OPEN or rec.state == TaskState.STARTED:
+                self._set(rec, TaskState.ACCEPTED, robot=None, planned={})
+                self.event(now, "task_reopened", rid, rec.task.id, f"robot {rid} failed before loading it")
+        r.committed = r.loaded = None
+        r.chain = []
+        r.reported = None
+        if self.round is not None and rid in self.round.robots:
+            self.round.lost.add(rid)
+            self.round.expected.discard(rid)
+        self._trigger(Trigger.ROBOT_LOST)
+        self._mark_util(now)
+
+    # --- agent reports ------------------------------------------------------------------------------
+    def on_report(self, rep: AgentReport, now: float) -> str | None:
+        r = self.robots.get(rep.robot)
+        if r is None or r.spec is None:
+            return f"report from unknown robot {rep.robot!r}"
+        if r.mode == Mode.FAILED:
+            return f"report from failed robot {rep.robot!r} (it must restart and register)"
+        r.pose, r.last_seen, r.last_report = tuple(rep.pose), now, rep.kind
+        if rep.availability is not None:
+            r.reported = rep.availability
+        rec = self.tasks.get(rep.task) if rep.task else None
+        if rep.kind in ("started", "picked", "delivered") and rec is None:
+            return f"{rep.robot} reported {rep.kind} for unknown task {rep.task!r}"
+        if rep.kind == "started":
+            return self._commit(r, rec, TaskState.STARTED, now)
+        if rep.kind == "picked":
+            err = self._commit(r, rec, TaskState.PICKED, now)
+            if err is None:
+                r.loaded = rec.task.id
+                self.event(now, "picked", r.id, rec.task.id)
+            return err
+        if rep.kind == "delivered":
+            if rec.robot not in (None, r.id) and rec.state in COMMITTED:
+                return f"{r.id} reported delivering {rec.task.id}, committed to {rec.robot}"
+            if rec.state in TERMINAL:
+                return f"{r.id} reported delivering {rec.task.id}, already {rec.state.value}"
+            t = rep.t
+            off = t - rec.task.delivery_time
+            late = off > self.tolerance
+            self._set(rec, TaskState.LATE if late else TaskState.DELIVERED, robot=r.id, actual=t,
+                      reason=f"delivered {off:.2f} s late" if late else "")
+            self.event(now, "late" if late else "delivered", r.id, rec.task.id,
+                       f"at {t:.2f} s ({off:+.2f} s vs {rec.task.delivery_time:g})", offset=round(off, 3))
+            if r.committed == rec.task.id:
+                r.committed = None
+            if r.loaded == rec.task.id:
+                r.loaded = None
+            r.chain = [x for x in r.chain if x != rec.task.id]
+            r.reported = Availability(tuple(rec.task.delivery), max(t, rec.task.delivery_time) +
+                                      rec.task.unload_time, r.mode.value)
+            if abs(off) > self.tolerance:
+                self._trigger(Trigger.DELIVERY_OFF_PLAN)
+            return None
+        if rep.kind == "failed":
+            if rec is None:
+                return None  # the robot reports a failure of its own; liveliness decides about the robot
+            if rec.state in TERMINAL:
+                return f"{r.id} reported {rec.task.id} failed, already {rec.state.value}"
+            reason = rep.detail or f"{r.id} reported the task failed"
+            self._set(rec, TaskState.FAILED, robot=r.id, reason=reason, code="agent_failed")
+            self.event(now, "task_failed", r.id, rec.task.id, reason)
+            if r.committed == rec.task.id:
+                r.committed = None
+            if r.loaded == rec.task.id:
+                r.loaded = None
+            r.chain = [x for x in r.chain if x != rec.task.id]
+            self._trigger(Trigger.CONFLICT)
+            return None
+        if rep.kind in ("conflict", "state", "idle", "resting"):
+            claimed = rep.availability.committed if rep.availability is not None else None
+            if rep.kind == "conflict":
+                self.event(now, "conflict", r.id, claimed or rep.task, rep.detail or "agent contradicts the plan")
+                self._trigger(Trigger.CONFLICT)
+            if claimed and claimed != r.committed:
+                crec = self.tasks.get(claimed)
+                if crec is None:
+                    return f"{r.id} claims unknown task {claimed!r}"
+                err = self._commit(r, crec, TaskState.STARTED if crec.state != TaskState.PICKED else crec.state, now)
+                self._trigger(Trigger.CONFLICT)
+                return err
+            if rep.kind in ("idle", "resting") and r.committed:
+                old = self.tasks.get(r.committed)
+                if old is not None and old.state in COMMITTED:
+                    self.event(now, "conflict", r.id, old.task.id, f"{r.id} is {rep.kind} but held {old.task.id}")
+                    if old.state == TaskState.PICKED:
+                        self._set(old, TaskState.FAILED, reason=f"{r.id} went {rep.kind} with the item on board",
+                                  code="agent_failed")
+                        self.event(now, "task_failed", r.id, old.task.id, old.reason)
+                    else:
+                        self._set(old, TaskState.ACCEPTED, robot=None, planned={})
+                    r.committed = r.loaded = None
+                    self._trigger(Trigger.CONFLICT)
+            if rep.kind == "resting" and not r.committed and r.mode == Mode.ACTIVE:
+                r.mode = Mode.REST
+                self._mark_util(now)
+            return None
+        return f"{r.id}: unknown report kind {rep.kind!r}"
+
+    def _commit(self, r: RobotRec, rec: TaskRec, state: TaskState, now: float) -> str | None:
+        if rec.state in TERMINAL:
+            return f"{r.id} reported {state.value} for {rec.task.id}, already {rec.state.value}"
+        if rec.state in COMMITTED and rec.robot != r.id:
+            self.event(now, "conflict", r.id, rec.task.id, f"{rec.task.id} is already committed to {rec.robot}")
+            return f"{r.id} reported {state.value} for {rec.task.id}, committed to {rec.robot}"
+        if rec.robot not in (None, r.id):  # planned for another robot: the agent is the source of truth
+            other = self.robots.get(rec.robot)
+            if other is not None:
+                other.chain = [x for x in other.chain if x != rec.task.id]
+            self._trigger(Trigger.CONFLICT)
+        if r.committed and r.committed != rec.task.id:
+            prev = self.tasks.get(r.committed)
+            if prev is not None and prev.state in COMMITTED:
+                return f"{r.id} reported {state.value} for {rec.task.id} while committed to {prev.task.id}"
+        self._set(rec, state, robot=r.id)
+        r.committed = rec.task.id
+        r.chain = [x for x in r.chain if x != rec.task.id]
+        if r.mode == Mode.REST:
+            r.mode = Mode.ACTIVE
+            self._mark_util(now)
+        return None
+
+    # --- map --------------------------------------------------------------------------------------
+    def on_map(self, version: int, closures, now: float) -> str | None:
+        if version <= self.map_version:
+            return None
+        if self._base_map is not None:
+            try:
+                rects = [Rect.from_list(c) for c in closures]
+            except ValidationError as e:
+                return f"map change {version}: {e}"
+            self.map = self._base_map.with_closures(rects, version)
+        self.map_version = version
+        self.event(now, "map_changed", detail=f"version {version}, {len(closures)} closure(s)", version=version)
+        self._trigger(Trigger.MAP_CHANGE)
+        return None
+
+    # --- task intake ------------------------------------------------------------------------------
+    def new_task_id(self) -> str:
+        while True:
+            self._task_seq += 1
+            tid = f"T{self._task_seq}"
+            if tid not in self.tasks and all(p.task.id != tid for p in self.pending):
+                return tid
+
+    def submit(self, msg: SubmitTask, now: float, wall: float, token: Any) -> SubmitReply | None:
+        """Validate a submission; a reply now (invalid, duplicate), or None: it waits for the next plan."""
+        tid = msg.id or self.new_task_id()
+        t_abs = now + msg.delivery_time if msg.relative else msg.delivery_time
+        try:
+            task = Task.from_dict({"id": tid, "pickup": list(msg.pickup), "delivery": list(msg.delivery),
+                                   "delivery_time": t_abs, "load_time": msg.load_time,
+                                   "unload_time": msg.unload_time, "skills": list(msg.skills)}, now=now)
+        except ValidationError as e:
+            return SubmitReply(False, tid, str(e), "invalid")
+        old = self.tasks.get(tid)
+        if old is not None or any(p.task.id == tid for p in self.pending):
+            if old is not None and old.task == task and old.state not in (TaskState.REJECTED,):
+                return self.reply_for(old)  # an identical retry: the same answer again
+            state = old.state.value if old is not None else "pending"
+            return SubmitReply(False, tid, f"task id {tid!r} already exists (state {state})", "duplicate_id")
+        if self.map is not None:
+            for p, what in ((task.pickup, "pick-up"), (task.delivery, "delivery")):
+                try:
+                    self.map.check_point(p, what)
+                except ValidationError as e:
+                    rej = Rejection(tid, RejectCode.UNREACHABLE, str(e))
+                    self._reject(task, rej, now)
+                    return self.reply_for(self.tasks[tid])
+        self.pending.append(Pending(task, token, wall))
+        self._trigger(Trigger.NEW_TASK)
+        return None
+
+    def expire_pending(self, wall: float) -> list[tuple[Any, SubmitReply]]:
+        """Submissions that waited too long for a plan (no round could start) are answered 'busy'."""
+        out, keep = [], []
+        for p in self.pending:
+            if wall - p.wall > self.submit_timeout:
+                out.append((p.token, SubmitReply(False, p.task.id, "the coordinator could not plan it within "
+                                                 f"{self.submit_timeout:g} s; try again", "busy")))
+            else:
+                keep.append(p)
+        self.pending = keep
+        return out
+
+    def reply_for(self, rec: TaskRec) -> SubmitReply:
+        if rec.state == TaskState.REJECTED:
+            return SubmitReply(False, rec.task.id, rec.reason, rec.code)
+        return SubmitReply(True, rec.task.id, rec.reason, rec.code, rec.robot, dict(rec.planned))
+
+    def _reject(self, task: Task, rej: Rejection, now: float) -> None:
+        self.tasks[task.id] = TaskRec(task, TaskState.REJECTED, rej.robot, reason=rej.reason, code=rej.code.value,
+                                      accepted_at=now)
+        self._dirty.add(task.id)
+        self.event(now, "task_rejected", rej.robot, task.id, rej.reason, code=rej.code.value)
+
+    # --- planning rounds ---------------------------------------------------------------------------
+    def t_ref(self, now: float, speed: float) -> float:
+        """The reference time of a plan started now: now + the expected planning delay in world time."""
+        return now + self.delay_wall * (speed if speed > 0 else 1.0)
+
+    def candidates(self) -> list[RobotRec]:
+        return [r for r in sorted(self.robots.values(), key=lambda r: r.id) if r.candidate]
+
+    def availability(self, r: RobotRec, t_ref: float) -> Availability:
+        if r.committed and r.committed in self.tasks:
+            t = self.tasks[r.committed].task
+            return Availability(tuple(t.delivery), max(t.finish_time, t_ref), Mode.ACTIVE.value, t.id)
+        pose, t = r.pose, t_ref
+        if r.reported is not None and r.reported.committed is None:
+            pose, t = tuple(r.reported.pose), max(t_ref, r.reported.time)
+        return Availability(pose, t, r.mode.value if r.mode != Mode.FAILED else Mode.REST.value, None)
+
+    @staticmethod
+    def shards(classes: dict[str, RobotClass], m: int) -> dict[str, list[int]]:
+        """Each class's subsequent rows 0..m-1 dealt round-robin among that class's agents (sorted ids)."""
+        by_class: dict[RobotClass, list[str]] = {}
+        for rid in sorted(classes):
+            by_class.setdefault(classes[rid], []).append(rid)
+        out = {rid: [] for rid in classes}
+        for agents in by_class.values():
+            for k in range(m):
+                out[agents[k % len(agents)]].append(k)
+        return out
+
+    def wants_round(self) -> bool:
+        return self.round is None and bool(self.triggers or self.pending)
+
+    def begin_round(self, now: float, wall: float, speed: float = 1.0) -> Round | None:
+        if not self.wants_round():
+            return None
+        t_ref = self.t_ref(now, speed)
+        pending, self.pending = self.pending, []
+        tasks = [rec.task for rec in self.tasks.values() if rec.state in OPEN] + [p.task for p in pending]
+        cands = self.candidates()
+        avail = {r.id: self.availability(r, t_ref) for r in cands}
+        robots = {r.id: Robot(r.id, tuple(avail[r.id].pose), r.spec.speed, r.spec.radius,
+                              frozenset(r.spec.skills), Mode(avail[r.id].mode), avail[r.id].time)
+                  for r in cands}
+        shards = self.shards({r.id: r.robot_class() for r in cands}, len(tasks))
+        pid = self.next_plan_id
+        self.next_plan_id += 1
+        req = PlanRequest(pid, t_ref, self.row_deadline, self.map_version, self.speed_factor,
+                          [TaskMsg.of(t) for t in tasks], avail, shards)
+        self.round = Round(pid, req, tasks, robots, set(robots), {}, pending, wall, wall + self.row_deadline,
+                           set(self.triggers))
+        self.triggers.clear()
+        return self.round
+
+    def add_rows(self, rows: CostRows, wall: float) -> str | None:
+        """Rows from one agent. Returns an error text for stale, unexpected or malformed rows."""
+        rnd = self.round
+        if rnd is None or rows.plan_id != rnd.plan_id:
+            self.stale_rows += 1
+            cur = rnd.plan_id if rnd else "none"
+            return f"rows from {rows.robot} for stale plan {rows.plan_id} (current {cur})"
+        if rows.robot not in rnd.robots:
+            return f"rows from {rows.robot!r}, which is not a candidate of plan {rnd.plan_id}"
+        if rows.robot in rnd.lost:
+            return f"rows from {rows.robot}, which failed during plan {rnd.plan_id}"
+        m = len(rnd.tasks)
+        if len(rows.first) != m or len(rows.first_distance) != m or len(rows.first_late) != m:
+            return f"rows from {rows.robot} for plan {rnd.plan_id}: first row has {len(rows.first)} entries, need {m}"
+        want = set(rnd.request.shards.get(rows.robot, []))
+        for k, row in rows.rows.items():
+            if k not in want:
+                return f"rows from {rows.robot} for plan {rnd.plan_id}: row {k} is not in its shard"
+            if len(row) != m:
+                return f"rows from {rows.robot} for plan {rnd.plan_id}: row {k} has {len(row)} entries, need {m}"
+        if rows.map_version != rnd.request.map_version:
+            return (f"rows from {rows.robot} for map version {rows.map_version}, plan {rnd.plan_id} is for "
+                    f"{rnd.request.map_version}: left out")
+        rnd.rows[rows.robot] = rows
+        return None
+
+    def round_ready(self, wall: float) -> bool:
+        rnd = self.round
+        return rnd is not None and (rnd.expected <= set(rnd.rows) or wall >= rnd.deadline_wall)
+
+    def assemble(self, rnd: Round) -> tuple[Problem, list[str], int]:
+        """The Problem from the received rows; agents without rows are left out, missing shard rows local."""
+        included = [rid for rid in rnd.robots if rid in rnd.rows and rid not in rnd.lost]
+        missing = sorted(rid for rid in rnd.robots if rid not in rnd.rows and rid not in rnd.lost)
+        robots = [rnd.robots[rid] for rid in included]
+        tasks = rnd.tasks
+        m = len(tasks)
+        first = np.empty((len(robots), m))
+        dist = np.empty((len(robots), m))
+        late = np.empty((len(robots), m))
+        for i, rid in enumerate(included):
+            cr = rnd.rows[rid]
+            f = np.asarray(cr.first, dtype=float).reshape(m)
+            first[i] = np.where(f >= cr.kappa, KAPPA, f)
+            dist[i] = np.asarray(cr.first_distance, dtype=float).reshape(m)
+            late[i] = np.asarray(cr.first_late, dtype=float).reshape(m)
+        fleet = Fleet(robots)
+        oracles = [oracle_for(self.map, c.radius) for c in fleet.classes]
+        local = 0
+        subs = []
+        for ci, c in enumerate(fleet.classes):
+            sub = np.full((m, m), np.nan)
+            for rid, cr in rnd.rows.items():
+                r = rnd.robots.get(rid)
+                if r is None or r.robot_class != c:
+                    continue
+                for k, row in cr.rows.items():
+                    v = np.asarray(row, dtype=float)
+                    sub[k] = np.where(np.isfinite(v) & (v >= cr.kappa), KAPPA, v)
+            todo = [k for k in range(m) if np.isnan(sub[k, 0])] if m else []
+            if todo:
+                sub[todo] = subsequent_rows(c, tasks, todo, oracles[ci], self.speed_factor, KAPPA)
+                local += len(todo)
+            subs.append(sub)
+        problem = Problem(robots, tasks, first, subs, KAPPA, rnd.request.t_ref, self.speed_factor, dist, late,
+                          oracles)
+        return problem, missing, local
+
+    def _local_problem(self, rnd: Round, robots: list[Robot]) -> Problem:
+        return build_problem(robots, rnd.tasks, rnd.request.t_ref, self.map, self.speed_factor)
+
+    def _solve(self, problem: Problem, rnd: Round) -> Plan:
+        try:
+            return solve(problem, self.method)
+        except PlanRejected as e:
+            log.warning("plan %d from agents' rows failed verification (%s); recomputing every row locally",
+                        rnd.plan_id, e)
+            return solve(self._local_problem(rnd, problem.robots), self.method)
+
+    def _stale(self, rnd: Round, plan: Plan) -> str:
+        """Why the plan no longer fits the state (tasks committed or closed meanwhile), or ''."""
+        pending = {p.task.id for p in rnd.pending}
+        for t in rnd.tasks:
+            if t.id in pending:
+                continue
+            rec = self.tasks.get(t.id)
+            if rec is None or rec.state in OPEN:
+                continue
+            if rec.state in COMMITTED:
+                chain = plan.chains.get(rec.robot, [])
+                if chain and chain[0] == t.id:
+                    continue  # the robot started its own first task: splice it off
+            return f"{t.id} became {rec.state.value} ({rec.robot}) during the round"
+        return ""
+
+    def finish_round(self, now: float, wall: float) -> RoundResult:
+        rnd = self.round
+        assert rnd is not None
+        rows_ms = (wall - rnd.started_wall) * 1e3
+        result = RoundResult(rnd.plan_id, None, None, [], rows_ms=rows_ms)
+        try:
+            problem, missing, local = self.assemble(rnd)
+            result.missing, result.local_rows = missing, local
+            plan, problem = self._protect_accepted(self._solve(problem, rnd), problem, rnd)
+        except Exception as e:  # a bug or an inconsistent input must not lose the submissions
+            log.exception("plan %d failed", rnd.plan_id)
+            result.error = f"planning failed: {e}"
+            self.round = None
+            for p in rnd.pending:
+                result.replies.append((p.token, SubmitReply(False, p.task.id, f"internal error: {e}", "internal")))
+            self.event(now, "plan", detail=result.error, plan_id=rnd.plan_id, error=True)
+            return result
+        result.solve_ms = plan.solve_ms
+        stale = self._stale(rnd, plan)
+        if stale:
+            self.round = None
+            self.discarded_rounds += 1
+            self.pending = rnd.pending + self.pending  # decided by the next round
+            self._trigger(Trigger.STALE_PLAN)
+            result.discarded, result.error = True, f"plan {rnd.plan_id} discarded: {stale}"
+            log.info(result.error)
+            return result
+        result.plan = plan
+        result.assignment = self._apply(plan, problem, rnd, missing, now, result)
+        alpha = self.alpha
+        elapsed = wall - rnd.started_wall + plan.solve_ms / 1e3
+        self.delay_wall = (1 - alpha) * self.delay_wall + alpha * elapsed
+        self.last_plan = {"id": rnd.plan_id, "t_ref": rnd.request.t_ref, "tasks": len(rnd.tasks),
+                          "robots_used": plan.robots_used, "missing": missing, "solve_ms": round(plan.solve_ms, 3),
+                          "rows_ms": round(rows_ms, 3), "local_rows": local, "rejected": len(plan.rejected),
+                          "triggers": sorted(t.value for t in rnd.triggers), "method": plan.method,
+                          "candidates": len(rnd.robots), "expected_delay_s": round(self.delay_wall, 4)}
+        self.round = None
+        return result
+
+    def _protect_accepted(self, plan: Plan, problem: Problem, rnd: Round) -> tuple[Plan, Problem]:
+        """Never drop an accepted task to admit a new one: if the plan does, admit new ones one by one."""
+        pending = [p.task.id for p in rnd.pending]
+        rejected = {r.task for r in plan.rejected}
+        dropped = rejected - set(pending)
+        if not pending or not dropped or not (set(pending) - rejected):
+            return plan, problem
+        base_cols = [j for j, t in enumerate(problem.tasks) if t.id not in set(pending)]
+        sub = _subproblem(problem, base_cols)
+        best_plan, best_problem = self._solve(sub, rnd), sub
+        floor = {r.task for r in best_plan.rejected}
+        cols = list(base_cols)
+        index = {t.id: j for j, t in enumerate(problem.tasks)}
+        for tid in pending:
+            trial_cols = cols + [index[tid]]
+            trial = _subproblem(problem, trial_cols)
+            tp = self._solve(trial, rnd)
+            if not ({r.task for r in tp.rejected} - {tid}) - floor and tid not in {r.task for r in tp.rejected}:
+                cols, best_plan, best_problem = trial_cols, tp, trial
+        kept = {problem.tasks[j].id for j in cols}
+        extra = [Rejection(tid, RejectCode.FLEET_BUSY,
+                           "accepting it would make already accepted task(s) "
+                           f"{', '.join(sorted(dropped))} impossible") for tid in pending if tid not in kept]
+        best_plan.rejected = list(best_plan.rejected) + extra
+        return best_plan, best_problem
+
+    def _apply(self, plan: Plan, problem: Problem, rnd: Round, missing: list[str], now: float,
+               result: RoundResult) -> Assignment:
+        times = verify(plan, problem).times
+        pending = {p.task.id: p for p in rnd.pending}
+        rej = {r.task: r for r in plan.rejected}
+        robot_of = plan.robot_of()
+        for t in rnd.tasks:
+            planned = {k: round(getattr(times[t.id], k), 3) for k in ("arrive_pickup", "arrive_delivery",
+                                                                     "deliver", "free")} if t.id in times else {}
+            if t.id in pending:
+                p = pending[t.id]
+                if t.id in robot_of:
+                    self.tasks[t.id] = TaskRec(t, TaskState.PLANNED, robot_of[t.id], planned, accepted_at=now,
+                                               plan_id=rnd.plan_id)
+                    self._dirty.add(t.id)
+                    self.event(now, "task_accepted", robot_of[t.id], t.id,
+                               f"planned for {robot_of[t.id]}, deliver at {t.delivery_time:g}", planned=planned)
+                else:
+                    r = rej.get(t.id) or Rejection(t.id, RejectCode.INFEASIBLE, "no plan could include it")
+                    self._reject(t, r, now)
+                result.replies.append((p.token, self.reply_for(self.tasks[t.id])))
+                continue
+            rec = self.tasks[t.id]
+            if rec.state in COMMITTED:  # started its own first task meanwhile: spliced off below
+                rec.planned = planned or rec.planned
+                self._dirty.add(t.id)
+                continue
+            if t.id in robot_of:
+                self._set(rec, TaskState.PLANNED, robot=robot_of[t.id], planned=planned, plan_id=rnd.plan_id)
+            else:
+                r = rej.get(t.id)
+                reason = r.reason if r else "no plan could include it"
+                if missing and self._retries < self.retry_limit:
+                    self._set(rec, TaskState.ACCEPTED, robot=None, planned={})
+                    self._retries += 1
+                    self._trigger(Trigger.RETRY)  # maybe only because agents were missing: try again
+                else:
+                    self._set(rec, TaskState.FAILED, robot=None, planned={}, code=r.code.value if r else "infeasible",
+                              reason=f"no longer feasible: {reason}")
+                    self.event(now, "task_failed", None, t.id, rec.reason)
+        if not missing:
+            self._retries = 0
+        # Robots: chains, modes.
+        first, nxt = {}, {}
+        for rid, rr in self.robots.items():
+            if rid in rnd.robots and rid not in missing:
+                rr.chain = []
+        for rid, chain in plan.chains.items():
+            rr = self.robots[rid]
+            chain = [x for x in chain if self.tasks[x].state in OPEN]  # splice off the committed head
+            rr.chain = list(chain)
+            if chain:
+                first[rid] = chain[0]
+                for a, b in zip(chain, chain[1:]):
+                    nxt[a] = b
+            if rr.mode == Mode.REST:
+                rr.mode = Mode.ACTIVE
+                self.event(now, "woken", rid, detail=f"plan {rnd.plan_id}")
+        rest = []
+        for rid in plan.rest:
+            rr = self.robots.get(rid)
+            if rr is None or rid in missing or not rr.candidate:
+                continue
+            rest.append(rid)
+            if rr.mode == Mode.ACTIVE and not rr.committed:
+                rr.mode = Mode.REST
+                self.event(now, "rested", rid, detail=f"plan {rnd.plan_id}")
+        self._mark_util(now)
+        named = set(first.values()) | set(nxt) | set(nxt.values())
+        msgs = [TaskMsg.of(t) for t in rnd.tasks if t.id in named]
+        self.event(now, "plan", detail=f"plan {rnd.plan_id}: {len(rnd.tasks)} open task(s), "
+                   f"{plan.robots_used} robot(s), {len(plan.rejected)} rejected, missing {missing or 'none'}",
+                   plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing,
+                   solve_ms=round(plan.solve_ms, 3), rows_ms=round(result.rows_ms, 3))
+        return Assignment(rnd.plan_id, rnd.request.t_ref, first, nxt, msgs,
+                          [r for r in plan.activated if r in first], sorted(rest), missing)
+
+    # --- status ------------------------------------------------------------------------------------
+    def status(self, now: float) -> dict[str, Any]:
+        counts: dict[str, int] = {}
+        for rec in self.tasks.values():
+            counts[rec.state.value] = counts.get(rec.state.value, 0) + 1
+        return {"t": now, "robots": {rid: r.status() for rid, r in sorted(self.robots.items())},
+                "tasks": {tid: rec.status() for tid, rec in self.tasks.items()},
+                "last_plan": dict(self.last_plan, discarded_rounds=self.discarded_rounds,
+                                  stale_rows=self.stale_rows, pending=len(self.pending),
+                                  in_flight=self.round.plan_id if self.round else None),
+                "events": dict(sorted(self.event_counts.items())),
+                "utilisation": self.util.summary(now), "task_counts": counts}
+
+
+def _subproblem(p: Problem, cols: list[int]) -> Problem:
+    """The same robots with a subset of the tasks (columns)."""
+    ix = np.asarray(cols, dtype=np.int64)
+    sub = [s[np.ix_(ix, ix)] for s in p.subsequent]
+    return Problem(p.robots, [p.tasks[j] for j in cols], p.first[:, ix], sub, p.kappa, p.now, p.speed_factor,
+                   None if p.first_distance is None else p.first_distance[:, ix],
+                   None if p.first_late is None else p.first_late[:, ix], p.oracles)

@@ -1,0 +1,318 @@
+"""The coordinator's state machine without Zenoh: rounds, shards, reports, failures, rejoin, t_ref."""
+
+from __future__ import annotations
+
+import pytest
+
+from coordinator.state import COMMITTED, CoordinatorState, TaskState, Trigger
+from shared.model import Mode
+from shared.msgs_fleet import AgentReport, Availability, chain_from_links
+from shared.plan import RejectCode
+from tests.coordinator.helpers import agent_rows, register, submit
+
+
+def make(*regs, **kw):
+    kw.setdefault("initial_delay", 0.0)
+    st = CoordinatorState(None, speed_factor=1.0, row_deadline=0.5, **kw)
+    for r in regs:
+        st.on_alive(r.robot, True, 0.0)
+        assert st.on_register(r, 0.0) is None
+    return st
+
+
+def run_round(st, regs, now=0.0, wall=0.0, answer=None):
+    """One full round; `answer` limits which agents reply (default: all candidates)."""
+    rnd = st.begin_round(now, wall)
+    assert rnd is not None
+    by_id = {r.robot: r for r in regs}
+    for rid in rnd.request.robots:
+        if answer is None or rid in answer:
+            assert st.add_rows(agent_rows(rnd.request, by_id[rid]), wall) is None
+    wall_done = wall if st.round_ready(wall) else rnd.deadline_wall
+    assert st.round_ready(wall_done)
+    return rnd, st.finish_round(now, wall_done)
+
+
+def replies(res):
+    return {rep.task: rep for _, rep in res.replies}
+
+
+A = register("A", (0, 0))
+B = register("B", (10, 0))
+
+
+def test_feasible_task_is_accepted_with_robot_and_times():
+    st = make(A, B)
+    assert st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok") is None
+    rnd, res = run_round(st, [A, B])
+    rep = replies(res)["t1"]
+    assert rep.accepted and rep.robot == "A"
+    assert rep.planned["deliver"] == 20.0 and rep.planned["arrive_pickup"] == pytest.approx(1.0)
+    assert res.assignment.first == {"A": "t1"} and res.assignment.plan_id == rnd.plan_id
+    assert st.tasks["t1"].state == TaskState.PLANNED
+    assert [ev.kind for ev in st.drain_events()].count("task_accepted") == 1
+
+
+def test_missing_skill_is_rejected_naming_the_skill():
+    st = make(A, B)
+    st.submit(submit((1, 0), (3, 0), 20.0, skills=["cold"], tid="t1"), 0.0, 0.0, "tok")
+    _, res = run_round(st, [A, B])
+    rep = replies(res)["t1"]
+    assert not rep.accepted and rep.code == RejectCode.MISSING_SKILL.value and "cold" in rep.reason
+    assert st.tasks["t1"].state == TaskState.REJECTED
+
+
+def test_invalid_and_past_tasks_are_answered_at_once():
+    st = make(A)
+    rep = st.submit(submit((1, 0), (3, 0), -5.0, tid="old"), 0.0, 0.0, "tok")
+    assert rep is not None and not rep.accepted and rep.code == "invalid" and "not after now" in rep.reason
+    assert st.pending == []
+
+
+def test_duplicate_task_id_is_rejected_and_identical_retry_repeats_the_answer():
+    st = make(A)
+    st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok")
+    run_round(st, [A])
+    dup = st.submit(submit((5, 0), (6, 0), 30.0, tid="t1"), 0.0, 0.0, "tok2")
+    assert dup is not None and not dup.accepted and dup.code == "duplicate_id" and "t1" in dup.reason
+    same = st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok3")
+    assert same is not None and same.accepted and same.robot == "A"
+    # Also while the first submission is still pending.
+    st.submit(submit((1, 0), (3, 0), 40.0, tid="t2"), 0.0, 0.0, "a")
+    dup2 = st.submit(submit((1, 0), (3, 0), 41.0, tid="t2"), 0.0, 0.0, "b")
+    assert dup2.code == "duplicate_id"
+
+
+@pytest.mark.parametrize("sizes,m", [((1,), 7), ((3,), 10), ((2, 3), 11), ((4, 1, 2), 5), ((3,), 2)])
+def test_shards_cover_every_row_of_every_class_exactly_once(sizes, m):
+    regs = []
+    for c, n in enumerate(sizes):
+        regs += [register(f"c{c}r{i}", speed=1.0 + c) for i in range(n)]
+    classes = {r.robot: make(r).robots[r.robot].robot_class() for r in regs}
+    shards = CoordinatorState.shards(classes, m)
+    for c, n in enumerate(sizes):
+        members = [r.robot for r in regs if r.robot.startswith(f"c{c}")]
+        rows = sorted(k for rid in members for k in shards[rid])
+        assert rows == list(range(m))  # every row once
+        counts = [len(shards[rid]) for rid in members]
+        assert max(counts) - min(counts) <= 1  # round-robin: balanced
+
+
+def test_missing_agent_is_left_out_and_its_shard_computed_locally():
+    st = make(A, B)
+    for i in range(4):
+        st.submit(submit((2 * i, 1), (2 * i + 1, 1), 30.0 + 10 * i, tid=f"t{i}"), 0.0, 0.0, i)
+    rnd, res = run_round(st, [A, B], answer={"A"})
+    assert res.missing == ["B"] and res.assignment.missing == ["B"]
+    assert res.local_rows == len(rnd.request.shards["B"]) > 0
+    assert all(rep.accepted and rep.robot == "A" for rep in replies(res).values())
+    assert "B" not in res.assignment.first
+
+
+def test_stale_and_foreign_rows_are_ignored():
+    st = make(A, B)
+    st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok")
+    rnd1, _ = run_round(st, [A, B])
+    st.submit(submit((1, 1), (3, 1), 40.0, tid="t2"), 0.0, 0.0, "tok")
+    rnd2 = st.begin_round(0.0, 1.0)
+    old = agent_rows(rnd1.request, A)
+    err = st.add_rows(old, 1.0)
+    assert err and "stale" in err and st.stale_rows == 1 and "A" not in rnd2.rows
+    ghost = agent_rows(rnd2.request, A)
+    ghost.robot = "Z"
+    assert "not a candidate" in st.add_rows(ghost, 1.0)
+    short = agent_rows(rnd2.request, A)
+    short.first = short.first[:-1]
+    assert "entries" in st.add_rows(short, 1.0)
+    assert rnd2.rows == {}
+
+
+def test_t_ref_projects_the_planning_delay_in_world_time():
+    st = make(A, initial_delay=0.2)
+    st.submit(submit((1, 0), (3, 0), 50.0, tid="t1"), 10.0, 0.0, "tok")
+    rnd = st.begin_round(10.0, 0.0, speed=10.0)
+    assert rnd.request.t_ref == pytest.approx(10.0 + 0.2 * 10.0)
+    assert rnd.request.robots["A"].time == pytest.approx(12.0)  # idle: available at t_ref
+    st.add_rows(agent_rows(rnd.request, A), 0.0)
+    st.finish_round(10.0, 0.1)  # took 0.1 s wall: the EWMA moves towards it
+    assert 0.1 < st.delay_wall < 0.2
+    # A committed robot is available at its delivery point after unloading.
+    st.on_report(AgentReport("A", "started", 12.0, (0, 0), "t1"), 12.0)
+    st.submit(submit((5, 0), (6, 0), 90.0, tid="t2"), 12.0, 1.0, "tok")
+    rnd = st.begin_round(12.0, 1.0, speed=10.0)
+    av = rnd.request.robots["A"]
+    assert av.committed == "t1" and tuple(av.pose) == (3.0, 0.0) and av.time == pytest.approx(50.0)
+    assert [t.id for t in rnd.request.tasks] == ["t2"]  # committed tasks are not planned again
+
+
+def chain_of(res, rid):
+    return chain_from_links(rid, res.assignment.first, res.assignment.next)
+
+
+def test_failure_reopens_unloaded_tasks_and_fails_the_loaded_one():
+    st = make(A, B)
+    st.submit(submit((1, 0), (2, 0), 10.0, tid="t1"), 0.0, 0.0, 1)
+    st.submit(submit((2, 0), (3, 0), 20.0, tid="t2"), 0.0, 0.0, 2)
+    st.submit(submit((3, 0), (4, 0), 30.0, tid="t3"), 0.0, 0.0, 3)
+    _, res = run_round(st, [A, B])
+    assert chain_of(res, "A") == ["t1", "t2", "t3"]
+    st.on_report(AgentReport("A", "started", 0.5, (0, 0), "t1"), 0.5)
+    st.on_report(AgentReport("A", "picked", 1.0, (1, 0), "t1"), 1.0)
+    st.drain_events()
+    st.on_alive("A", False, 2.0)
+    t1, t2, t3 = (st.tasks[t] for t in ("t1", "t2", "t3"))
+    assert t1.state == TaskState.FAILED and t1.reason == "robot A failed with the item on board"
+    assert t2.state == t3.state == TaskState.ACCEPTED and t2.robot is None
+    assert st.robots["A"].mode == Mode.FAILED and Trigger.ROBOT_LOST in st.triggers
+    kinds = [(e.kind, e.task) for e in st.drain_events()]
+    assert ("robot_failed", None) in kinds and ("task_failed", "t1") in kinds
+    _, res = run_round(st, [A, B], now=2.0, wall=1.0)
+    assert chain_of(res, "B") == ["t2", "t3"] and "A" not in res.assignment.first
+    assert st.tasks["t2"].robot == "B"
+
+
+def test_failure_during_a_round_leaves_the_robot_out():
+    st = make(A, B)
+    st.submit(submit((1, 0), (2, 0), 30.0, tid="t1"), 0.0, 0.0, 1)
+    rnd = st.begin_round(0.0, 0.0)
+    st.add_rows(agent_rows(rnd.request, A), 0.0)
+    st.on_alive("B", False, 0.1)
+    assert st.round_ready(0.1)  # B is no longer awaited
+    res = st.finish_round(0.1, 0.1)
+    assert replies(res)["t1"].robot == "A" and res.missing == []
+
+
+def test_restarted_agent_rejoins_as_rest():
+    st = make(A, B)
+    st.on_alive("A", False, 1.0)
+    assert st.robots["A"].mode == Mode.FAILED and not st.robots["A"].candidate
+    st.on_alive("A", True, 5.0)
+    st.on_register(register("A", (0, 0), mode="active"), 5.0)
+    a = st.robots["A"]
+    assert a.mode == Mode.REST and a.candidate
+    assert any(e.kind == "robot_joined" and "rest" in e.detail for e in st.drain_events())
+    # A rest robot is woken only when needed: one task near A, B far away but able.
+    st.submit(submit((1, 0), (2, 0), 8.0, tid="t1"), 5.0, 0.0, 1)
+    _, res = run_round(st, [A, B], now=5.0)
+    assert res.assignment.first == {"A": "t1"} and res.assignment.activated == ["A"]
+
+
+def test_reports_from_unknown_robots_and_for_unknown_tasks_are_errors():
+    st = make(A)
+    assert "unknown robot" in st.on_report(AgentReport("Z", "idle", 0.0, (0, 0)), 0.0)
+    assert "unknown task" in st.on_report(AgentReport("A", "picked", 0.0, (0, 0), "nope"), 0.0)
+    assert "unknown report kind" in st.on_report(AgentReport("A", "dance", 0.0, (0, 0)), 0.0)
+
+
+def test_delivery_on_time_late_and_early():
+    st = make(A, tolerance=0.5)
+    for i, t in enumerate((10.0, 20.0, 30.0)):
+        st.submit(submit((i, 0), (i + 0.5, 0), t, tid=f"t{i}"), 0.0, 0.0, i)
+    run_round(st, [A])
+    st.triggers.clear()
+    for tid in ("t0",):
+        st.on_report(AgentReport("A", "started", 1.0, (0, 0), tid), 1.0)
+        st.on_report(AgentReport("A", "picked", 2.0, (0, 0), tid), 2.0)
+        st.on_report(AgentReport("A", "delivered", 10.2, (0.5, 0), tid), 10.2)
+    assert st.tasks["t0"].state == TaskState.DELIVERED and st.tasks["t0"].actual == 10.2
+    assert not st.triggers  # within tolerance: no replan
+    st.on_report(AgentReport("A", "started", 11.0, (0.5, 0), "t1"), 11.0)
+    st.on_report(AgentReport("A", "delivered", 21.5, (1.5, 0), "t1"), 21.5)
+    assert st.tasks["t1"].state == TaskState.LATE and Trigger.DELIVERY_OFF_PLAN in st.triggers
+    st.triggers.clear()
+    st.on_report(AgentReport("A", "started", 22.0, (1.5, 0), "t2"), 22.0)
+    st.on_report(AgentReport("A", "delivered", 28.0, (2.5, 0), "t2"), 28.0)
+    assert st.tasks["t2"].state == TaskState.DELIVERED and Trigger.DELIVERY_OFF_PLAN in st.triggers
+    kinds = [e.kind for e in st.drain_events()]
+    assert kinds.count("delivered") == 2 and kinds.count("late") == 1
+
+
+def test_a_new_task_never_displaces_an_accepted_one():
+    st = make(A)
+    st.submit(submit((10, 0), (11, 0), 12.0, tid="old"), 0.0, 0.0, 1)
+    assert replies(run_round(st, [A])[1])["old"].accepted
+    # Same time window far away: A cannot do both; the new one is refused, the old one stays.
+    st.submit(submit((-10, 0), (-11, 0), 12.0, tid="new"), 0.0, 0.0, 2)
+    _, res = run_round(st, [A])
+    rep = replies(res)["new"]
+    assert not rep.accepted and rep.code == RejectCode.FLEET_BUSY.value
+    assert st.tasks["old"].state == TaskState.PLANNED and res.assignment.first == {"A": "old"}
+
+
+def test_accepted_task_that_becomes_impossible_fails_with_the_reason():
+    st = make(A)
+    st.submit(submit((5, 0), (6, 0), 8.0, tid="t1"), 0.0, 0.0, 1)
+    run_round(st, [A])
+    st.drain_events()
+    st.on_alive("A", False, 1.0)  # the only robot is gone
+    run_round(st, [A], now=1.0)
+    rec = st.tasks["t1"]
+    assert rec.state == TaskState.FAILED and "no longer feasible" in rec.reason
+    assert any(e.kind == "task_failed" and e.task == "t1" for e in st.drain_events())
+
+
+def test_plan_is_discarded_when_a_task_was_committed_elsewhere_meanwhile():
+    st = make(A, B)
+    st.submit(submit((1, 0), (2, 0), 30.0, tid="t1"), 0.0, 0.0, 1)
+    run_round(st, [A, B])  # planned for A
+    st.submit(submit((9, 1), (9, 2), 40.0, tid="t2"), 0.0, 0.0, 2)
+    rnd = st.begin_round(0.0, 0.0)
+    for reg in (A, B):
+        st.add_rows(agent_rows(rnd.request, reg), 0.0)
+    st.on_report(AgentReport("B", "started", 0.1, (10, 0), "t1"), 0.1)  # B took it (agent's truth)
+    res = st.finish_round(0.1, 0.1)
+    assert res.discarded and st.tasks["t1"].state in COMMITTED and st.tasks["t1"].robot == "B"
+    assert [p.task.id for p in st.pending] == ["t2"] and Trigger.STALE_PLAN in st.triggers
+    _, res = run_round(st, [A, B], now=0.2, wall=0.2)
+    assert replies(res)["t2"].accepted
+
+
+def test_own_first_task_started_during_round_is_spliced_off():
+    st = make(A)
+    st.submit(submit((1, 0), (2, 0), 10.0, tid="t1"), 0.0, 0.0, 1)
+    st.submit(submit((2, 0), (3, 0), 20.0, tid="t2"), 0.0, 0.0, 2)
+    run_round(st, [A])
+    st.submit(submit((3, 0), (4, 0), 30.0, tid="t3"), 0.0, 0.0, 3)
+    rnd = st.begin_round(0.0, 0.0)
+    st.add_rows(agent_rows(rnd.request, A), 0.0)
+    st.on_report(AgentReport("A", "started", 0.0, (0, 0), "t1"), 0.0)
+    res = st.finish_round(0.0, 0.0)
+    assert not res.discarded and res.assignment.first == {"A": "t2"} and res.assignment.next == {"t2": "t3"}
+    assert st.tasks["t1"].state == TaskState.STARTED and st.robots["A"].chain == ["t2", "t3"]
+
+
+def test_conflict_report_commits_the_agents_task_and_replans():
+    st = make(A, B)
+    st.submit(submit((1, 0), (2, 0), 30.0, tid="t1"), 0.0, 0.0, 1)
+    run_round(st, [A, B])
+    st.triggers.clear()
+    err = st.on_report(AgentReport("B", "conflict", 1.0, (10, 0), "t1",
+                                   availability=Availability((2, 0), 30.0, "active", "t1")), 1.0)
+    assert err is None and st.tasks["t1"].robot == "B" and st.tasks["t1"].state == TaskState.STARTED
+    assert Trigger.CONFLICT in st.triggers and st.robots["A"].chain == []
+
+
+def test_utilisation_counts_time_with_n_active():
+    st = make(A, B)  # both active from t=0
+    st.on_alive("B", False, 4.0)
+    s = st.util.summary(10.0)
+    assert s["seconds_by_active"] == {"1": 6.0, "2": 4.0}
+    assert s["mean_active"] == pytest.approx((2 * 4 + 1 * 6) / 10)
+
+
+def test_restore_reopens_planned_and_reconciles_absent_robots():
+    from coordinator.state import TaskRec
+    from shared.model import Task
+
+    def rec(tid, state, robot=None):
+        return TaskRec(Task(tid, (0, 0), (1, 0), 50.0), state, robot)
+
+    st = CoordinatorState(None)
+    st.restore([rec("p", TaskState.PLANNED, "A"), rec("s", TaskState.STARTED, "A"),
+                rec("k", TaskState.PICKED, "B"), rec("d", TaskState.DELIVERED, "A")])
+    assert st.tasks["p"].state == TaskState.ACCEPTED and Trigger.STARTUP in st.triggers
+    st.on_alive("A", True, 1.0)
+    st.on_register(register("A"), 1.0)
+    st.reconcile_absent(3.0)  # B never came back
+    assert st.tasks["k"].state == TaskState.FAILED and "item on board" in st.tasks["k"].reason
+    assert st.tasks["s"].state == TaskState.STARTED and st.tasks["s"].robot == "A"
