@@ -188,7 +188,9 @@ class Executor:
         cur = self.committed
         if cur is None:
             return self.pose, now, None
-        return tuple(cur.delivery), max(now, cur.finish_time), cur.id
+        # unloading: the task is done (delivered), only its unload time still binds the robot
+        tid = None if self.phase == Phase.UNLOADING else cur.id
+        return tuple(cur.delivery), max(now, cur.finish_time), tid
 
     def chain_ids(self) -> list[str]:
         head = [self.current.id] if self.committed is not None else []

@@ -1,0 +1,612 @@
+"""`jitfleet up CONFIG`: the whole fleet locally from one TOML file (issue 4).
+
+Starts, with subprocess (deploy.process.Child), the router, the world, the coordinator and one agent per
+robot; waits for each readiness line and prints each process's name and pid (so that one can be
+`kill -9`ed); shows a live one-line-per-robot view from the coordinator's status (~2 Hz; plain lines
+every few seconds when stdout is not a terminal); submits the config's scripted tasks at their world
+times; stops everything in reverse order on Ctrl-C / SIGTERM or after `--duration` world seconds, and
+can write the final status as JSON (`--json-status FILE`). Exits 2 for a bad config, 1 when a process
+does not become ready.
+
+Config (every field but `robots` optional; unknown fields are errors):
+
+    map = "deploy/maps/warehouse.yaml"    # relative to the config file; default: the bundled warehouse
+    router = "tcp/127.0.0.1:7447"
+    ns = "demo"
+    world_speed = 10                     # simulated seconds per wall second, or "max"
+    speed_factor = 0.8                   # planning speed factor (DESIGN §1)
+    [world]        args = ["--rate", "20"]      # extra arguments, passed through
+    [coordinator]  args = []
+    [agents]       args = []                    # extra arguments for every agent
+    [classes.std]  speed = 1.0, accel = 1.0, radius = 0.3, skills = []
+    [[robots]]     id = "r1", class = "std", pose = [1.2, 3.0], mode = "active"   # charger = [x, y]
+                   # speed/accel/radius/skills override the class
+    [[tasks]]      submit_at = 5.0, pickup = "P00", delivery = "K0", delivery_time = "+60"
+                   # points: a station name of the map or [x, y]; delivery_time absolute or "+seconds"
+                   # load_time, unload_time, skills, id
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from shared.maps import OccupancyMap, default_map_path
+from shared.model import ValidationError
+
+TOP = {"map", "router", "ns", "world_speed", "speed_factor", "world", "coordinator", "agents", "classes",
+       "robots", "tasks", "duration"}
+CLASS_FIELDS = {"speed", "accel", "radius", "skills"}
+ROBOT_FIELDS = {"id", "class", "pose", "mode", "charger", "speed", "accel", "radius", "skills"}
+TASK_FIELDS = {"submit_at", "id", "pickup", "delivery", "delivery_time", "load_time", "unload_time", "skills"}
+EXTRA_FIELDS = {"args"}
+
+
+class ConfigError(Exception):
+    def __init__(self, errors: list[str]) -> None:
+        super().__init__("; ".join(errors))
+        self.errors = errors
+
+
+@dataclass
+class RobotCfg:
+    id: str
+    pose: tuple[float, float]
+    speed: float = 1.0
+    accel: float = 1.0
+    radius: float = 0.3
+    skills: list[str] = field(default_factory=list)
+    mode: str = "active"
+    charger: tuple[float, float] | None = None
+    cls: str = ""
+
+
+@dataclass
+class TaskCfg:
+    submit_at: float
+    pickup: tuple[float, float]
+    delivery: tuple[float, float]
+    delivery_time: float
+    relative: bool
+    load_time: float = 0.0
+    unload_time: float = 0.0
+    skills: list[str] = field(default_factory=list)
+    id: str | None = None
+
+
+@dataclass
+class FleetConfig:
+    path: Path
+    map: Path
+    router: str = "tcp/127.0.0.1:7447"
+    ns: str = "default"
+    world_speed: str = "10"
+    speed_factor: float = 0.8
+    duration: float | None = None
+    world_args: list[str] = field(default_factory=list)
+    coordinator_args: list[str] = field(default_factory=list)
+    agent_args: list[str] = field(default_factory=list)
+    robots: list[RobotCfg] = field(default_factory=list)
+    tasks: list[TaskCfg] = field(default_factory=list)
+
+
+# --- config --------------------------------------------------------------------------------------
+def _num(v, what, errors, positive=False, minimum=None):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        errors.append(f"{what} must be a finite number, got {v!r}")
+        return None
+    if positive and v <= 0:
+        errors.append(f"{what} must be > 0, got {v!r}")
+        return None
+    if minimum is not None and v < minimum:
+        errors.append(f"{what} must be >= {minimum:g}, got {v!r}")
+        return None
+    return float(v)
+
+
+def _unknown(d, allowed, what, errors) -> bool:
+    if not isinstance(d, dict):
+        errors.append(f"{what} must be a table, got {type(d).__name__}")
+        return False
+    extra = sorted(set(d) - allowed)
+    if extra:
+        errors.append(f"{what}: unknown field(s) {extra}; allowed: {sorted(allowed)}")
+    return True
+
+
+def _skills(v, what, errors) -> list[str]:
+    if v is None:
+        return []
+    if not isinstance(v, list) or not all(isinstance(s, str) and s for s in v):
+        errors.append(f"{what} must be a list of skill names, got {v!r}")
+        return []
+    return sorted(set(v))
+
+
+def _args(d, what, errors) -> list[str]:
+    if d is None:
+        return []
+    if not _unknown(d, EXTRA_FIELDS, what, errors):
+        return []
+    a = d.get("args", [])
+    if not isinstance(a, list) or not all(isinstance(x, (str, int, float)) for x in a):
+        errors.append(f"{what}.args must be a list of strings, got {a!r}")
+        return []
+    return [str(x) for x in a]
+
+
+def load_config(path: str | Path) -> FleetConfig:
+    import tomllib
+
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError([f"{path}: no such config file"]) from None
+    except OSError as e:
+        raise ConfigError([f"{path}: cannot read: {e.strerror}"]) from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError([f"{path}: not valid TOML: {e}"]) from None
+    errors: list[str] = []
+    _unknown(raw, TOP, "config", errors)
+
+    map_path = default_map_path()
+    if "map" in raw:
+        if not isinstance(raw["map"], str):
+            errors.append(f"map must be a path string, got {raw['map']!r}")
+        else:
+            p = Path(raw["map"])
+            if not p.is_absolute():
+                cand = [path.parent / p, Path.cwd() / p, default_map_path().parent / p]
+                p = next((c for c in cand if c.exists()), cand[0])
+            map_path = p
+    omap = None
+    if not map_path.exists():
+        errors.append(f"map: {map_path} does not exist")
+    else:
+        try:
+            omap = OccupancyMap.load(map_path)
+        except ValidationError as e:
+            errors.append(f"map: {e}")
+
+    cfg = FleetConfig(path=path, map=map_path)
+    if "router" in raw:
+        if not isinstance(raw["router"], str) or "/" not in raw["router"]:
+            errors.append(f"router must be an endpoint like 'tcp/127.0.0.1:7447', got {raw['router']!r}")
+        else:
+            cfg.router = raw["router"]
+    if "ns" in raw:
+        if not isinstance(raw["ns"], str) or not raw["ns"] or any(c in raw["ns"] for c in "/*$?# "):
+            errors.append(f"ns must be a non-empty name without '/', '*', '$', '?', '#' or spaces, got {raw['ns']!r}")
+        else:
+            cfg.ns = raw["ns"]
+    if "world_speed" in raw:
+        ws = raw["world_speed"]
+        if isinstance(ws, str) and ws.lower() == "max":
+            cfg.world_speed = "max"
+        elif (v := _num(ws, "world_speed", errors, positive=True)) is not None:
+            cfg.world_speed = f"{v:g}"
+    if "speed_factor" in raw:
+        v = _num(raw["speed_factor"], "speed_factor", errors, positive=True)
+        if v is not None and v > 1:
+            errors.append(f"speed_factor must be in (0, 1], got {v:g}")
+        elif v is not None:
+            cfg.speed_factor = v
+    if "duration" in raw:
+        cfg.duration = _num(raw["duration"], "duration", errors, positive=True)
+    cfg.world_args = _args(raw.get("world"), "[world]", errors)
+    cfg.coordinator_args = _args(raw.get("coordinator"), "[coordinator]", errors)
+    cfg.agent_args = _args(raw.get("agents"), "[agents]", errors)
+
+    classes = raw.get("classes", {})
+    if not isinstance(classes, dict):
+        errors.append("classes must be a table of named classes, e.g. [classes.std]")
+        classes = {}
+    for name, c in classes.items():
+        if _unknown(c, CLASS_FIELDS, f"classes.{name}", errors):
+            for k in ("speed", "accel", "radius"):
+                if k in c:
+                    _num(c[k], f"classes.{name}.{k}", errors, positive=True)
+            _skills(c.get("skills"), f"classes.{name}.skills", errors)
+
+    robots = raw.get("robots")
+    if not isinstance(robots, list) or not robots:
+        errors.append("robots: at least one [[robots]] entry is needed")
+        robots = []
+    seen: set[str] = set()
+    chargers_taken: set[tuple[float, float]] = set()
+    for i, r in enumerate(robots):
+        what = f"robots[{i}]"
+        if not _unknown(r, ROBOT_FIELDS, what, errors):
+            continue
+        rid = r.get("id")
+        if not isinstance(rid, str) or not rid or any(c in rid for c in "/*$?# "):
+            errors.append(f"{what}: id must be a non-empty name without '/', '*' or spaces, got {rid!r}")
+            continue
+        what = f"robot {rid!r}"
+        if rid in seen:
+            errors.append(f"{what}: duplicate robot id")
+            continue
+        seen.add(rid)
+        base = {}
+        if "class" in r:
+            if r["class"] not in classes:
+                errors.append(f"{what}: unknown class {r['class']!r}; defined: {sorted(classes)}")
+                continue
+            base = dict(classes[r["class"]])
+        base.update({k: v for k, v in r.items() if k in CLASS_FIELDS})
+        rc = RobotCfg(rid, (0.0, 0.0), cls=r.get("class", ""))
+        for k in ("speed", "accel", "radius"):
+            if k in base:
+                v = _num(base[k], f"{what}: {k}", errors, positive=True)
+                if v is not None:
+                    setattr(rc, k, v)
+        rc.skills = _skills(base.get("skills"), f"{what}: skills", errors)
+        mode = r.get("mode", "active")
+        if mode not in ("active", "rest"):
+            errors.append(f"{what}: mode must be 'active' or 'rest', got {mode!r}")
+        rc.mode = mode
+        for k in ("pose", "charger"):
+            if k not in r:
+                continue
+            pt = _point(r[k], omap, f"{what}: {k}", errors)
+            if pt is not None and omap is not None:
+                try:
+                    omap.check_point(pt, f"{what}: {k}", rc.radius)
+                except ValidationError as e:
+                    errors.append(str(e))
+                    pt = None
+            setattr(rc, k, pt)
+        if "pose" not in r:
+            errors.append(f"{what}: missing field 'pose'")
+        cfg.robots.append(rc)
+    # distinct chargers: the nearest free charging station for robots that do not name one
+    if omap is not None:
+        stations = list(omap.station_points("charging").values())
+        for rc in cfg.robots:
+            if rc.charger is not None:
+                chargers_taken.add(rc.charger)
+        for rc in cfg.robots:
+            if rc.charger is None and rc.pose is not None:
+                free = [s for s in stations if s not in chargers_taken]
+                if free:
+                    rc.charger = min(free, key=lambda s: math.hypot(s[0] - rc.pose[0], s[1] - rc.pose[1]))
+                    chargers_taken.add(rc.charger)
+
+    tasks = raw.get("tasks", [])
+    if not isinstance(tasks, list):
+        errors.append("tasks must be an array of tables ([[tasks]])")
+        tasks = []
+    ids: set[str] = set()
+    for i, t in enumerate(tasks):
+        what = f"tasks[{i}]" + (f" ({t.get('id')!r})" if isinstance(t, dict) and "id" in t else "")
+        if not _unknown(t, TASK_FIELDS, what, errors):
+            continue
+        missing = [k for k in ("submit_at", "pickup", "delivery", "delivery_time") if k not in t]
+        if missing:
+            errors.append(f"{what}: missing field(s) {missing}")
+            continue
+        tid = t.get("id")
+        if tid is not None:
+            if not isinstance(tid, str) or not tid:
+                errors.append(f"{what}: id must be a non-empty string")
+            elif tid in ids:
+                errors.append(f"{what}: duplicate task id")
+            ids.add(tid)
+        sub = _num(t["submit_at"], f"{what}: submit_at", errors, minimum=0.0)
+        pu = _point(t["pickup"], omap, f"{what}: pickup", errors)
+        de = _point(t["delivery"], omap, f"{what}: delivery", errors)
+        dt = t["delivery_time"]
+        rel = False
+        if isinstance(dt, str) and dt.startswith("+"):
+            rel = True
+            try:
+                dtv = float(dt[1:])
+            except ValueError:
+                errors.append(f"{what}: delivery_time {dt!r} is not '+seconds'")
+                continue
+        else:
+            dtv = _num(dt, f"{what}: delivery_time", errors)
+        lt = _num(t.get("load_time", 0.0), f"{what}: load_time", errors, minimum=0.0)
+        ut = _num(t.get("unload_time", 0.0), f"{what}: unload_time", errors, minimum=0.0)
+        sk = _skills(t.get("skills"), f"{what}: skills", errors)
+        if None in (sub, pu, de, dtv, lt, ut):
+            continue
+        cfg.tasks.append(TaskCfg(sub, pu, de, dtv, rel, lt, ut, sk, tid))
+    cfg.tasks.sort(key=lambda t: t.submit_at)
+    if errors:
+        raise ConfigError(errors)
+    return cfg
+
+
+def _point(v, omap, what, errors):
+    if isinstance(v, str):
+        if omap is None:
+            return None
+        for kind, named in omap.stations.items():
+            if v in named:
+                return tuple(named[v])
+        errors.append(f"{what}: no station named {v!r} on the map")
+        return None
+    if (isinstance(v, list) and len(v) == 2 and all(isinstance(a, (int, float)) and not isinstance(a, bool)
+                                                    for a in v)):
+        return (float(v[0]), float(v[1]))
+    errors.append(f"{what} must be a station name or [x, y], got {v!r}")
+    return None
+
+
+# --- processes -------------------------------------------------------------------------------------
+def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
+    from deploy.process import python_module
+
+    out = [
+        ("router", python_module("deploy.router", "--listen", cfg.router)),
+        ("world", python_module("sim2d.server", "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map),
+                                "--speed", cfg.world_speed, *cfg.world_args)),
+        ("coordinator", python_module("coordinator.service", "--connect", cfg.router, "--ns", cfg.ns,
+                                      "--map", str(cfg.map), "--speed-factor", f"{cfg.speed_factor:g}",
+                                      *cfg.coordinator_args)),
+    ]
+    for r in cfg.robots:
+        args = ["--id", r.id, "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map),
+                "--pose", f"{r.pose[0]:g},{r.pose[1]:g}", "--speed", f"{r.speed:g}", "--accel", f"{r.accel:g}",
+                "--radius", f"{r.radius:g}", "--mode", r.mode]
+        if r.skills:
+            args += ["--skills", ",".join(r.skills)]
+        if r.charger is not None:
+            args += ["--charger", f"{r.charger[0]:g},{r.charger[1]:g}"]
+        out.append((f"agent-{r.id}", python_module("robot_agent.agent", *args, *cfg.agent_args)))
+    return out
+
+
+def robot_line(rid: str, r: dict) -> str:
+    pose = r.get("pose") or [0, 0]
+    chain = r.get("chain") or []
+    cur = r.get("current") or "-"
+    loaded = " loaded" if r.get("loaded") else ""
+    mode = r.get("mode", "?")
+    live = "" if r.get("live", True) else " (down)"
+    extra = f" {r['failed_reason']}" if mode == "failed" and r.get("failed_reason") else ""
+    return (f"{rid:<8} {mode:<7}{live} ({pose[0]:6.2f}, {pose[1]:6.2f})  task {cur}{loaded}"
+            f"  next {','.join(chain) if chain else '-'}{extra}")
+
+
+class Launcher:
+    def __init__(self, cfg: FleetConfig, out=sys.stdout, view_every: float = 5.0, echo: bool = False) -> None:
+        self.cfg = cfg
+        self.out = out
+        self.tty = hasattr(out, "isatty") and out.isatty()
+        self.view_every = 0.5 if self.tty else view_every
+        self.echo = echo
+        self.children = []
+        self.session = None
+        self.clock = None
+        self._decl = []
+        self._drawn = 0
+        self.submitted: list[tuple[float, object]] = []  # (world time, SubmitReply)
+
+    def say(self, line: str) -> None:
+        print(line, file=self.out, flush=True)
+
+    def start_all(self, stop) -> bool:
+        from deploy.process import Child
+
+        cmds = commands(self.cfg)
+        # router, world and coordinator one after the other (each needs the previous), agents together
+        head, agents = cmds[:3], cmds[3:]
+        for name, args in head:
+            if stop.is_set() or not self._start_wait([(name, args)]):
+                return False
+        return not stop.is_set() and self._start_wait(agents)
+
+    def _start_wait(self, group) -> bool:
+        from deploy.process import Child
+
+        started = []
+        for name, args in group:
+            c = Child(name, args, echo=self.echo)
+            self.children.append(c)
+            started.append(c)
+        for c in started:
+            try:
+                c.wait_ready(60.0)
+            except (TimeoutError, RuntimeError) as e:
+                self.say(f"jitfleet up: {c.name} did not become ready: {e}")
+                return False
+            self.say(f"started {c.name:<16} pid {c.pid}")
+        return True
+
+    def open_session(self) -> None:
+        from deploy.zsession import open_client
+        from shared.clock import WorldClock
+        from shared.keys import Keys
+        from shared.msgs_world import WorldClock as ClockMsg
+        from shared.wire import WireError, decode
+
+        self.keys = Keys(self.cfg.ns)
+        self.session = open_client(self.cfg.router)
+        self.clock = WorldClock()
+
+        def on_clock(s):
+            try:
+                m = decode(s.payload.to_bytes(), ClockMsg)
+            except WireError:
+                return
+            self.clock.update(m.t, m.speed)
+
+        self._decl.append(self.session.declare_subscriber(self.keys.world_clock, on_clock))
+
+    def status(self, timeout: float = 2.0):
+        from shared.msgs_fleet import StatusQuery, StatusReply
+        from shared.wire import WireError, decode, encode
+
+        for r in self.session.get(self.keys.status, payload=encode(StatusQuery()), timeout=timeout):
+            if r.ok is not None:
+                try:
+                    return decode(r.ok.payload.to_bytes(), StatusReply)
+                except WireError:
+                    return None
+        return None
+
+    def submit(self, t: TaskCfg):
+        from shared.msgs_fleet import SubmitReply, SubmitTask
+        from shared.wire import WireError, decode, encode
+
+        msg = SubmitTask(t.pickup, t.delivery, t.delivery_time, t.relative, t.load_time, t.unload_time,
+                         list(t.skills), t.id)
+        for r in self.session.get(self.keys.tasks, payload=encode(msg), timeout=10.0):
+            if r.ok is not None:
+                try:
+                    return decode(r.ok.payload.to_bytes(), SubmitReply)
+                except WireError as e:
+                    return SubmitReply(False, t.id or "?", f"bad reply: {e}", "bad_reply")
+        return SubmitReply(False, t.id or "?", "no reply from the coordinator", "no_coordinator")
+
+    def view(self, st) -> None:
+        if st is None:
+            lines = ["(no status from the coordinator)"]
+        else:
+            counts = st.__dict__.get("task_counts") if hasattr(st, "__dict__") else None
+            tasks = st.tasks or {}
+            by_state: dict[str, int] = {}
+            for rec in tasks.values():
+                s = rec.get("state", "?") if isinstance(rec, dict) else "?"
+                by_state[s] = by_state.get(s, 0) + 1
+            head = (f"t={st.t:8.2f}  tasks: " + (", ".join(f"{k} {v}" for k, v in sorted(by_state.items())) or "none")
+                    + f"  plan {st.last_plan.get('plan_id', st.last_plan.get('id', '-'))}")
+            lines = [head] + [robot_line(rid, r) for rid, r in sorted(st.robots.items())]
+        if self.tty:
+            if self._drawn:
+                self.out.write(f"\x1b[{self._drawn}F\x1b[J")
+            self.out.write("\n".join(lines) + "\n")
+            self.out.flush()
+            self._drawn = len(lines)
+        else:
+            for ln in lines:
+                self.say(ln)
+
+    def check_children(self, reported: set) -> None:
+        for c in self.children:
+            if not c.alive() and c.name not in reported:
+                reported.add(c.name)
+                self._drawn = 0
+                self.say(f"{c.name} (pid {c.pid}) exited with {c.proc.returncode}")
+
+    def run(self, stop, duration: float | None, json_status: Path | None) -> int:
+        rc = 0
+        try:
+            if not self.start_all(stop):
+                return 0 if stop.is_set() else 1
+            self.open_session()
+            if not self.clock.wait_until_synced(10.0):
+                self.say("jitfleet up: no world clock")
+                return 1
+            t_start = self.clock.now()
+            self.say(f"fleet up: ns={self.cfg.ns} router={self.cfg.router} world t={t_start:.2f}; "
+                     f"Ctrl-C stops it")
+            pending = list(self.cfg.tasks)
+            reported: set = set()
+            last_view = 0.0
+            while not stop.is_set():
+                now = self.clock.now()
+                while pending and now >= pending[0].submit_at:
+                    t = pending.pop(0)
+                    rep = self.submit(t)
+                    self.submitted.append((now, rep))
+                    self._drawn = 0
+                    if rep.accepted:
+                        self.say(f"t={now:8.2f} submitted {rep.task}: accepted, robot {rep.robot}")
+                    else:
+                        self.say(f"t={now:8.2f} submitted {rep.task}: REJECTED ({rep.code}) {rep.reason}")
+                if duration is not None and now - t_start >= duration:
+                    break
+                self.check_children(reported)
+                if time.monotonic() - last_view >= self.view_every:
+                    last_view = time.monotonic()
+                    self.view(self.status())
+                wait = 0.5 if self.tty else 0.25
+                if pending:
+                    speed = self.clock.speed if self.clock.speed > 0 else 1.0
+                    wait = min(wait, max(0.0, (pending[0].submit_at - now) / speed))
+                stop.wait(wait)
+            if json_status is not None:
+                st = self.status()
+                data = None
+                if st is not None:
+                    from dataclasses import asdict
+
+                    data = asdict(st)
+                    data["submitted"] = [{"t": t, **asdict(r)} for t, r in self.submitted]
+                    data["processes"] = {c.name: {"pid": c.pid, "alive": c.alive()} for c in self.children}
+                json_status.write_text(json.dumps(data, indent=2, default=str))
+                if data is None:
+                    self.say("jitfleet up: no final status from the coordinator")
+                    rc = 1
+        finally:
+            self.stop_all()
+        return rc
+
+    def stop_all(self) -> None:
+        if self.session is not None:
+            self._decl.clear()
+            try:
+                self.session.close()
+            except Exception:
+                pass
+            self.session = None
+        for c in reversed(self.children):
+            code = c.stop(grace=5.0)
+            self.say(f"stopped {c.name:<16} pid {c.pid} rc {code}")
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(prog="jitfleet up", description="Run a whole fleet locally from one TOML config.")
+    ap.add_argument("config", help="fleet TOML (see deploy/configs/fleet.toml)")
+    ap.add_argument("--duration", type=float, default=None, help="stop after this many world seconds")
+    ap.add_argument("--json-status", type=Path, default=None, help="write the final coordinator status here")
+    ap.add_argument("--router", default=None, help="override the config's router endpoint")
+    ap.add_argument("--ns", default=None, help="override the config's namespace")
+    ap.add_argument("--world-speed", default=None, help="override the config's world speed (number or max)")
+    ap.add_argument("--view-every", type=float, default=5.0, help="wall seconds between views when not a tty")
+    ap.add_argument("--echo", action="store_true", help="echo every process's output on stderr")
+    ap.add_argument("--check", action="store_true", help="only validate the config and print the processes")
+    return ap.parse_args(argv)
+
+
+def run(a) -> int:
+    from deploy.process import StopFlag
+
+    try:
+        cfg = load_config(a.config)
+    except ConfigError as e:
+        for err in e.errors:
+            print(f"jitfleet up: {a.config}: {err}", file=sys.stderr)
+        return 2
+    if a.router:
+        cfg.router = a.router
+    if a.ns:
+        cfg.ns = a.ns
+    if a.world_speed:
+        cfg.world_speed = a.world_speed
+    if a.check:
+        for name, args in commands(cfg):
+            print(f"{name}: {' '.join(args)}")
+        return 0
+    stop = StopFlag()
+    duration = a.duration if a.duration is not None else cfg.duration
+    return Launcher(cfg, view_every=a.view_every, echo=a.echo).run(stop, duration, a.json_status)
+
+
+def main(argv=None) -> int:
+    return run(parse_args(sys.argv[1:] if argv is None else argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
