@@ -203,7 +203,7 @@ class Agent:
                                                                    dt=cfg.control_dt)
         self.executor = Executor(cfg.id, self.oracle, cfg.charger, self.make_follower(self.map),
                                  margin=cfg.margin, pose=cfg.pose, rest=cfg.mode == "rest")
-        self.clock = WorldClock() if cfg.world else WallClock()
+        self.clock = WorldClock() if cfg.world else WallClock(start=time.time())  # Unix seconds, as the coordinator
         self.q: "queue.Queue[tuple]" = queue.Queue()
         self._poses_lock = threading.Lock()
         self._poses = None  # latest WorldPoses

@@ -53,7 +53,7 @@ class FleetHarness:
 
     def start_coordinator(self, *extra: str) -> Child:
         return self.start("coordinator", python_module("coordinator.service", "--connect", self.endpoint,
-                                                       "--ns", self.ns, *extra))
+                                                       "--ns", self.ns, "--ledger", ":memory:", *extra))
 
     def start_agent(self, rid: str, pose=None, *extra: str, name: str | None = None, **opts) -> Child:
         args = ["--id", rid, "--connect", self.endpoint, "--ns", self.ns]
@@ -135,13 +135,13 @@ class FleetHarness:
         raw = self.query(self.keys.status, encode(StatusQuery()), timeout)
         return None if raw is None else decode(raw, StatusReply)
 
-    def world_time(self) -> float:
+    def world_status(self):
         from shared.msgs_world import StatusRequest, WorldStatus
         from shared.wire import decode, encode
 
         raw = self.query(self.keys.world_status, encode(StatusRequest()))
         assert raw is not None, "no world status"
-        return decode(raw, WorldStatus).t
+        return decode(raw, WorldStatus)
 
     def reports_of(self, kind: str | None = None, robot: str | None = None, task: str | None = None) -> list:
         with self._lock:
