@@ -539,11 +539,12 @@ class CoordinatorState:
             return SubmitReply(False, rec.task.id, rec.reason, rec.code)
         return SubmitReply(True, rec.task.id, rec.reason, rec.code, rec.robot, dict(rec.planned))
 
-    def _reject(self, task: Task, rej: Rejection, now: float) -> None:
-        self.tasks[task.id] = TaskRec(task, TaskState.REJECTED, rej.robot, reason=rej.reason, code=rej.code.value,
+    def _reject(self, task: Task, rej: Rejection, now: float, code: str | None = None) -> None:
+        code = code or rej.code.value
+        self.tasks[task.id] = TaskRec(task, TaskState.REJECTED, rej.robot, reason=rej.reason, code=code,
                                       accepted_at=now)
         self._dirty.add(task.id)
-        self.event(now, "task_rejected", rej.robot, task.id, rej.reason, code=rej.code.value)
+        self.event(now, "task_rejected", rej.robot, task.id, rej.reason, code=code)
 
     # --- planning rounds ---------------------------------------------------------------------------
     def t_ref(self, now: float, speed: float) -> float:
@@ -770,6 +771,12 @@ class CoordinatorState:
                                                                      "deliver", "free")} if t.id in times else {}
             if t.id in pending:
                 p = pending[t.id]
+                if not problem.robots:
+                    why = ("no robot is available (none registered and live)" if not missing else
+                           f"no agent answered in time (missing: {', '.join(missing)})")
+                    self._reject(t, Rejection(t.id, RejectCode.INFEASIBLE, why), now, code="no_robots")
+                    result.replies.append((p.token, self.reply_for(self.tasks[t.id])))
+                    continue
                 if t.id in robot_of:
                     self.tasks[t.id] = TaskRec(t, TaskState.PLANNED, robot_of[t.id], planned, accepted_at=now,
                                                plan_id=rnd.plan_id)
@@ -787,11 +794,14 @@ class CoordinatorState:
                 self._dirty.add(t.id)
                 continue
             if t.id in robot_of:
-                self._set(rec, TaskState.PLANNED, robot=robot_of[t.id], planned=planned, plan_id=rnd.plan_id)
+                self._set(rec, TaskState.PLANNED, robot=robot_of[t.id], planned=planned, plan_id=rnd.plan_id,
+                          reason="")
             else:
                 r = rej.get(t.id)
                 reason = r.reason if r else "no plan could include it"
-                if missing and self._retries < self.retry_limit:
+                if not problem.robots:  # no robot at all (e.g. just after a restart): wait for one
+                    self._set(rec, TaskState.ACCEPTED, robot=None, planned={}, reason="waiting for a robot")
+                elif missing and self._retries < self.retry_limit:
                     self._set(rec, TaskState.ACCEPTED, robot=None, planned={})
                     self._retries += 1
                     self._trigger(Trigger.RETRY)  # maybe only because agents were missing: try again

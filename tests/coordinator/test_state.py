@@ -240,15 +240,31 @@ def test_a_new_task_never_displaces_an_accepted_one():
 
 
 def test_accepted_task_that_becomes_impossible_fails_with_the_reason():
-    st = make(A)
+    far = register("B", (100, 0))
+    st = make(A, far)
     st.submit(submit((5, 0), (6, 0), 8.0, tid="t1"), 0.0, 0.0, 1)
-    run_round(st, [A])
+    assert replies(run_round(st, [A, far])[1])["t1"].robot == "A"
     st.drain_events()
-    st.on_alive("A", False, 1.0)  # the only robot is gone
-    run_round(st, [A], now=1.0)
+    st.on_alive("A", False, 1.0)  # B is far too far away to make it by t=8
+    run_round(st, [A, far], now=1.0)
     rec = st.tasks["t1"]
-    assert rec.state == TaskState.FAILED and "no longer feasible" in rec.reason
+    assert rec.state == TaskState.FAILED and "no longer feasible" in rec.reason and "B" in rec.reason
     assert any(e.kind == "task_failed" and e.task == "t1" for e in st.drain_events())
+
+
+def test_without_any_robot_accepted_tasks_wait_and_submissions_are_told_why():
+    st = make(A)
+    st.submit(submit((5, 0), (6, 0), 80.0, tid="t1"), 0.0, 0.0, 1)
+    run_round(st, [A])
+    st.on_alive("A", False, 1.0)
+    st.submit(submit((5, 0), (6, 0), 90.0, tid="t2"), 1.0, 0.0, 2)
+    _, res = run_round(st, [], now=1.0)
+    assert st.tasks["t1"].state == TaskState.ACCEPTED and st.tasks["t1"].reason == "waiting for a robot"
+    rep = replies(res)["t2"]
+    assert not rep.accepted and rep.code == "no_robots" and "no robot is available" in rep.reason
+    st.on_alive("A", True, 2.0)  # back (as rest): the waiting task is planned again
+    _, res = run_round(st, [A], now=2.0)
+    assert st.tasks["t1"].state == TaskState.PLANNED and res.assignment.first == {"A": "t1"}
 
 
 def test_plan_is_discarded_when_a_task_was_committed_elsewhere_meanwhile():

@@ -1,0 +1,457 @@
+"""`jitfleet coordinator`: task intake, ledger, planning rounds over Zenoh, failure events, status.
+
+One Zenoh client session. Every callback only decodes the key (or not even that) and enqueues into one
+`queue.Queue`; a single loop thread (the main thread) does all the work through the pure
+`coordinator.state.CoordinatorState`, so no lock guards the state. Keys are in shared/keys.py, messages
+in shared/msgs_fleet.py.
+
+- liveliness `alive/*` (history): PUT = agent alive, DELETE = lost -> robot failed, replan
+- `agent/*/register`, `agent/*/report`, `plan/rows/*`: agents' specs, task events, cost rows
+- `world/clock`, `world/map` (with --world): the fleet's time and road closures
+- queryables `coordinator/tasks` (SubmitTask -> SubmitReply, answered when the plan that decides it is
+  verified) and `coordinator/status` (StatusQuery -> StatusReply)
+- publishes `plan/request` (Hello at start, then PlanRequests), `plan/assignment`, `events`
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import sys
+import time
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+from coordinator.ledger import DEFAULT_PATH, Ledger, LedgerError
+from coordinator.solver import METHODS
+from coordinator.state import CoordinatorState, RoundResult
+from deploy.process import StopFlag, ready
+from deploy.zsession import DEFAULT_ENDPOINT, client_config
+from shared.clock import WallClock, WorldClock
+from shared.keys import DEFAULT_NS, Keys, robot_from_key
+from shared.maps import OccupancyMap, default_map_path
+from shared.model import ValidationError
+from shared.msgs_fleet import (AgentReport, CostRows, Hello, Register, StatusQuery, StatusReply, SubmitReply,
+                               SubmitTask)
+from shared.wire import WireError, decode, encode, error_payload
+
+log = logging.getLogger("jitfleet.coordinator")
+
+
+@dataclass(slots=True)
+class Config:
+    connect: str = DEFAULT_ENDPOINT
+    ns: str = DEFAULT_NS
+    map: str | None = None
+    method: str = "lexicographic"
+    speed_factor: float = 0.8
+    row_deadline: float = 0.5
+    ledger: str = str(DEFAULT_PATH)
+    world: bool = True
+    tolerance: float = 1.0
+    submit_timeout: float = 4.0
+    grace: float = 3.0
+    log_level: str = "INFO"
+
+
+def parse_args(argv) -> Config:
+    ap = argparse.ArgumentParser(prog="jitfleet coordinator",
+                                 description="Run the fleet coordinator: accepts tasks, keeps them in an SQLite "
+                                             "ledger, collects cost rows from the agents, plans, publishes "
+                                             "assignments, tracks failures and answers status queries.")
+    ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
+    ap.add_argument("--ns", default=DEFAULT_NS, help=f"fleet namespace (default {DEFAULT_NS})")
+    ap.add_argument("--map", default=None, help="map YAML (default: the bundled warehouse map)")
+    ap.add_argument("--method", choices=METHODS, default="lexicographic", help="solver method")
+    ap.add_argument("--speed-factor", type=float, default=0.8,
+                    help="plan with this fraction of each robot's maximum speed (default 0.8)")
+    ap.add_argument("--row-deadline", type=float, default=0.5,
+                    help="wall seconds to wait for the agents' cost rows (default 0.5)")
+    ap.add_argument("--ledger", default=str(DEFAULT_PATH),
+                    help=f"SQLite ledger file, or :memory: (default {DEFAULT_PATH})")
+    ap.add_argument("--world", dest="world", action="store_true", default=True,
+                    help="use the world's clock from the world clock topic (default)")
+    ap.add_argument("--no-world", dest="world", action="store_false",
+                    help="no world runs: use the wall clock (Unix seconds)")
+    ap.add_argument("--tolerance", type=float, default=1.0,
+                    help="seconds a delivery may differ from its time and still count as on time (default 1)")
+    ap.add_argument("--submit-timeout", type=float, default=4.0,
+                    help="wall seconds a submission may wait for its plan before it is answered 'busy'")
+    ap.add_argument("--grace", type=float, default=3.0,
+                    help="wall seconds after start before robots holding reloaded tasks count as failed")
+    ap.add_argument("--log-level", default="INFO", help="logging level on stderr (default INFO)")
+    a = ap.parse_args(argv)
+    if a.speed_factor <= 0 or a.speed_factor > 1.0:
+        ap.error(f"--speed-factor must be in (0, 1], got {a.speed_factor}")
+    if a.row_deadline <= 0:
+        ap.error(f"--row-deadline must be > 0, got {a.row_deadline}")
+    return Config(a.connect, a.ns, a.map, a.method, a.speed_factor, a.row_deadline, a.ledger, a.world,
+                  a.tolerance, a.submit_timeout, a.grace, a.log_level)
+
+
+# --- what the callbacks enqueue -------------------------------------------------------------------
+
+class Topic(Enum):
+    REGISTER = "register"
+    REPORT = "report"
+    ROWS = "rows"
+    MAP = "map"
+    SUBMIT = "submit"
+    STATUS = "status"
+    WORLD_REPLY = "world_reply"
+
+
+@dataclass(slots=True)
+class Alive:
+    robot: str
+    alive: bool
+
+
+@dataclass(slots=True)
+class Sample:
+    topic: Topic
+    key: str
+    data: bytes
+
+
+@dataclass(slots=True)
+class Query:
+    topic: Topic
+    query: Any  # zenoh.Query, replied to (and dropped) by the loop
+
+    def payload(self) -> bytes:
+        p = self.query.payload
+        return b"" if p is None else p.to_bytes()
+
+
+# --- the service --------------------------------------------------------------------------------
+
+class Service:
+    def __init__(self, cfg: Config, session, state: CoordinatorState, ledger: Ledger, clock) -> None:
+        self.cfg = cfg
+        self.s = session
+        self.st = state
+        self.ledger = ledger
+        self.clock = clock
+        self.keys = Keys(cfg.ns)
+        self.inbox: "queue.Queue" = queue.Queue()
+        self.started_wall = time.monotonic()
+        self.reconciled = False
+        self._hello_wall = 0.0
+        self._decl: list = []
+
+    # callbacks (Zenoh threads): enqueue only
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        try:
+            rid = robot_from_key(str(sample.key_expr))
+        except ValueError:
+            return
+        self.inbox.put(Alive(rid, sample.kind == zenoh.SampleKind.PUT))
+
+    def _sub(self, topic: Topic):
+        return lambda sample: self.inbox.put(Sample(topic, str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _clock(self, sample) -> None:
+        from shared.msgs_world import WorldClock as ClockMsg
+
+        try:
+            m = decode(sample.payload.to_bytes(), ClockMsg)
+        except WireError:
+            return  # counted nowhere: the clock is a state topic, the next sample will do
+        self.clock.update(m.t, m.speed)
+
+    def declare(self) -> None:
+        k, s = self.keys, self.s
+        self.pub_request = s.declare_publisher(k.plan_request)
+        self.pub_assign = s.declare_publisher(k.assignment)
+        self.pub_events = s.declare_publisher(k.events)
+        self._decl += [
+            s.liveliness().declare_subscriber(k.alive_all, self._on_alive, history=True),
+            s.declare_subscriber(k.agent_register_all, self._sub(Topic.REGISTER)),
+            s.declare_subscriber(k.agent_report_all, self._sub(Topic.REPORT)),
+            s.declare_subscriber(k.plan_rows_all, self._sub(Topic.ROWS)),
+            s.declare_queryable(k.tasks, lambda q: self.inbox.put(Query(Topic.SUBMIT, q))),
+            s.declare_queryable(k.status, lambda q: self.inbox.put(Query(Topic.STATUS, q))),
+        ]
+        if self.cfg.world:
+            self._decl += [s.declare_subscriber(k.world_clock, self._clock),
+                           s.declare_subscriber(k.world_map, self._sub(Topic.MAP))]
+
+    # the loop
+    def now(self) -> float:
+        return self.clock.now()
+
+    def hello(self) -> None:
+        self._hello_wall = time.monotonic()
+        self.pub_request.put(encode(Hello(f"coordinator-{os.getpid()}", self.now())))
+
+    def loop(self, stop: StopFlag) -> None:
+        while not stop.is_set():
+            wait = 0.05
+            rnd = self.st.round
+            if rnd is not None:
+                wait = max(0.0, min(wait, rnd.deadline_wall - time.monotonic()))
+            try:
+                item = self.inbox.get(timeout=wait)
+            except queue.Empty:
+                item = None
+            n = 0
+            while item is not None:
+                self.handle(item)
+                n += 1
+                if self.st.round is not None and self.st.round_ready(time.monotonic()):
+                    break  # finish the round before taking more input
+                try:
+                    item = self.inbox.get_nowait() if n < 500 else None
+                except queue.Empty:
+                    item = None
+            self.tick()
+
+    def handle(self, item) -> None:
+        try:
+            if isinstance(item, Alive):
+                self.st.on_alive(item.robot, item.alive, self.now())
+                if item.alive and self.st.needs_register(item.robot) and time.monotonic() - self._hello_wall > 0.5:
+                    self.hello()  # a token without a spec: ask everyone to (re-)register
+            elif isinstance(item, Query):
+                (self.on_submit if item.topic == Topic.SUBMIT else self.on_status)(item)
+            elif isinstance(item, Sample):
+                self.on_sample(item)
+        except Exception:  # never crash on one bad item
+            log.exception("error handling %s", type(item).__name__)
+
+    def bad(self, what: str, robot: str | None = None) -> None:
+        log.warning("bad message: %s", what)
+        self.st.event(self.now(), "bad_message", robot, detail=what)
+
+    def on_sample(self, item: Sample) -> None:
+        if item.topic == Topic.WORLD_REPLY:
+            log.info("world: %s", item.key)
+            return
+        types = {Topic.REGISTER: (Register,), Topic.REPORT: (AgentReport,), Topic.ROWS: (CostRows,)}
+        if item.topic == Topic.MAP:
+            from shared.msgs_world import MapChange
+
+            try:
+                m = decode(item.data, MapChange)
+            except WireError as e:
+                self.bad(f"on {item.key}: {e}")
+                return
+            err = self.st.on_map(m.version, m.closures, self.now())
+            if err:
+                self.bad(err)
+            return
+        try:
+            msg = decode(item.data, *types[item.topic])
+            rid = robot_from_key(item.key)
+        except (WireError, ValueError) as e:
+            self.bad(f"on {item.key}: {e}")
+            return
+        if msg.robot != rid:
+            self.bad(f"on {item.key}: message names robot {msg.robot!r}", rid)
+            return
+        if isinstance(msg, Register):
+            err = self.st.on_register(msg, self.now())
+        elif isinstance(msg, AgentReport):
+            err = self.st.on_report(msg, self.now())
+        else:
+            err = self.st.add_rows(msg, time.monotonic())
+        if err:
+            self.bad(err, rid)
+
+    def reply(self, q: Query, msg=None, error: str | None = None) -> None:
+        try:
+            if error is not None:
+                q.query.reply_err(error_payload(error))
+            else:
+                q.query.reply(self.keys.tasks if q.topic == Topic.SUBMIT else self.keys.status, encode(msg))
+        except Exception as e:  # the asker may be gone
+            log.info("could not reply to a %s query: %s", q.topic.value, e)
+        finally:
+            try:
+                q.query.drop()
+            except Exception:
+                pass
+
+    def on_submit(self, q: Query) -> None:
+        try:
+            msg = decode(q.payload(), SubmitTask)
+        except WireError as e:
+            self.bad(f"submit: {e}")
+            self.reply(q, error=f"malformed submission: {e}")
+            return
+        if not self.clock.synced():
+            self.reply(q, SubmitReply(False, msg.id or "", "the coordinator has no world clock yet "
+                                      f"(nothing published on {self.keys.world_clock})", "not_ready"))
+            return
+        rep = self.st.submit(msg, self.now(), time.monotonic(), q)
+        if rep is not None:
+            log.info("submission %s answered at once: %s %s", rep.task, rep.code or "accepted", rep.reason)
+            self.reply(q, rep)
+
+    def on_status(self, q: Query) -> None:
+        data = q.payload()
+        if data:
+            try:
+                decode(data, StatusQuery)
+            except WireError as e:
+                self.bad(f"status: {e}")
+                self.reply(q, error=f"malformed status query: {e}")
+                return
+        d = self.st.status(self.now())
+        d["last_plan"]["clock"] = {"source": "world" if self.cfg.world else "wall", "synced": self.clock.synced(),
+                                   "speed": self.clock.speed}
+        d["last_plan"]["ledger"] = self.ledger.path
+        self.reply(q, StatusReply(d["t"], d["robots"], d["tasks"], d["last_plan"], d["events"], d["utilisation"]))
+
+    def tick(self) -> None:
+        st, wall = self.st, time.monotonic()
+        if st.round is not None and st.round_ready(wall):
+            t0 = time.perf_counter()
+            res = st.finish_round(self.now(), wall)
+            self.publish(res, t0)
+        for token, rep in st.expire_pending(wall):
+            self.reply(token, rep)
+        if not self.reconciled and wall - self.started_wall > self.cfg.grace:
+            self.reconciled = True
+            st.reconcile_absent(self.now())
+        if st.wants_round() and self.clock.synced():
+            rnd = st.begin_round(self.now(), wall, self.clock.speed)
+            self.pub_request.put(encode(rnd.request))
+            log.info("plan %d requested: %d open task(s), %d candidate robot(s), t_ref %.2f (now %.2f)",
+                     rnd.plan_id, len(rnd.tasks), len(rnd.robots), rnd.request.t_ref, self.now())
+        self.flush()
+
+    def publish(self, res: RoundResult, t0: float) -> None:
+        if res.assignment is not None:
+            self.pub_assign.put(encode(res.assignment))
+            self.ledger.set_meta("last_plan_id", res.plan_id)
+            a = res.assignment
+            log.info("plan %d published: first %s, next %s, rest %s, missing %s (rows %.1f ms, solve %.1f ms, "
+                     "local rows %d)", res.plan_id, a.first, a.next, a.rest, a.missing or "none", res.rows_ms,
+                     res.solve_ms, res.local_rows)
+        elif res.error:
+            log.warning("%s", res.error)
+        for token, rep in res.replies:
+            log.info("submission %s %s%s", rep.task, "accepted for " + str(rep.robot) if rep.accepted else
+                     "rejected: ", "" if rep.accepted else rep.reason)
+            self.reply(token, rep)
+        self.st.last_plan["publish_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
+
+    def flush(self) -> None:
+        recs = self.st.drain_dirty()
+        if recs:
+            try:
+                self.ledger.save(recs)
+            except Exception:
+                log.exception("ledger write failed (%d record(s)); they stay in memory", len(recs))
+                self.st._dirty.update(r.task.id for r in recs)
+        for ev in self.st.drain_events():
+            (log.warning if ev.kind in ("bad_message", "task_failed", "robot_failed", "late") else log.info)(
+                "event %s robot=%s task=%s %s", ev.kind, ev.robot, ev.task, ev.detail)
+            try:
+                self.pub_events.put(encode(ev))
+            except Exception:
+                log.exception("could not publish event %s", ev.kind)
+            if ev.kind == "robot_failed" and self.cfg.world and ev.robot:
+                self.tell_world(ev.robot)
+
+    def tell_world(self, rid: str) -> None:
+        """Ask the world to keep the failed robot's body as an obstacle; no world, no answer: fine."""
+        from shared.msgs_world import ControlReply, FailRobot
+
+        def on_reply(r) -> None:
+            try:
+                if r.ok is not None:
+                    m = decode(r.ok.payload.to_bytes(), ControlReply)
+                    text = f"fail {rid}: ok" if m.ok else f"fail {rid} refused: {m.reason}"
+                else:
+                    text = f"fail {rid}: error reply"
+            except WireError as e:
+                text = f"fail {rid}: bad reply ({e})"
+            self.inbox.put(Sample(Topic.WORLD_REPLY, text, b""))
+
+        try:
+            self.s.get(self.keys.world_control, handler=on_reply, payload=encode(FailRobot(rid)), timeout=2.0)
+        except Exception as e:
+            log.info("could not tell the world that %s failed: %s", rid, e)
+
+    def shutdown(self) -> None:
+        """Answer whatever still waits, persist, undeclare."""
+        for p in self.st.pending:
+            self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", "shutdown"))
+        if self.st.round is not None:
+            for p in self.st.round.pending:
+                self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", "shutdown"))
+        while True:
+            try:
+                item = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            if isinstance(item, Query):
+                self.reply(item, error="the coordinator is shutting down")
+        self.flush()
+        for d in self._decl:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+
+
+def run(cfg: Config) -> int:
+    logging.basicConfig(stream=sys.stderr, level=getattr(logging, cfg.log_level.upper(), logging.INFO),
+                        format="coordinator %(levelname)s %(message)s")
+    stop = StopFlag()
+    map_path = Path(cfg.map) if cfg.map else default_map_path()
+    try:
+        omap = OccupancyMap.load(map_path)
+    except ValidationError as e:
+        print(f"jitfleet coordinator: {e}", file=sys.stderr)
+        return 2
+    try:
+        ledger = Ledger(cfg.ledger)
+        recs = ledger.load_tasks()
+    except (LedgerError, ValueError) as e:
+        print(f"jitfleet coordinator: {e}", file=sys.stderr)
+        return 2
+    # Plan ids only grow, across restarts too (agents ignore older ones): above the ledger's and the clock's.
+    first_id = max(int(ledger.get_meta("last_plan_id", "0")) + 1, int(time.time() * 1000))
+    state = CoordinatorState(omap, method=cfg.method, speed_factor=cfg.speed_factor, row_deadline=cfg.row_deadline,
+                             tolerance=cfg.tolerance, first_plan_id=first_id, submit_timeout=cfg.submit_timeout)
+    state.restore(recs)
+    clock = WorldClock() if cfg.world else WallClock(start=time.time())
+
+    import zenoh
+
+    try:
+        session = zenoh.open(client_config(cfg.connect))
+    except Exception as e:  # ZError: no router there
+        print(f"jitfleet coordinator: cannot connect to {cfg.connect}: {e}", file=sys.stderr)
+        ledger.close()
+        return 1
+    svc = Service(cfg, session, state, ledger, clock)
+    try:
+        svc.declare()
+        svc.hello()
+        ready("coordinator", connect=cfg.connect, ns=cfg.ns, pid=os.getpid(), ledger=ledger.path,
+              reloaded=len(recs), clock="world" if cfg.world else "wall")
+        svc.loop(stop)
+        svc.shutdown()
+    finally:
+        session.close()
+        ledger.close()
+    return 0
+
+
+def main(argv=None) -> int:
+    return run(parse_args(sys.argv[1:] if argv is None else argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
