@@ -25,7 +25,8 @@ def solve_milp(problem: Problem, robot_ok: np.ndarray, tasks: np.ndarray, time_l
     L, N = len(problem.classes), len(problem.robots)
     T = [int(j) for j in tasks]
     M = len(T)
-    pos = {j: a for a, j in enumerate(T)}
+    if M == 0:
+        return [ClassSolution({}, {}, [], 0.0) for _ in range(L)], 0
     rest = problem.is_rest()
     # Variables: x edges, y edges, r.
     xi, xj, xd = [], [], []
@@ -40,10 +41,10 @@ def solve_milp(problem: Problem, robot_ok: np.ndarray, tasks: np.ndarray, time_l
         yc += [c] * len(ks); yk += ks.tolist(); yj += js.tolist(); yd += sub[ks, js].tolist()
     nx, ny = len(xi), len(yk)
     nv = nx + ny + M
-    xi, xj, yc, yk, yj = map(np.asarray, (xi, xj, yc, yk, yj))
+    xi, xj, yc, yk, yj = (np.asarray(a, dtype=np.int64) for a in (xi, xj, yc, yk, yj))
     dist = np.concatenate([np.asarray(xd), np.asarray(yd), np.zeros(M)])
     w_active, w_rest, w_reject = N + 1, N + 2, (N + 1) ** 2 + N + 2
-    stage1 = np.concatenate([np.where(rest[xi], w_rest, w_active) if nx else np.zeros(0),
+    stage1 = np.concatenate([np.where(rest[xi], w_rest, w_active),
                              np.zeros(ny), np.full(M, w_reject)]).astype(float)
 
     rows, cols, vals = [], [], []

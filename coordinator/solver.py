@@ -34,7 +34,14 @@ from shared.verify import PlanRejected, verify
 
 METHODS = ("lexicographic", "dream", "milp")
 SPARSE_ABOVE = 300  # tasks in one class solve above which candidate edges are pruned
-CANDIDATES = 12  # cheapest feasible predecessors kept per task in a sparse solve
+LAGRANGIAN = True
+LAGRANGE_ITERS = 12  # subgradient iterations of the Lagrangian labelling
+SEARCH_BUDGET = 400  # class solves the heterogeneous label search may spend
+HORIZON_ABOVE = 3000  # sparse class solves above this many tasks use the rolling horizon
+HORIZON_BLOCK = 1000  # tasks per window of the rolling horizon (sparse, time-sorted problems)
+HORIZON_OVERLAP = 0  # tasks at the end of a window re-solved by the next one
+SWAP_WINDOW = 6  # swap partners tried per task, nearest in delivery time
+CANDIDATES = 24  # cheapest feasible predecessors kept per task in a sparse solve
 
 
 class SolveError(ValueError):
@@ -59,74 +66,160 @@ def _valid(a: np.ndarray, kappa: float) -> np.ndarray:
     return np.isfinite(a) & (a < kappa)
 
 
+def _take(sub, idx: np.ndarray):
+    """sub[idx][:, idx] for a dense matrix or a sparse one (whose stored entries are the feasible ones)."""
+    if sp.issparse(sub):
+        return sp.csr_array(sub)[idx][:, idx]
+    return sub[np.ix_(idx, idx)]
+
+
 def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
-                candidates: int | None = None) -> tuple[np.ndarray, float]:
+                candidates: int | None = None, order: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Assign each column (task) one predecessor row: a robot (rows 0..R-1) or a task (rows R..R+M-1).
 
     `first` is [R, M], `sub` is [M, M] dense or a sparse matrix of feasible entries only. Returns
-    pred[M] (row index, or -1 = rejected) and the distance of the used feasible entries. Infeasible
-    entries cost more than any set of feasible ones, robot rows carry `robot_weight`, so the optimum
-    minimises rejections, then the weighted robot count, then distance.
+    pred[M] (row index, or -1 = rejected) and the distance of the used entries.
+
+    Rejecting task k is modelled as k being its own predecessor (row R+k, column k) at a cost larger
+    than any set of feasible entries. That uses up k's row, so no chain can hang off a rejected task,
+    and a full assignment always exists. Robot rows carry `robot_weight` (in units of a bound on the
+    total distance), so the optimum minimises rejections, then the weighted robot count, then distance:
+    exact for one robot class.
     """
     R, M = first.shape
     if M == 0:
         return np.zeros(0, dtype=np.int64), 0.0
+    if sp.issparse(sub) and M > HORIZON_ABOVE:
+        return solve_class_horizon(first, sub, kappa, robot_weight)
     fv = _valid(first, kappa)
-    dense_sub = not sp.issparse(sub)
-    if dense_sub:
-        sv = _valid(sub, kappa)
-        col_max = np.maximum(np.where(fv, first, 0).max(axis=0, initial=0),
-                             np.where(sv, sub, 0).max(axis=0, initial=0))
+    if sp.issparse(sub):
+        sub = sp.coo_array(sub)
+        keep = sub.row != sub.col
+        sr, sc, sd = sub.row[keep], sub.col[keep], sub.data[keep]
     else:
-        sub = sp.csr_array(sub)
-        col_max = np.where(fv, first, 0).max(axis=0, initial=0)
-        if sub.nnz:
-            col_max = np.maximum(col_max, sub.max(axis=0).toarray().ravel())
+        sv = _valid(sub, kappa)
+        np.fill_diagonal(sv, False)
+        if candidates is not None and M > candidates * 4:
+            pruned = _prune(sub, sv, candidates, order)
+            sr, sc, sd = pruned.row, pruned.col, pruned.data
+        else:
+            sr, sc = np.nonzero(sv)
+            sd = sub[sr, sc]
+    fr, fc = np.nonzero(fv)
+    fd = first[fr, fc]
+    col_max = np.zeros(M)
+    np.maximum.at(col_max, fc, fd)
+    np.maximum.at(col_max, sc, sd)
     bound = float(col_max.sum()) + 1.0
     w = np.asarray(robot_weight, dtype=float) * bound
     reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
-
-    use_sparse = (not dense_sub) or (candidates is not None and M > candidates * 4)
-    if not use_sparse:
-        C = np.full((R + M, M), reject)
-        C[:R][fv] = (first + w[:, None])[fv]
-        C[R:][sv] = sub[sv]
+    diag = np.arange(M)
+    r = np.concatenate([fr, R + sr, R + diag])
+    c = np.concatenate([fc, sc, diag])
+    d = np.concatenate([fd + w[fr], sd, np.full(M, reject)])
+    if M <= SPARSE_ABOVE:
+        C = np.full((R + M, M), np.inf)
+        C[r, c] = d
         rows, cols = linear_sum_assignment(C)
         used = C[rows, cols]
-        pred = np.full(M, -1, dtype=np.int64)
-        pred[cols] = rows
-        pred[used >= reject] = -1
-        ok = used < reject
-        dist = float(used[ok].sum() - w[rows[ok & (rows < R)]].sum())
     else:
-        if dense_sub:
-            sub = _prune(sub, sv, candidates or CANDIDATES)
-        fr, fc = np.nonzero(fv)
-        sub = sub.tocoo()
-        # Every column also gets a private reject row, so a full matching always exists.
-        r = np.concatenate([fr, R + sub.row, R + M + np.arange(M)])
-        c = np.concatenate([fc, sub.col, np.arange(M)])
-        d = np.concatenate([first[fr, fc] + w[fr], sub.data, np.full(M, reject)]) + 1.0  # no zero weights
-        G = sp.csr_matrix((d, (r, c)), shape=(R + 2 * M, M))
+        G = sp.csr_matrix((d + 1.0, (r, c)), shape=(R + M, M))  # +1: no zero weights in a sparse graph
         rows, cols = min_weight_full_bipartite_matching(G)
-        pred = np.full(M, -1, dtype=np.int64)
-        keep = rows < R + M
-        pred[cols[keep]] = rows[keep]
-        used = np.asarray(G[rows[keep], cols[keep]]).ravel() - 1.0
-        dist = float(used.sum() - w[rows[keep][rows[keep] < R]].sum())
+        used = np.asarray(G[rows, cols]).ravel() - 1.0
+    pred = np.full(M, -1, dtype=np.int64)
+    pred[cols] = rows
+    own = rows == R + cols
+    pred[cols[own]] = -1
+    ok = ~own
+    dist = float(used[ok].sum() - w[rows[ok & (rows < R)]].sum())
     return pred, dist
 
 
-def _prune(sub: np.ndarray, valid: np.ndarray, k: int):
-    """Keep the k cheapest feasible predecessors of every task."""
-    M = sub.shape[1]
+def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
+                        block: int = HORIZON_BLOCK, overlap: int = HORIZON_OVERLAP) -> tuple[np.ndarray, float]:
+    """Rolling horizon for large sparse problems whose tasks are sorted by delivery time.
+
+    Windows of `block` tasks are solved in time order; only the first `block - overlap` tasks of a
+    window are committed (the overlap lets them see what comes next). Robots not used yet and the
+    chain ends of committed tasks (without a successor, not rejected) stay rows for later windows, so
+    chains grow across windows; each window is an exact assignment of its own columns.
+    """
+    R, M = first.shape
+    sub = sp.csc_array(sub)
+    pred = np.full(M, -1, dtype=np.int64)
+    has_next = np.zeros(M, dtype=bool)
+    robot_free = np.ones(R, dtype=bool)
+    dist = 0.0
+    step = max(1, block - overlap)
+    for j0 in range(0, M, step):
+        j1 = min(M, j0 + block)
+        commit = M if j1 == M else j0 + step
+        cols = np.arange(j0, j1)
+        S = sub[:, cols].tocoo()  # predecessors of this block's tasks (any earlier task)
+        earlier_open = ~has_next[S.row] & ((S.row >= j0) | (pred[S.row] >= 0))
+        rows_k = np.unique(S.row[earlier_open & (S.row < j0)])  # open chain ends before the block
+        rmap = np.full(M, -1, dtype=np.int64)
+        # block-local rows: [free robots][chain ends before j0][block tasks]
+        robots = np.nonzero(robot_free)[0]
+        rmap[rows_k] = np.arange(len(rows_k))
+        rmap[cols] = len(rows_k) + np.arange(len(cols))
+        ok = earlier_open & (rmap[S.row] >= 0)
+        local_sub = sp.coo_array((S.data[ok], (rmap[S.row[ok]], S.col[ok])), shape=(len(rows_k) + len(cols), len(cols)))
+        # Chain ends are rows without a robot weight: build as [robots + ends] "first" rows.
+        ends = local_sub.tocsr()[:len(rows_k)].toarray() if len(rows_k) else np.zeros((0, len(cols)))
+        ends[ends == 0] = np.inf
+        f = np.vstack([first[np.ix_(robots, cols)], np.where(np.isfinite(ends), ends, kappa)])
+        w = np.concatenate([np.asarray(robot_weight, dtype=float)[robots], np.zeros(len(rows_k))])
+        inner = local_sub.tocsr()[len(rows_k):]
+        bp, _ = solve_class(f, inner, kappa, w)
+        nr = len(robots)
+        for jj, p in enumerate(bp):
+            j = j0 + jj
+            if j >= commit:
+                break
+            if p < 0:
+                continue
+            dist += float(f[p, jj]) if p < nr + len(rows_k) else float(inner[p - nr - len(rows_k), jj])
+            if p < nr:
+                pred[j] = robots[p]
+                robot_free[robots[p]] = False
+            elif p < nr + len(rows_k):
+                k = int(rows_k[p - nr])
+                pred[j] = R + k
+                has_next[k] = True
+            else:
+                k = j0 + (p - nr - len(rows_k))
+                pred[j] = R + k
+                has_next[k] = True
+        if j1 == M:
+            break
+    return pred, dist
+
+
+def _prune(sub: np.ndarray, valid: np.ndarray, k: int, order: np.ndarray | None = None):
+    """Candidate edges for a sparse solve, per task j: its k cheapest feasible predecessors, its k
+    feasible predecessors latest in `order` (delivery time: the ones that keep a robot busiest, which
+    is what fleet size depends on), and, per row, its k cheapest feasible successors."""
+    R, M = sub.shape
     masked = np.where(valid, sub, np.inf)
-    k = min(k, M)
-    idx = np.argpartition(masked, k - 1, axis=0)[:k]
-    cols = np.broadcast_to(np.arange(M), idx.shape)
-    vals = masked[idx, cols]
-    ok = np.isfinite(vals)
-    return sp.coo_array((vals[ok], (idx[ok], cols[ok])), shape=sub.shape)
+    keep = np.zeros(sub.shape, dtype=bool)
+    cols = np.arange(M)
+
+    def mark_cols(score):
+        kk = min(k, R)
+        idx = np.argpartition(score, kk - 1, axis=0)[:kk]
+        keep[idx, np.broadcast_to(cols, idx.shape)] = True
+
+    mark_cols(masked)
+    if order is not None:
+        late = np.where(valid, -np.asarray(order, dtype=float)[:R, None], np.inf)
+        mark_cols(late)
+    kr = min(k, M)
+    idx = np.argpartition(masked, kr - 1, axis=1)[:, :kr]
+    keep[np.broadcast_to(np.arange(R)[:, None], idx.shape), idx] = True
+    keep &= np.isfinite(masked)
+    r, c = np.nonzero(keep)
+    return sp.coo_array((masked[r, c], (r, c)), shape=sub.shape)
 
 
 def _class_solution(pred: np.ndarray, robot_rows: np.ndarray, task_cols: np.ndarray, dist: float) -> ClassSolution:
@@ -154,6 +247,7 @@ class _Classes:
         self.robot_ok = robot_ok  # robots that may be used
         self.weights = weights  # per robot: activation weight in units of the distance bound
         self.candidates = candidates
+        self.due = np.array([t.delivery_time for t in problem.tasks], dtype=float)
         self.memo: dict[tuple[int, frozenset], ClassSolution] = {}
         self.solves = 0
 
@@ -161,16 +255,20 @@ class _Classes:
         key = (c, tasks)
         s = self.memo.get(key)
         if s is None:
-            rows = np.nonzero((self.cls == c) & self.robot_ok)[0]
-            cols = np.array(sorted(tasks), dtype=np.int64)
-            first = self.p.first[np.ix_(rows, cols)] if len(cols) else np.zeros((len(rows), 0))
-            sub = self.p.subsequent[c][np.ix_(cols, cols)] if len(cols) else np.zeros((0, 0))
-            pred, dist = solve_class(first, sub, self.p.kappa, self.weights[rows],
-                                     self.candidates if len(cols) > SPARSE_ABOVE else None)
-            s = _class_solution(pred, rows, cols, dist)
+            s = self._solve(c, tasks)
             self.memo[key] = s
-            self.solves += 1
         return s
+
+    def _solve(self, c: int, tasks: frozenset) -> ClassSolution:
+        rows = np.nonzero((self.cls == c) & self.robot_ok)[0]
+        cols = np.array(sorted(tasks), dtype=np.int64)
+        first = self.p.first[np.ix_(rows, cols)] if len(cols) else np.zeros((len(rows), 0))
+        sub = _take(self.p.subsequent[c], cols) if len(cols) else np.zeros((0, 0))
+        pred, dist = solve_class(first, sub, self.p.kappa, self.weights[rows],
+                                 self.candidates if len(cols) > SPARSE_ABOVE else None,
+                                 self.due[cols] if len(cols) else None)
+        self.solves += 1
+        return _class_solution(pred, rows, cols, dist)
 
     def score(self, sols: list[ClassSolution]) -> tuple:
         rest = self.p.is_rest()
@@ -201,7 +299,7 @@ def _relaxation_labels(problem: Problem, robot_ok: np.ndarray, weights: np.ndarr
     M = len(tasks)
     # Stack class rows: row R + c*M + k is "class c has just done task k".
     big = np.vstack(subs)
-    pred, _ = solve_class_stacked(first, big, problem.kappa, weights[rows])
+    pred, _ = solve_class_stacked(first, big, problem.kappa, weights[rows], [problem.tasks[j] for j in tasks])
     labels = np.full(M, -1, dtype=np.int64)
     R = len(rows)
     for jj, p in enumerate(pred):
@@ -217,33 +315,150 @@ def _relaxation_labels(problem: Problem, robot_ok: np.ndarray, weights: np.ndarr
     return labels
 
 
-def solve_class_stacked(first: np.ndarray, stacked: np.ndarray, kappa: float, robot_weight: np.ndarray):
-    """Like solve_class, but with L*M task rows (the literal relaxation); sparse above SPARSE_ABOVE."""
+def solve_class_stacked(first: np.ndarray, stacked: np.ndarray, kappa: float, robot_weight: np.ndarray,
+                        problem_tasks=None):
+    """The paper's literal rows: robots, then L blocks of M task rows ("class c has just done k").
+
+    Solved as one assignment; rejecting k costs more than anything feasible and uses k's own row in
+    its first block. Returns pred[M] (row index into [robots; stacked], or -1 = rejected).
+    """
     R, M = first.shape
     if M == 0:
         return np.zeros(0, dtype=np.int64), 0.0
+    L = stacked.shape[0] // M
     sv = _valid(stacked, kappa)
-    if M > SPARSE_ABOVE:
-        stacked = _prune(stacked, sv, CANDIDATES)
-        return solve_class(first, stacked, kappa, robot_weight)
+    for c in range(L):
+        np.fill_diagonal(sv[c * M:(c + 1) * M], False)
     fv = _valid(first, kappa)
-    col_max = np.maximum(np.where(fv, first, 0).max(axis=0, initial=0),
-                         np.where(sv, stacked, 0).max(axis=0, initial=0))
+    fr, fc = np.nonzero(fv)
+    if M > SPARSE_ABOVE:
+        due = np.array([t.delivery_time for t in problem_tasks], dtype=float) if problem_tasks else None
+        pr = _prune(stacked, sv, CANDIDATES, None if due is None else np.tile(due, L))
+        sr, sc, sd = pr.row, pr.col, pr.data
+    else:
+        sr, sc = np.nonzero(sv)
+        sd = stacked[sr, sc]
+    fd = first[fr, fc]
+    col_max = np.zeros(M)
+    np.maximum.at(col_max, fc, fd)
+    np.maximum.at(col_max, sc, sd)
     bound = float(col_max.sum()) + 1.0
-    w = robot_weight * bound
+    w = np.asarray(robot_weight, dtype=float) * bound
     reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
-    C = np.full((R + stacked.shape[0], M), reject)
-    C[:R][fv] = (first + w[:, None])[fv]
-    C[R:][sv] = stacked[sv]
-    rows, cols = linear_sum_assignment(C)
+    diag = np.arange(M)
+    r = np.concatenate([fr, R + sr, R + diag])
+    c = np.concatenate([fc, sc, diag])
+    d = np.concatenate([fd + w[fr], sd, np.full(M, reject)])
+    G = sp.csr_matrix((d + 1.0, (r, c)), shape=(R + stacked.shape[0], M))
+    rows, cols = min_weight_full_bipartite_matching(G)
     pred = np.full(M, -1, dtype=np.int64)
     pred[cols] = rows
-    pred[C[rows, cols] >= reject] = -1
+    pred[cols[rows == R + cols]] = -1
     return pred, 0.0
 
 
+def _packings(problem: Problem, elig: np.ndarray, tasks: np.ndarray, robot_ok: np.ndarray) -> list[list[set]]:
+    """Simple starting labellings: every flexible task to the class with the most tasks it must do
+    anyway (pack into few classes), to the fastest class, and to the class with the most robots."""
+    L = len(problem.classes)
+    cls = problem.robot_class_index()
+    forced = np.zeros(L)
+    for j in tasks:
+        c = np.nonzero(elig[:, j])[0]
+        if len(c) == 1:
+            forced[c[0]] += 1
+    robots = np.array([((cls == c) & robot_ok).sum() for c in range(L)], dtype=float)
+    speed = np.array([c.speed for c in problem.classes])
+    out = []
+    for key in (forced + 1e-3 * robots, speed, robots + 1e-3 * speed):
+        sets = [set() for _ in range(L)]
+        for j in tasks:
+            c = np.nonzero(elig[:, j])[0]
+            sets[int(c[np.argmax(key[c])])].add(int(j))
+        out.append(sets)
+    return out
+
+
+def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
+                     tasks: np.ndarray, K: "_Classes", iters: int = LAGRANGE_ITERS):
+    """Labels from a Lagrangian relaxation of the per-class flow constraints out_c(k) <= in_c(k).
+
+    Each iteration solves the paper's literal stacked rows with costs shifted by multipliers mu[c, k]
+    (+mu on edges leaving k as class c, -mu on edges entering k as class c), labels each task with its
+    predecessor's class, scores those labels exactly with per-class solves, and moves mu along the
+    violations with Polyak steps. Returns the best task sets per class and their score.
+    """
+    cls = K.cls
+    L, M = len(problem.classes), len(tasks)
+    rows = np.nonzero(robot_ok)[0]
+    R = len(rows)
+    first = problem.first[np.ix_(rows, tasks)]
+    fv = _valid(first, problem.kappa)
+    blocks = []
+    for c in range(L):
+        b = problem.subsequent[c][np.ix_(tasks, tasks)].copy()
+        bv = _valid(b, problem.kappa)
+        np.fill_diagonal(bv, False)
+        b[~bv] = np.inf
+        blocks.append(b)
+    col_max = np.zeros(M)
+    for part in [np.where(fv, first, 0)] + [np.where(np.isfinite(b), b, 0) for b in blocks]:
+        col_max = np.maximum(col_max, part.max(axis=0, initial=0))
+    bound = float(col_max.sum()) + 1.0
+    w = weights[rows] * bound
+    reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
+    C0 = np.full((R + L * M, M), np.inf)
+    C0[:R] = np.where(fv, first + w[:, None], np.inf)
+    for c in range(L):
+        C0[R + c * M:R + (c + 1) * M] = blocks[c]
+    C0[R + np.arange(M), np.arange(M)] = reject  # rejecting k: its own row in block 0
+    row_class = np.concatenate([cls[rows], np.repeat(np.arange(L), M)])
+    row_task = np.concatenate([np.full(R, -1), np.tile(np.arange(M), L)])
+    mu = np.zeros((L, M))
+    best_sets, best_score, best_value = None, None, np.inf
+    theta = 1.0
+    for it in range(iters):
+        C = C0 - mu[row_class]  # entering j as row_class
+        blk = row_task >= 0
+        C[blk] += mu[row_class[blk], row_task[blk]][:, None]  # leaving k as class c
+        r, cidx = linear_sum_assignment(C)
+        lag = float(C[r, cidx].sum())
+        labels = row_class[r]
+        is_reject = (r >= R) & (r < R + M) & (row_task[r] == cidx)
+        sets = [set() for _ in range(L)]
+        for jj, lab, rj in zip(cidx, labels, is_reject):
+            j = int(tasks[jj])
+            if rj or not elig[lab, j]:
+                cands = np.nonzero(elig[:, j])[0]
+                lab = cands[0] if len(cands) == 1 else min(
+                    cands, key=lambda c: _entry_cost(problem, int(c), j, (), robot_ok, cls))
+            sets[int(lab)].add(j)
+        sols = [K.solve(c, frozenset(sets[c])) for c in range(L)]
+        score = K.score(sols)
+        value = (score[0] * reject + sum(float(w[np.searchsorted(rows, i)]) for s_ in sols for i in s_.first_of)
+                 + score[3])
+        if best_score is None or score < best_score:
+            best_sets, best_score = sets, score
+        best_value = min(best_value, value)
+        # Subgradient of the flow constraints.
+        out = np.zeros((L, M))
+        inn = np.zeros((L, M))
+        used_block = blk[r] & ~is_reject
+        np.add.at(out, (row_class[r][used_block], row_task[r][used_block]), 1.0)
+        np.add.at(inn, (labels[~is_reject], cidx[~is_reject]), 1.0)
+        g = out - inn
+        g[(mu <= 0) & (g < 0)] = 0.0
+        norm = float((g * g).sum())
+        if norm == 0:
+            break  # the relaxation is class-consistent: its labels are optimal for it
+        gap = max(best_value - lag, 1e-6 * bound)
+        mu = np.maximum(0.0, mu + theta * gap / norm * g)
+        theta *= 0.9
+    return best_sets, best_score
+
+
 def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, tasks: np.ndarray,
-                      candidates: int | None, budget_s: float) -> tuple[list[ClassSolution], int]:
+                      candidates: int | None, budget: int) -> tuple[list[ClassSolution], int]:
     """Class-consistent chains for `tasks` (problem indices) with the robots in `robot_ok`."""
     L = len(problem.classes)
     K = _Classes(problem, robot_ok, weights, candidates)
@@ -251,62 +466,125 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
         return [K.solve(0, frozenset(int(j) for j in tasks))] + [
             ClassSolution({}, {}, [], 0.0) for _ in range(L - 1)], K.solves
     elig = _eligible(problem, robot_ok)
-    labels = _relaxation_labels(problem, robot_ok, weights, elig, tasks)
-    K.solves += 1
-    sets = [set() for _ in range(L)]
-    for jj, j in enumerate(tasks):
-        sets[labels[jj]].add(int(j))
-    sols = [K.solve(c, frozenset(sets[c])) for c in range(L)]
-    best = K.score(sols)
-    deadline = time.perf_counter() + budget_s
+    starts = _packings(problem, elig, tasks, robot_ok)
+    if LAGRANGIAN and not any(sp.issparse(m) for m in problem.subsequent):
+        lag, _ = _lagrangian_sets(problem, robot_ok, weights, elig, tasks, K)
+        starts.append(lag)
+    sets, sols, best = None, None, None
+    for st in starts:
+        trial = [K.solve(c, frozenset(st[c])) for c in range(L)]
+        score = K.score(trial)
+        if best is None or score < best:
+            sets, sols, best = [set(x) for x in st], trial, score
 
-    def try_move(moving: set, src: int, dst: int) -> bool:
+    def try_moves(dest: dict, src: int) -> bool:
+        """Move dest[d] from class src to class d for each d; keep it if the objective improves."""
         nonlocal sols, best
-        a = frozenset(sets[src] - moving)
-        b = frozenset(sets[dst] | moving)
+        moving = set().union(*dest.values())
+        new_sets = {src: frozenset(sets[src] - moving)}
+        for d, js in dest.items():
+            new_sets[d] = frozenset(sets[d] | js)
         trial = list(sols)
-        trial[src], trial[dst] = K.solve(src, a), K.solve(dst, b)
+        for c, ts in new_sets.items():
+            trial[c] = K.solve(c, ts)
         score = K.score(trial)
         if score < best:
-            sets[src], sets[dst] = set(a), set(b)
+            for c, ts in new_sets.items():
+                sets[c] = set(ts)
             sols, best = trial, score
             return True
         return False
 
+    def try_swap(j: int, c: int, m: int, d: int) -> bool:
+        nonlocal sols, best
+        a = frozenset((sets[c] - {j}) | {m})
+        b = frozenset((sets[d] - {m}) | {j})
+        trial = list(sols)
+        trial[c], trial[d] = K.solve(c, a), K.solve(d, b)
+        score = K.score(trial)
+        if score < best:
+            sets[c], sets[d] = set(a), set(b)
+            sols, best = trial, score
+            return True
+        return False
+
+    flexible = [int(j) for j in tasks if elig[:, j].sum() > 1]
+    cls_of = {j: c for c in range(L) for j in sets[c]}
+
+    def others(j: int, c: int) -> list[int]:
+        return [int(d) for d in np.nonzero(elig[:, j])[0] if d != c]
+
     improved = True
-    while improved and time.perf_counter() < deadline:
+    while improved and K.solves < budget:
         improved = False
-        # 1. Rejected tasks that another class could do.
+        # 1. Dissolve chains, shortest first: each movable task goes to the other class whose
+        #    cheapest feasible predecessor for it is nearest (saves a robot when it works).
         for c in range(L):
-            for j in list(sols[c].rejected):
-                for d in np.nonzero(elig[:, j])[0]:
-                    if d != c and j in sets[c] and try_move({j}, c, int(d)):
-                        improved = True
-                        break
-        # 2. Dissolve whole chains into another class (saves a robot when it works).
-        for c in range(L):
-            if time.perf_counter() >= deadline:
-                break
-            for robot, head in sorted(sols[c].first_of.items(), key=lambda kv: _chain_len(sols[c], kv[1])):
-                chain = set(_chain(sols[c], head))
-                if not chain <= sets[c]:
-                    continue
-                for d in range(L):
-                    if d != c and elig[d, list(chain)].all() and try_move(chain, c, d):
-                        improved = True
-                        break
-                if time.perf_counter() >= deadline:
+            for head in sorted(sols[c].first_of.values(), key=lambda h: _chain_len(sols[c], h)):
+                if K.solves >= budget:
                     break
-        # 3. Single chain heads (each one costs a robot or a long first leg).
-        for c in range(L):
-            if time.perf_counter() >= deadline:
+                if head not in sets[c]:
+                    continue
+                chain = [j for j in _chain(sols[c], head) if others(j, c)]
+                if not chain:
+                    continue
+                dest: dict[int, set] = {}
+                for j in chain:
+                    d = min(others(j, c), key=lambda d: _entry_cost(problem, d, j, sets[d], robot_ok, K.cls))
+                    dest.setdefault(d, set()).add(j)
+                if try_moves(dest, c):
+                    improved = True
+                    for d, js in dest.items():
+                        cls_of.update({j: d for j in js})
+        # 2. Single tasks (rejected ones first), to every other class that can do them.
+        order = sorted(flexible, key=lambda j: (j not in _rejected_set(sols), j))
+        for j in order:
+            if K.solves >= budget:
                 break
-            for head in list(sols[c].first_of.values()):
-                for d in np.nonzero(elig[:, head])[0]:
-                    if d != c and head in sets[c] and try_move({head}, c, int(d)):
-                        improved = True
-                        break
+            c = cls_of[j]
+            for d in others(j, c):
+                if try_moves({d: {j}}, c):
+                    cls_of[j] = d
+                    improved = True
+                    break
+        if improved:
+            continue
+        # 3. Swaps of two flexible tasks of different classes that are due close together in time.
+        by_time = sorted(flexible, key=lambda j: problem.tasks[j].delivery_time)
+        for a_i, j in enumerate(by_time):
+            if K.solves >= budget:
+                break
+            for m in by_time[a_i + 1:a_i + 1 + SWAP_WINDOW]:
+                c, d = cls_of[j], cls_of[m]
+                if c == d or not (elig[d, j] and elig[c, m]):
+                    continue
+                if try_swap(j, c, m, d):
+                    cls_of[j], cls_of[m] = d, c
+                    improved = True
+                    break
     return sols, K.solves
+
+
+def _rejected_set(sols) -> set:
+    return {j for s in sols for j in s.rejected}
+
+
+def _entry_cost(problem: Problem, c: int, j: int, members, robot_ok, cls) -> float:
+    """The cheapest feasible way into task j within class c: a class-c robot or a class-c task."""
+    best = problem.first[(cls == c) & robot_ok, j]
+    best = float(best[_valid(best, problem.kappa)].min(initial=np.inf))
+    if members:
+        ks = np.fromiter(members, dtype=np.int64)
+        sub = problem.subsequent[c]
+        if sp.issparse(sub):
+            col = sp.csc_array(sub)[:, [j]].toarray().ravel()[ks]
+            col = col[col > 0]
+        else:
+            col = sub[ks, j]
+            col = col[_valid(col, problem.kappa)]
+        if col.size:
+            best = min(best, float(col.min()))
+    return best
 
 
 def _chain(sol: ClassSolution, head: int) -> list[int]:
@@ -379,8 +657,11 @@ def _plan_from(problem: Problem, sols: list[ClassSolution], robot_ok: np.ndarray
 
 
 def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | None = CANDIDATES,
-          budget_s: float = 0.05, check: bool = True) -> Plan:
-    """Plan `problem` with `method`; the plan is verified (PlanRejected if it fails) unless check=False."""
+          budget: int = SEARCH_BUDGET, check: bool = True) -> Plan:
+    """Plan `problem` with `method`; the plan is verified (PlanRejected if it fails) unless check=False.
+
+    `budget` bounds the heterogeneous label search in class solves (deterministic: the same problem
+    always gives the same plan, whatever the machine's load)."""
     if method not in METHODS:
         raise SolveError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     t0 = time.perf_counter()
@@ -400,10 +681,10 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     elif method == "lexicographic":
         rest = problem.is_rest()
         weights = np.where(rest, 1.0 + 1.0 / (N + 1), 1.0)  # a robot costs 1 bound; waking one a little more
-        sols, solves = _solve_consistent(problem, usable, weights, tasks, candidates, budget_s)
+        sols, solves = _solve_consistent(problem, usable, weights, tasks, candidates, budget)
         plan = _plan_from(problem, sols, usable, method, solves, t0, pre)
     else:
-        plan = _dream(problem, usable, tasks, candidates, budget_s, t0, pre)
+        plan = _dream(problem, usable, tasks, candidates, budget, t0, pre)
     if check:
         verdict = verify(plan, problem)
         if not verdict.ok:
@@ -411,12 +692,12 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     return plan
 
 
-def _dream(problem: Problem, usable: np.ndarray, tasks: np.ndarray, candidates, budget_s, t0, pre) -> Plan:
+def _dream(problem: Problem, usable: np.ndarray, tasks: np.ndarray, candidates, budget, t0, pre) -> Plan:
     """Paper Algorithm 1 with class-consistent inner solves: active robots, then q woken ones."""
     rest = problem.is_rest()
     active = usable & ~rest
     zero = np.zeros(len(problem.robots))
-    sols, solves = _solve_consistent(problem, active, zero, tasks, candidates, budget_s)
+    sols, solves = _solve_consistent(problem, active, zero, tasks, candidates, budget)
     infeasible = [j for s in sols for j in s.rejected]
     if infeasible:
         woken = np.zeros(len(problem.robots), dtype=bool)
@@ -426,7 +707,7 @@ def _dream(problem: Problem, usable: np.ndarray, tasks: np.ndarray, candidates, 
             if np.isfinite(d.min(initial=np.inf)):
                 woken[int(np.argmin(d))] = True
         if woken.any():
-            sols, more = _solve_consistent(problem, active | woken, zero, tasks, candidates, budget_s)
+            sols, more = _solve_consistent(problem, active | woken, zero, tasks, candidates, budget)
             solves += more
             return _plan_from(problem, sols, active | woken, "dream", solves, t0, pre)
     return _plan_from(problem, sols, active, "dream", solves, t0, pre)
@@ -444,7 +725,8 @@ def literal_orphans(problem: Problem) -> int:
     L, M, N = len(problem.classes), len(problem.tasks), len(problem.robots)
     if M == 0:
         return 0
-    pred, _ = solve_class_stacked(problem.first, np.vstack(problem.subsequent), problem.kappa, np.zeros(N))
+    pred, _ = solve_class_stacked(problem.first, np.vstack(problem.subsequent), problem.kappa, np.zeros(N),
+                                  problem.tasks)
     orphans = 0
     for j in range(M):
         if pred[j] < 0:

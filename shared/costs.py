@@ -131,11 +131,21 @@ class Problem:
         return np.array([r.mode == Mode.REST for r in self.robots], dtype=bool)
 
 
+DENSE_LIMIT = 2500  # above this many tasks, subsequent costs are sparse candidates (rolling horizon)
+
+
 def build_problem(robots: list[Robot], tasks: list[Task], now: float = 0.0,
                   omap: OccupancyMap | None = None, speed_factor: float = 1.0,
-                  kappa: float = KAPPA) -> Problem:
-    """All matrices from path distances on `omap` (inflated per class radius) or the open plane."""
+                  kappa: float = KAPPA, sparse: bool | None = None, candidates: int = 24) -> Problem:
+    """All matrices from path distances on `omap` (inflated per class radius) or the open plane.
+
+    Large instances (more than DENSE_LIMIT tasks, or sparse=True) get sparse subsequent matrices of
+    candidate edges (`sparse_subsequent`), with the tasks sorted by delivery time.
+    """
     robots = [r for r in robots if r.mode != Mode.FAILED]
+    sparse = len(tasks) > DENSE_LIMIT if sparse is None else sparse
+    if sparse:
+        tasks = sorted(tasks, key=lambda t: t.delivery_time)
     fleet = Fleet(robots)
     oracles = [oracle_for(omap, c.radius) for c in fleet.classes]
     legs = [task_legs(tasks, o) for o in oracles]
@@ -147,8 +157,57 @@ def build_problem(robots: list[Robot], tasks: list[Task], now: float = 0.0,
         c = fleet.class_of[r.id]
         row = first_row(r, tasks, oracles[c], now, speed_factor, kappa, legs[c])
         first[i], dist[i], late[i] = row.cost, row.distance, row.late
-    subsequent = [
-        subsequent_rows(c, tasks, range(M), oracles[ci], speed_factor, kappa, legs[ci])
-        for ci, c in enumerate(fleet.classes)
-    ]
+    if sparse:
+        subsequent = [sparse_subsequent(c, tasks, oracles[ci], speed_factor, kappa, candidates, legs=legs[ci])
+                      for ci, c in enumerate(fleet.classes)]
+    else:
+        subsequent = [subsequent_rows(c, tasks, range(M), oracles[ci], speed_factor, kappa, legs[ci])
+                      for ci, c in enumerate(fleet.classes)]
     return Problem(robots, tasks, first, subsequent, kappa, now, speed_factor, dist, late, oracles)
+
+
+def sparse_subsequent(cls: RobotClass, tasks: list[Task], oracle: DistanceOracle, speed_factor: float = 1.0,
+                      kappa: float = KAPPA, k: int = 24, window: int | None = None, block: int = 512,
+                      legs: np.ndarray | None = None):
+    """Candidate subsequent costs for large instances, without the M x M matrix (rolling horizon).
+
+    For every task j, among the `window` tasks due last before it (default 8k), keep the feasible
+    predecessors that are the k latest and the k cheapest. Returns a scipy CSR array [M, M] holding
+    feasible d2 values only (absent = infeasible or pruned); tasks must be sorted by delivery time.
+    """
+    import scipy.sparse as sp
+
+    M = len(tasks)
+    window = window or 8 * k
+    P, D, tD, tl, tu = _task_arrays(tasks)
+    if np.any(np.diff(tD) < 0):
+        raise ValueError("sparse_subsequent needs tasks sorted by delivery time")
+    legs = task_legs(tasks, oracle) if legs is None else legs
+    can = skills_mask(cls.skills, tasks)
+    v = cls.speed * speed_factor
+    rows, cols, vals = [], [], []
+    for j0 in range(0, M, block):
+        j1 = min(M, j0 + block)
+        k0 = max(0, j0 - window)
+        ks = np.arange(k0, j1)
+        js = np.arange(j0, j1)
+        dd = oracle.matrix(D[ks], P[js]) if hasattr(oracle, "matrix") else np.vstack(
+            [oracle.distances(tuple(D[a]), P[js]) for a in ks])
+        d2 = dd + legs[None, js]
+        slack = tD[None, js] - (tD[ks, None] + tu[ks, None] + tl[None, js])
+        with np.errstate(invalid="ignore"):
+            ok = (slack > 0) & (d2 / v <= slack + 1e-9) & can[None, js] & can[ks, None] & np.isfinite(d2)
+        # Only the `window` predecessors due last before each j.
+        ok &= (ks[:, None] >= js[None, :] - window) & (ks[:, None] < js[None, :])
+        cheap = np.where(ok, d2, np.inf)
+        late = np.where(ok, -ks[:, None].astype(float), np.inf)
+        keep = np.zeros(ok.shape, dtype=bool)
+        kk = min(k, len(ks))
+        for score in (cheap, late):
+            idx = np.argpartition(score, kk - 1, axis=0)[:kk]
+            keep[idx, np.broadcast_to(np.arange(len(js)), idx.shape)] = True
+        keep &= ok
+        r, c = np.nonzero(keep)
+        rows.append(ks[r]); cols.append(js[c]); vals.append(d2[r, c])
+    r, c, d = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    return sp.csr_array((d, (r, c)), shape=(M, M))

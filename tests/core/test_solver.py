@@ -1,0 +1,226 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import HealthCheck, given, settings, strategies as st
+from scipy.sparse.csgraph import maximum_bipartite_matching
+
+from coordinator.solver import literal_orphans, solve, solve_class
+from shared.costs import KAPPA, build_problem
+from shared.generate import heterogeneous
+from shared.instance import load_instance
+from shared.model import Mode, Robot, Task
+from shared.plan import RejectCode
+from shared.verify import verify
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "deploy" / "examples"
+SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def test_paper_hardware_experiment_chains():
+    """Seed paper §4.2: R1 does {T1, T3, T5}, R2 does {T2, T4}."""
+    problem = load_instance(EXAMPLES / "paper-hardware.json").problem()
+    for method in ("lexicographic", "dream", "milp"):
+        plan = solve(problem, method)
+        assert plan.chains == {"R1": ["T1", "T3", "T5"], "R2": ["T2", "T4"]}, method
+        assert not plan.rejected
+
+
+def test_paper_simulation_study_needs_at_most_four_robots():
+    problem = load_instance(EXAMPLES / "paper-gazebo.json").problem()
+    plan = solve(problem)
+    assert not plan.rejected and plan.robots_used <= 4
+    assert sorted(t for c in plan.chains.values() for t in c) == [f"T{i}" for i in range(7)]
+
+
+def tasks_strategy(max_tasks=14):
+    point = st.tuples(st.floats(0, 20), st.floats(0, 20))
+    task = st.tuples(point, point, st.floats(5, 120), st.floats(0, 3), st.floats(0, 3))
+    return st.lists(task, min_size=1, max_size=max_tasks)
+
+
+def make_tasks(raw):
+    return [Task(f"T{j}", p, d, round(t, 3), round(l, 3), round(u, 3)) for j, (p, d, t, l, u) in enumerate(raw)]
+
+
+def min_path_cover(problem, served):
+    """Independent: |served| - maximum matching over feasible subsequent edges among served tasks."""
+    idx = np.array(sorted(served))
+    sub = problem.subsequent[0][np.ix_(idx, idx)]
+    ok = np.isfinite(sub) & (sub < problem.kappa)
+    np.fill_diagonal(ok, False)
+    match = maximum_bipartite_matching(sp.csr_matrix(ok.astype(np.int8)), perm_type="column")
+    return len(idx) - int((match >= 0).sum())
+
+
+@SETTINGS
+@given(tasks_strategy(), st.floats(0.5, 2.0))
+def test_one_class_uses_the_minimum_path_cover_and_the_milp_distance(raw, speed):
+    tasks = make_tasks(raw)
+    # As many identical robots as tasks, all at one depot: the fleet is never the limit.
+    robots = [Robot(f"R{i}", (10.0, 10.0), speed) for i in range(len(tasks))]
+    problem = build_problem(robots, tasks, 0.0)
+    plan = solve(problem)
+    assert verify(plan, problem).ok
+    served = [j for j, t in enumerate(tasks) if t.id not in {r.task for r in plan.rejected}]
+    for rej in plan.rejected:  # alone infeasible: nobody can reach it in time
+        assert rej.code is RejectCode.TOO_LATE and rej.short_by > 0
+    if served:
+        assert plan.robots_used == min_path_cover(problem, served)
+    exact = solve(problem, "milp")
+    assert exact.robots_used == plan.robots_used
+    assert plan.total_distance == pytest.approx(exact.total_distance, rel=1e-6, abs=1e-6)
+
+
+@SETTINGS
+@given(st.integers(0, 10_000), st.integers(8, 30), st.integers(3, 12))
+def test_heterogeneous_plans_never_orphan_and_stay_near_the_milp(seed, n_tasks, n_robots):
+    robots, tasks = heterogeneous(n_tasks, n_robots, seed, rate=0.3)
+    problem = build_problem(robots, tasks, 0.0)
+    plan = solve(problem)  # solve() verifies; check again explicitly
+    verdict = verify(plan, problem)
+    assert verdict.ok, verdict.errors
+    planned = [t for c in plan.chains.values() for t in c]
+    assert len(planned) + len(plan.rejected) == len(tasks)
+    cls = {r.id: r.robot_class for r in robots}
+    for rid, chain in plan.chains.items():  # class-consistent: the robot itself can do each task
+        assert all(problem.tasks[[t.id for t in tasks].index(t)].skills <= set(cls[rid].skills) for t in chain)
+    exact = solve(problem, "milp")
+    # The gap reported in tests/bench/README.md: at most one rejection or one robot more than the
+    # optimum; when both serve every task with the same fleet, distance within 5 %.
+    assert len(plan.rejected) <= len(exact.rejected) + 1
+    if len(plan.rejected) == len(exact.rejected):
+        assert plan.robots_used <= exact.robots_used + 1
+    if not plan.rejected and not exact.rejected and plan.robots_used == exact.robots_used:
+        assert plan.total_distance <= exact.total_distance * 1.05 + 1e-6
+    assert solve(problem).to_dict()["chains"] == plan.to_dict()["chains"]  # deterministic
+
+
+def test_the_papers_literal_rows_orphan_tasks_and_ours_do_not():
+    orphaned = []
+    for seed in range(5):
+        robots, tasks = heterogeneous(40, 12, seed, rate=0.3)
+        problem = build_problem(robots, tasks, 0.0)
+        orphaned.append(literal_orphans(problem))
+        assert verify(solve(problem), problem).ok
+    assert min(orphaned) > 0  # the flaw is real on every one of these instances
+
+
+def test_rejection_reasons_are_specific():
+    robots = [Robot("R1", (0.0, 0.0), 1.0, skills=frozenset({"cold"}))]
+    tasks = [
+        Task("heavy", (1, 0), (2, 0), 100, skills=frozenset({"heavy"})),
+        Task("far", (50, 0), (60, 0), 20),
+        Task("ok", (1, 0), (2, 0), 50),
+        Task("clash", (1, 0), (3, 0), 50.5),
+    ]
+    plan = solve(build_problem(robots, tasks, 0.0))
+    by = {r.task: r for r in plan.rejected}
+    assert by["heavy"].code is RejectCode.MISSING_SKILL and "heavy" in by["heavy"].reason
+    assert by["far"].code is RejectCode.TOO_LATE and by["far"].robot == "R1"
+    assert by["far"].short_by == pytest.approx(60 - 20)
+    assert "40.0 s" in by["far"].reason
+    assert {"ok", "clash"} & set(by) and by[({"ok", "clash"} & set(by)).pop()].code is RejectCode.FLEET_BUSY
+    assert plan.chains["R1"] in (["ok"], ["clash"])
+
+
+def test_dream_wakes_the_nearest_rest_robot_and_lexicographic_prefers_fewer():
+    robots = [Robot("A", (0, 0), 1.0), Robot("near", (30, 0), 1.0, mode=Mode.REST),
+              Robot("far", (0, 30), 1.0, mode=Mode.REST)]
+    tasks = [Task("T1", (1, 0), (2, 0), 10), Task("T2", (31, 0), (32, 0), 10)]
+    problem = build_problem(robots, tasks, 0.0)
+    for method in ("dream", "lexicographic"):
+        plan = solve(problem, method)
+        assert plan.chains == {"A": ["T1"], "near": ["T2"]}, method
+        assert plan.activated == ["near"] and plan.rest == ["far"]
+    # Both tasks reachable by one robot in sequence: lexicographic uses one, dream keeps two active.
+    robots = [Robot("A", (0, 0), 1.0), Robot("B", (5, 0), 1.0)]
+    tasks = [Task("T1", (1, 0), (2, 0), 10), Task("T2", (6, 0), (7, 0), 30)]
+    problem = build_problem(robots, tasks, 0.0)
+    assert solve(problem).robots_used == 1
+    assert solve(problem, "dream").robots_used == 2
+
+
+def test_failed_robots_are_never_planned():
+    robots = [Robot("A", (0, 0), 1.0, mode=Mode.FAILED), Robot("B", (20, 0), 1.0)]
+    plan = solve(build_problem(robots, [Task("T1", (1, 0), (2, 0), 60)], 0.0))
+    assert plan.chains == {"B": ["T1"]}
+
+
+def test_rejected_task_never_carries_a_successor():
+    # One robot, T1 infeasible for it in time but T1's row would be the cheapest way to reach T2.
+    first = np.array([[KAPPA, 5.0]])
+    sub = np.array([[np.inf, 1.0], [np.inf, np.inf]])
+    pred, dist = solve_class(first, sub, KAPPA, np.ones(1))
+    assert pred.tolist() == [-1, 0] and dist == pytest.approx(5.0)
+
+
+def test_sparse_candidates_match_the_exact_solve_on_one_class():
+    from shared.generate import random_tasks
+
+    rng = np.random.default_rng(3)
+    robots = [Robot(f"R{i}", (float(x), float(y)), 1.0) for i, (x, y) in enumerate(rng.uniform(0, 40, (40, 2)))]
+    tasks = random_tasks(600, rng, rate=0.5)
+    problem = build_problem(robots, tasks, 0.0)
+    due = np.array([t.delivery_time for t in tasks])
+    exact = solve_class(problem.first, problem.subsequent[0], KAPPA, np.ones(40))
+    pruned = solve_class(problem.first, problem.subsequent[0], KAPPA, np.ones(40), candidates=24, order=due)
+    used = lambda pred: int(((pred >= 0) & (pred < 40)).sum())
+    assert (exact[0] < 0).sum() == (pruned[0] < 0).sum() == 0
+    assert used(pruned[0]) == used(exact[0])
+    assert exact[1] <= pruned[1] <= exact[1] * 1.005
+
+
+def test_large_instances_go_sparse_and_stay_verified():
+    from shared.generate import random_tasks
+
+    rng = np.random.default_rng(5)
+    robots = [Robot(f"R{i}", (float(x), float(y)), 1.0) for i, (x, y) in enumerate(rng.uniform(0, 40, (40, 2)))]
+    tasks = random_tasks(3500, rng, rate=0.5)
+    problem = build_problem(robots, tasks, 0.0)
+    assert sp.issparse(problem.subsequent[0])
+    plan = solve(problem)  # rolling horizon above 3000 tasks; verified inside solve()
+    assert not plan.rejected and plan.robots_used <= 40
+
+
+def test_plan_cli_json_and_errors(tmp_path, capsys):
+    from deploy.plan_cmd import main
+
+    assert main([str(EXAMPLES / "paper-hardware.json"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["chains"] == {"R1": ["T1", "T3", "T5"], "R2": ["T2", "T4"]}
+    for key in ("activated", "rest", "rejected", "robots_used", "total_distance", "solves", "solve_ms"):
+        assert key in out
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"robots": [{"id": "R1", "pose": [0, 0], "speed": -1}], "tasks": []}))
+    assert main([str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "speed must be > 0" in err and "Traceback" not in err
+    (tmp_path / "broken.toml").write_text("robots = [")
+    assert main([str(tmp_path / "broken.toml")]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+    assert main([str(tmp_path / "missing.json")]) == 2
+
+
+def test_plan_on_a_map_instance(tmp_path, capsys):
+    from deploy.plan_cmd import main
+    from shared.maps import default_map_path
+
+    inst = {
+        "map": str(default_map_path()),
+        "robots": [{"id": "R1", "pose": [1.2, 3.0], "speed": 1.0, "radius": 0.3}],
+        "tasks": [{"id": "T1", "pickup": [10.0, 6.5], "delivery": [15.0, 1.2], "delivery_time": 60}],
+    }
+    f = tmp_path / "i.json"
+    f.write_text(json.dumps(inst))
+    assert main([str(f), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["chains"] == {"R1": ["T1"]}
+    straight = ((10 - 1.2) ** 2 + (6.5 - 3) ** 2) ** 0.5 + ((15 - 10) ** 2 + (6.5 - 1.2) ** 2) ** 0.5
+    assert out["total_distance"] > straight  # around the shelves, not through them
+    inst["tasks"][0]["pickup"] = [10.0, 5.5]  # inside a shelf row
+    f.write_text(json.dumps(inst))
+    assert main([str(f)]) == 2
+    assert "inside an obstacle" in capsys.readouterr().err
