@@ -22,6 +22,7 @@ Config (every field but `robots` optional; unknown fields are errors):
     [[robots]]     id = "r1", class = "std", pose = [1.2, 3.0], mode = "active"   # charger = [x, y]
                    # speed/accel/radius/skills override the class
     [[tasks]]      submit_at = 5.0, pickup = "P00", delivery = "K0", delivery_time = "+60"
+                   # submit_at: world seconds after the fleet is up (every process ready)
                    # points: a station name of the map or [x, y]; delivery_time absolute or "+seconds"
                    # load_time, unload_time, skills, id
 """
@@ -516,10 +517,10 @@ class Launcher:
             last_view = 0.0
             while not stop.is_set():
                 now = self.clock.now()
-                while pending and now >= pending[0].submit_at:
+                while pending and now - t_start >= pending[0].submit_at:
                     t = pending.pop(0)
                     rep = self.submit(t)
-                    self.submitted.append((now, rep))
+                    self.submitted.append((self.clock.now(), rep))
                     self._drawn = 0
                     if rep.accepted:
                         self.say(f"t={now:8.2f} submitted {rep.task}: accepted, robot {rep.robot}")
@@ -534,7 +535,7 @@ class Launcher:
                 wait = 0.5 if self.tty else 0.25
                 if pending:
                     speed = self.clock.speed if self.clock.speed > 0 else 1.0
-                    wait = min(wait, max(0.0, (pending[0].submit_at - now) / speed))
+                    wait = min(wait, max(0.0, (t_start + pending[0].submit_at - now) / speed))
                 stop.wait(wait)
             if json_status is not None:
                 st = self.status()

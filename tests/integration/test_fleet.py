@@ -7,6 +7,7 @@ Each test gets a free port and its own namespace; every process is torn down by 
 from __future__ import annotations
 
 import signal
+import sys
 import time
 
 import pytest
@@ -15,7 +16,7 @@ from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import Assignment, SubmitTask, TaskMsg
 from shared.wire import encode
 
-pytestmark = pytest.mark.integration
+integration = pytest.mark.integration
 
 MAP = OccupancyMap.load(default_map_path())
 PICK = MAP.station_points("pickup")
@@ -27,6 +28,7 @@ def actual_of(report) -> float:
     return float(report.detail.rsplit("actual=", 1)[1])
 
 
+@integration
 def test_agent_drives_its_body_in_the_world_and_delivers_at_the_exact_time(fleet):
     """No coordinator: a scripted assignment; the agent's body goes pick-up -> delivery in sim2d."""
     fleet.start_router()
@@ -68,6 +70,7 @@ def task_states(fleet):
     return {} if st is None else {tid: t["state"] for tid, t in st.tasks.items()}
 
 
+@integration
 def test_three_agents_deliver_every_task_on_time(fleet):
     start_fleet(fleet)
     specs = [("P00", "K0", 45.0, "a"), ("P14", "K4", 55.0, "b"), ("P22", "K2", 50.0, "c"), ("P31", "K1", 110.0, "d")]
@@ -89,6 +92,7 @@ def test_three_agents_deliver_every_task_on_time(fleet):
         assert len(delivered) == 1 and started[-1].robot == delivered[0].robot
 
 
+@integration
 def test_kill_9_mid_chain_others_take_over_and_the_restarted_agent_rejoins_as_rest(fleet):
     start_fleet(fleet)
     # spaced in time: the fewest-robots plan gives all three to one robot, in one chain
@@ -130,6 +134,7 @@ def test_kill_9_mid_chain_others_take_over_and_the_restarted_agent_rejoins_as_re
                    s.robots[holder]["mode"] == "rest", 15, f"{holder} back as rest")
 
 
+@integration
 def test_rejections_name_the_specific_reason(fleet):
     start_fleet(fleet, n=2)
     rep = submit(fleet, "P00", "K0", 60.0, "cold1", skills=["cold"])
@@ -143,3 +148,95 @@ def test_rejections_name_the_specific_reason(fleet):
     assert not rep.accepted and "ok1" in rep.reason, rep  # duplicate id
     st = fleet.status()
     assert st.tasks["cold1"]["state"] == "rejected" if "cold1" in st.tasks else True
+
+
+# --- the launcher -------------------------------------------------------------------------------
+def _config(tmp_path, body: str) -> str:
+    p = tmp_path / "fleet.toml"
+    p.write_text(body)
+    return str(p)
+
+
+def test_launcher_rejects_a_bad_config_with_clear_lines(tmp_path, capsys):
+    from deploy.launcher import main
+
+    path = _config(tmp_path, """
+map = "missing.yaml"
+colour = "red"
+[classes.std]
+speed = 1.0
+wheels = 4
+[[robots]]
+id = "r1"
+class = "std"
+pose = [1.2, 3.0]
+[[robots]]
+id = "r1"
+pose = [1.2, 6.0]
+[[robots]]
+id = "r3"
+class = "nope"
+pose = [1.2, 9.0]
+""")
+    assert main([path]) == 2
+    err = capsys.readouterr().err
+    assert "unknown field(s) ['colour']" in err
+    assert "missing.yaml does not exist" in err
+    assert "classes.std: unknown field(s) ['wheels']" in err
+    assert "robot 'r1': duplicate robot id" in err
+    assert "robot 'r3': unknown class 'nope'" in err
+    path = _config(tmp_path, """
+[[robots]]
+id = "r1"
+pose = [0.05, 0.05]
+[[tasks]]
+submit_at = 1.0
+pickup = "P99"
+delivery = "K0"
+delivery_time = "+x"
+""")
+    assert main([path]) == 2
+    err = capsys.readouterr().err
+    assert "pose" in err and ("obstacle" in err or "radius" in err)
+    assert "no station named 'P99'" in err and "'+x' is not '+seconds'" in err
+
+
+def test_launcher_assigns_distinct_chargers():
+    from deploy.launcher import commands, load_config
+
+    cfg = load_config("deploy/configs/fleet.toml")
+    chargers = [r.charger for r in cfg.robots]
+    assert len(set(chargers)) == len(chargers) == 4
+    names = [n for n, _ in commands(cfg)]
+    assert names == ["router", "world", "coordinator", "agent-r1", "agent-r2", "agent-c1", "agent-c2"]
+
+
+@integration
+def test_jitfleet_up_runs_the_scripted_fleet_and_writes_the_final_status(tmp_path):
+    import json
+
+    from deploy.process import Child, free_port
+
+    src = open("deploy/configs/fleet.toml").read()
+    src = src.replace('router = "tcp/127.0.0.1:7447"', f'router = "tcp/127.0.0.1:{free_port()}"')
+    src = src.replace('ns = "demo"', f'ns = "up{free_port()}"').replace('map = "warehouse.yaml"', "")
+    path = _config(tmp_path, src)
+    out = tmp_path / "status.json"
+    up = Child("up", [sys.executable, "-m", "deploy.cli", "up", path, "--duration", "110",
+                      "--json-status", str(out), "--view-every", "1"])
+    try:
+        for name in ("router", "world", "coordinator", "agent-r1", "agent-c2"):
+            line = up.wait_for(lambda ln, n=name: ln.startswith(f"started {n} "), 60)
+            assert "pid" in line
+        up.wait_for(lambda ln: ln.startswith("fleet up:"), 30)
+        assert up.proc.wait(60) == 0, up.lines[-20:]
+    finally:
+        up.stop()
+    st = json.loads(out.read_text())
+    assert {r["task"] for r in st["submitted"]} == {"t1", "t2", "t3", "t4"}
+    assert all(r["accepted"] for r in st["submitted"]), st["submitted"]
+    for tid in ("t1", "t2", "t3", "t4"):
+        assert st["tasks"][tid]["state"] == "delivered", st["tasks"][tid]
+    assert st["tasks"]["t3"]["robot"] in ("c1", "c2")  # the cold task went to the cold class
+    assert any(ln.startswith("r1 ") for ln in up.lines)  # the one-line-per-robot view
+    assert sum(ln.startswith("stopped ") for ln in up.lines) == 7
