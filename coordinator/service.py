@@ -342,7 +342,7 @@ class Service:
             log.info("submission %s %s%s", rep.task, "accepted for " + str(rep.robot) if rep.accepted else
                      "rejected: ", "" if rep.accepted else rep.reason)
             self.reply(token, rep)
-        self.st.last_plan["publish_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
+        self.st.last_plan["finish_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
 
     def flush(self) -> None:
         recs = self.st.drain_dirty()

@@ -97,6 +97,11 @@ class Fleet:
         child.wait_ready(20)
         return child
 
+    def start_child(self, child: Child) -> Child:
+        """A child without a readiness line (a client), torn down with the rest."""
+        self.children.append(child)
+        return child
+
     def start_coordinator(self) -> Child:
         return self.start(Child("coordinator", python_module(
             "deploy.cli", "coordinator", "--connect", self.endpoint, "--ns", NS, "--map", str(self.map),
@@ -172,6 +177,9 @@ def test_accept_reject_status_and_kill(fleet):
     text = fleet.cli("status")
     assert text.returncode == 0 and "near" in text.stdout and "cold1" in text.stdout and "ROBOT" in text.stdout
 
+    events = fleet.start_child(Child("events", python_module(
+        "deploy.cli", "events", "--json", "--count", "20", "--connect", fleet.endpoint, "--ns", NS), cwd=ROOT))
+    events.wait_for(lambda ln: ln.startswith("streaming events"), 10)
     fleet.agents["A"].signal(signal.SIGKILL)
     t0 = time.monotonic()
     d = fleet.wait_status(lambda d: d["robots"]["A"]["mode"] == "failed", 2.0, "A failed")
@@ -180,6 +188,8 @@ def test_accept_reject_status_and_kill(fleet):
     # Its unloaded task goes to B (2 m/s from (16,16): in time).
     d = fleet.wait_status(lambda d: d["tasks"]["near"]["robot"] == "B", 5.0, "near replanned to B")
     assert d["tasks"]["near"]["state"] == "planned" and d["events"].get("robot_failed") == 1
+    line = events.wait_for(lambda ln: '"robot_failed"' in ln, 5)
+    assert json.loads(line)["robot"] == "A"
 
 
 def test_bad_input_never_crashes_and_duplicates_are_refused(fleet):
@@ -224,7 +234,7 @@ def test_restart_keeps_accepted_tasks(fleet):
     fleet.coordinator = fleet.start_coordinator()
     d = fleet.wait_status(lambda d: d["tasks"].get("keep", {}).get("state") == "planned" and both_live(d), 10,
                           "reloaded task replanned")
-    assert d["tasks"]["keep"]["robot"] == "A"
+    assert d["tasks"]["keep"]["robot"] in ("A", "B")  # whoever registered first may take it
 
 
 def test_clients_say_plainly_when_no_coordinator_answers(tmp_path):
