@@ -26,7 +26,7 @@ def solve_milp(problem: Problem, robot_ok: np.ndarray, tasks: np.ndarray, time_l
     T = [int(j) for j in tasks]
     M = len(T)
     if M == 0:
-        return [ClassSolution({}, {}, [], 0.0) for _ in range(L)], 0
+        return [ClassSolution({}, {}, [], 0.0) for _ in range(L)], 0, True
     rest = problem.is_rest()
     # Variables: x edges, y edges, r.
     xi, xj, xd = [], [], []
@@ -81,6 +81,7 @@ def solve_milp(problem: Problem, robot_ok: np.ndarray, tasks: np.ndarray, time_l
     r2 = milp(dist, constraints=cons, integrality=integrality, bounds=bounds,
               options={"time_limit": time_limit, "mip_rel_gap": 1e-9})
     x = np.round((r2.x if r2.x is not None else r1.x)).astype(bool)
+    optimal = r1.status == 0 and r2.status == 0  # 0: optimal; 1: time or iteration limit
     sols = [ClassSolution({}, {}, [], 0.0) for _ in range(L)]
     for a in np.nonzero(x[:nx])[0]:
         s = sols[cls[xi[a]]]
@@ -92,4 +93,4 @@ def solve_milp(problem: Problem, robot_ok: np.ndarray, tasks: np.ndarray, time_l
         s.distance += dist[nx + b]
     rejected = [T[a] for a in np.nonzero(x[nx + ny:])[0]]
     sols[0].rejected.extend(rejected)
-    return sols, 2
+    return sols, 2, optimal

@@ -197,27 +197,20 @@ def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.n
 
 
 def _prune(sub: np.ndarray, valid: np.ndarray, k: int, order: np.ndarray | None = None):
-    """Candidate edges for a sparse solve, per task j: its k cheapest feasible predecessors, its k
+    """Candidate edges for a sparse solve, per task j: its k cheapest feasible predecessors and its k
     feasible predecessors latest in `order` (delivery time: the ones that keep a robot busiest, which
-    is what fleet size depends on), and, per row, its k cheapest feasible successors."""
+    is what fleet size depends on). Same rule as shared.costs.sparse_subsequent."""
     R, M = sub.shape
     masked = np.where(valid, sub, np.inf)
     keep = np.zeros(sub.shape, dtype=bool)
-    cols = np.arange(M)
-
-    def mark_cols(score):
-        kk = min(k, R)
-        idx = np.argpartition(score, kk - 1, axis=0)[:kk]
-        keep[idx, np.broadcast_to(cols, idx.shape)] = True
-
-    mark_cols(masked)
+    kk = min(k, R)
+    scores = [masked]
     if order is not None:
-        late = np.where(valid, -np.asarray(order, dtype=float)[:R, None], np.inf)
-        mark_cols(late)
-    kr = min(k, M)
-    idx = np.argpartition(masked, kr - 1, axis=1)[:, :kr]
-    keep[np.broadcast_to(np.arange(R)[:, None], idx.shape), idx] = True
-    keep &= np.isfinite(masked)
+        scores.append(np.where(valid, -np.asarray(order, dtype=float)[:R, None], np.inf))
+    for score in scores:
+        idx = np.argpartition(score, kk - 1, axis=0)[:kk]
+        keep[idx, np.broadcast_to(np.arange(M), idx.shape)] = True
+    keep &= valid
     r, c = np.nonzero(keep)
     return sp.coo_array((masked[r, c], (r, c)), shape=sub.shape)
 
@@ -477,39 +470,34 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
         if best is None or score < best:
             sets, sols, best = [set(x) for x in st], trial, score
 
-    def try_moves(dest: dict, src: int) -> bool:
-        """Move dest[d] from class src to class d for each d; keep it if the objective improves."""
+    cls_of = {j: c for c in range(L) for j in sets[c]}
+
+    def try_assign(changes: dict[int, int]) -> bool:
+        """Give each task in `changes` its new class; keep the change if the objective improves."""
         nonlocal sols, best
-        moving = set().union(*dest.values())
-        new_sets = {src: frozenset(sets[src] - moving)}
-        for d, js in dest.items():
-            new_sets[d] = frozenset(sets[d] | js)
+        changes = {j: d for j, d in changes.items() if cls_of[j] != d}
+        if not changes:
+            return False
+        new_sets = {}
+        for j, d in changes.items():
+            for c in (cls_of[j], d):
+                new_sets.setdefault(c, set(sets[c]))
+            new_sets[cls_of[j]].discard(j)
+            new_sets[d].add(j)
         trial = list(sols)
         for c, ts in new_sets.items():
-            trial[c] = K.solve(c, ts)
+            trial[c] = K.solve(c, frozenset(ts))
         score = K.score(trial)
         if score < best:
             for c, ts in new_sets.items():
-                sets[c] = set(ts)
-            sols, best = trial, score
-            return True
-        return False
-
-    def try_swap(j: int, c: int, m: int, d: int) -> bool:
-        nonlocal sols, best
-        a = frozenset((sets[c] - {j}) | {m})
-        b = frozenset((sets[d] - {m}) | {j})
-        trial = list(sols)
-        trial[c], trial[d] = K.solve(c, a), K.solve(d, b)
-        score = K.score(trial)
-        if score < best:
-            sets[c], sets[d] = set(a), set(b)
+                sets[c] = ts
+            cls_of.update(changes)
             sols, best = trial, score
             return True
         return False
 
     flexible = [int(j) for j in tasks if elig[:, j].sum() > 1]
-    cls_of = {j: c for c in range(L) for j in sets[c]}
+    by_time = sorted(flexible, key=lambda j: problem.tasks[j].delivery_time)
 
     def others(j: int, c: int) -> list[int]:
         return [int(d) for d in np.nonzero(elig[:, j])[0] if d != c]
@@ -523,46 +511,50 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
             for head in sorted(sols[c].first_of.values(), key=lambda h: _chain_len(sols[c], h)):
                 if K.solves >= budget:
                     break
-                if head not in sets[c]:
+                if cls_of.get(head) != c:
                     continue
                 chain = [j for j in _chain(sols[c], head) if others(j, c)]
-                if not chain:
-                    continue
-                dest: dict[int, set] = {}
-                for j in chain:
-                    d = min(others(j, c), key=lambda d: _entry_cost(problem, d, j, sets[d], robot_ok, K.cls))
-                    dest.setdefault(d, set()).add(j)
-                if try_moves(dest, c):
-                    improved = True
-                    for d, js in dest.items():
-                        cls_of.update({j: d for j in js})
+                changes = {j: min(others(j, c), key=lambda d: _entry_cost(problem, d, j, sets[d], robot_ok, K.cls))
+                           for j in chain}
+                improved |= try_assign(changes)
         # 2. Single tasks (rejected ones first), to every other class that can do them.
-        order = sorted(flexible, key=lambda j: (j not in _rejected_set(sols), j))
-        for j in order:
+        for j in sorted(flexible, key=lambda j: (j not in _rejected_set(sols), j)):
             if K.solves >= budget:
                 break
-            c = cls_of[j]
-            for d in others(j, c):
-                if try_moves({d: {j}}, c):
-                    cls_of[j] = d
+            for d in others(j, cls_of[j]):
+                if try_assign({j: d}):
                     improved = True
                     break
         if improved:
             continue
-        # 3. Swaps of two flexible tasks of different classes that are due close together in time.
-        by_time = sorted(flexible, key=lambda j: problem.tasks[j].delivery_time)
+        # 3. Pairs due close together in time: swap their classes, or move both into a class where
+        #    one can follow the other (a new two-task chain, or two tasks joining one chain).
         for a_i, j in enumerate(by_time):
             if K.solves >= budget:
                 break
             for m in by_time[a_i + 1:a_i + 1 + SWAP_WINDOW]:
                 c, d = cls_of[j], cls_of[m]
-                if c == d or not (elig[d, j] and elig[c, m]):
-                    continue
-                if try_swap(j, c, m, d):
-                    cls_of[j], cls_of[m] = d, c
+                if c != d and elig[d, j] and elig[c, m] and try_assign({j: d, m: c}):
                     improved = True
                     break
+                moved = False
+                for e in range(L):
+                    if (e != c or e != d) and elig[e, j] and elig[e, m] and _valid(
+                            np.array([_entry(problem.subsequent[e], j, m)]), problem.kappa)[0]:
+                        if try_assign({j: e, m: e}):
+                            improved = moved = True
+                            break
+                if moved:
+                    break
     return sols, K.solves
+
+
+def _entry(sub, k: int, j: int) -> float:
+    """One subsequent cost, dense or sparse (absent sparse entries are infeasible)."""
+    if sp.issparse(sub):
+        v = sp.csr_array(sub)[[k]][:, [j]].toarray()[0, 0]
+        return float(v) if v > 0 else np.inf
+    return float(sub[k, j])
 
 
 def _rejected_set(sols) -> set:
@@ -657,11 +649,11 @@ def _plan_from(problem: Problem, sols: list[ClassSolution], robot_ok: np.ndarray
 
 
 def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | None = CANDIDATES,
-          budget: int = SEARCH_BUDGET, check: bool = True) -> Plan:
+          budget: int = SEARCH_BUDGET, check: bool = True, time_limit: float = 600.0) -> Plan:
     """Plan `problem` with `method`; the plan is verified (PlanRejected if it fails) unless check=False.
 
     `budget` bounds the heterogeneous label search in class solves (deterministic: the same problem
-    always gives the same plan, whatever the machine's load)."""
+    always gives the same plan, whatever the machine's load); `time_limit` bounds each MILP stage."""
     if method not in METHODS:
         raise SolveError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     t0 = time.perf_counter()
@@ -676,8 +668,10 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     if method == "milp":
         from coordinator.milp import solve_milp
 
-        sols, solves = solve_milp(problem, usable, tasks)
+        sols, solves, optimal = solve_milp(problem, usable, tasks, time_limit)
         plan = _plan_from(problem, sols, usable, method, solves, t0, pre)
+        plan.notes.append("MILP optimal" if optimal else
+                          f"MILP stopped at its {time_limit:g} s time limit: best plan found, not proven optimal")
     elif method == "lexicographic":
         rest = problem.is_rest()
         weights = np.where(rest, 1.0 + 1.0 / (N + 1), 1.0)  # a robot costs 1 bound; waking one a little more

@@ -194,7 +194,14 @@ class GridPaths:
         return out
 
     def distance(self, a: Point, b: Point) -> float:
-        return float(self.distances(a, [b])[0])
+        """d(a, b) = d(b, a) on this undirected graph: read whichever endpoint's field is cached."""
+        sa, sb = self.node_of(a), self.node_of(b)
+        if sa < 0 or sb < 0:
+            return math.inf
+        key = (self.map.name, self.map.version, round(self.radius, 6))
+        if self.cache.get(key + (sb,)) is not None and self.cache.get(key + (sa,)) is None:
+            return float(self.field_of_node(sb)[sa])
+        return float(self.field_of_node(sa)[sb])
 
     def matrix(self, sources, targets) -> np.ndarray:
         """Distances from each source to each target: one (cached) field per distinct source cell."""

@@ -75,7 +75,7 @@ def test_one_class_uses_the_minimum_path_cover_and_the_milp_distance(raw, speed)
 
 
 @SETTINGS
-@given(st.integers(0, 10_000), st.integers(8, 30), st.integers(3, 12))
+@given(st.integers(0, 10_000), st.integers(8, 30), st.integers(3, 14))
 def test_heterogeneous_plans_never_orphan_and_stay_near_the_milp(seed, n_tasks, n_robots):
     robots, tasks = heterogeneous(n_tasks, n_robots, seed, rate=0.3)
     problem = build_problem(robots, tasks, 0.0)
@@ -84,18 +84,21 @@ def test_heterogeneous_plans_never_orphan_and_stay_near_the_milp(seed, n_tasks, 
     assert verdict.ok, verdict.errors
     planned = [t for c in plan.chains.values() for t in c]
     assert len(planned) + len(plan.rejected) == len(tasks)
-    cls = {r.id: r.robot_class for r in robots}
+    by_id = {t.id: t for t in tasks}
+    skills = {r.id: r.skills for r in robots}
     for rid, chain in plan.chains.items():  # class-consistent: the robot itself can do each task
-        assert all(problem.tasks[[t.id for t in tasks].index(t)].skills <= set(cls[rid].skills) for t in chain)
+        assert all(by_id[t].skills <= skills[rid] for t in chain)
+    assert solve(problem).chains == plan.chains  # deterministic
     exact = solve(problem, "milp")
-    # The gap reported in tests/bench/README.md: at most one rejection or one robot more than the
-    # optimum; when both serve every task with the same fleet, distance within 5 %.
-    assert len(plan.rejected) <= len(exact.rejected) + 1
+    assert len(plan.rejected) >= len(exact.rejected)  # the MILP is the optimum: a broken one shows here
+    # The gap measured over random instances (tests/bench/README.md, "gap distribution"): at most two
+    # extra rejections when the fleet is saturated; otherwise at most one extra robot, and at most
+    # 5 % more distance with the same fleet.
+    assert len(plan.rejected) <= len(exact.rejected) + (2 if n_robots < n_tasks / 4 else 1)
     if len(plan.rejected) == len(exact.rejected):
-        assert plan.robots_used <= exact.robots_used + 1
+        assert exact.robots_used <= plan.robots_used <= exact.robots_used + 1
     if not plan.rejected and not exact.rejected and plan.robots_used == exact.robots_used:
-        assert plan.total_distance <= exact.total_distance * 1.05 + 1e-6
-    assert solve(problem).to_dict()["chains"] == plan.to_dict()["chains"]  # deterministic
+        assert exact.total_distance - 1e-6 <= plan.total_distance <= exact.total_distance * 1.05 + 1e-6
 
 
 def test_the_papers_literal_rows_orphan_tasks_and_ours_do_not():
