@@ -93,7 +93,7 @@ def _closure(text: str) -> ClosureSpec:
 
 
 def parse_args(argv) -> Config:
-    ap = argparse.ArgumentParser(prog="sim2d", description="The jitfleet 2-D warehouse world (Pymunk) over Zenoh.")
+    ap = argparse.ArgumentParser(prog="jitfleet world", description="The jitfleet 2-D warehouse world (Pymunk) over Zenoh.")
     ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     ap.add_argument("--ns", default=DEFAULT_NS, help="fleet namespace: keys live under jitfleet/<ns>/")
     ap.add_argument("--map", dest="map_path", type=Path, default=default_map_path(), help="map.yaml (ROS map_server format)")
