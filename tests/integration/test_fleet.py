@@ -222,7 +222,7 @@ def test_jitfleet_up_runs_the_scripted_fleet_and_writes_the_final_status(tmp_pat
     src = src.replace('ns = "demo"', f'ns = "up{free_port()}"').replace('map = "warehouse.yaml"', "")
     path = _config(tmp_path, src)
     out = tmp_path / "status.json"
-    up = Child("up", [sys.executable, "-m", "deploy.cli", "up", path, "--duration", "110",
+    up = Child("up", [sys.executable, "-m", "deploy.cli", "up", path, "--duration", "135",
                       "--json-status", str(out), "--view-every", "1"])
     try:
         for name in ("router", "world", "coordinator", "agent-r1", "agent-c2"):
