@@ -48,6 +48,45 @@ class WallField:
         self.dist = dist * self.res
         self.near_r = idx[0]
         self.near_c = idx[1]
+        # The blocked cells (border included) as a few merged rectangles in metres, bucketed on a coarse
+        # grid, for the safety filter's wall constraints (one per nearby rectangle, corners included).
+        self.rects = [(self.ox + (c0 - 1) * self.res, self.oy + (r0 - 1) * self.res,
+                       self.ox + (c1 - 1) * self.res, self.oy + (r1 - 1) * self.res)
+                      for c0, r0, c1, r1 in merge_rects(blocked)]
+        self._bucket = 0.5
+        self._reach = 1.5
+        nbx = int(math.ceil((self.W * self.res) / self._bucket)) + 1
+        nby = int(math.ceil((self.H * self.res) / self._bucket)) + 1
+        self._nbx, self._nby = nbx, nby
+        self._buckets: list[list[int]] = [[] for _ in range(nbx * nby)]
+        bx0, by0 = self.ox - self.res, self.oy - self.res
+        for k, (x0, y0, x1, y1) in enumerate(self.rects):
+            i0 = max(0, int((x0 - self._reach - bx0) // self._bucket))
+            i1 = min(nbx - 1, int((x1 + self._reach - bx0) // self._bucket))
+            j0 = max(0, int((y0 - self._reach - by0) // self._bucket))
+            j1 = min(nby - 1, int((y1 + self._reach - by0) // self._bucket))
+            for j in range(j0, j1 + 1):
+                for i in range(i0, i1 + 1):
+                    self._buckets[j * nbx + i].append(k)
+
+    def near(self, x: float, y: float, reach: float = 1.5) -> list[tuple[float, float, float]]:
+        """(distance, unit normal toward the wall) to the nearest point of every blocked rectangle within
+        `reach` (at most 1.5 m) of (x, y); distance 0 (normal undefined, (0, 0)) if (x, y) is inside one."""
+        reach = min(reach, self._reach)
+        i = int((x - self.ox + self.res) // self._bucket)
+        j = int((y - self.oy + self.res) // self._bucket)
+        if not (0 <= i < self._nbx and 0 <= j < self._nby):
+            return []
+        out = []
+        for k in self._buckets[j * self._nbx + i]:
+            x0, y0, x1, y1 = self.rects[k]
+            px = x0 if x < x0 else (x1 if x > x1 else x)
+            py = y0 if y < y0 else (y1 if y > y1 else y)
+            dx, dy = px - x, py - y
+            d = math.hypot(dx, dy)
+            if d <= reach:
+                out.append((d, dx / d, dy / d) if d > EPS else (0.0, 0.0, 0.0))
+        return out
 
     def nearest(self, x: float, y: float) -> tuple[float, float, float] | None:
         """(distance to the wall surface, unit normal toward the wall) or None if inside/off the map."""
@@ -66,6 +105,32 @@ class WallField:
         if d < EPS:
             return None
         return d, dx / d, dy / d
+
+
+def merge_rects(occ) -> list[tuple[int, int, int, int]]:
+    """Greedy merge of True cells into rectangles (c0, r0, c1, r1), half-open, covering occ exactly."""
+    todo = np.array(occ, dtype=bool)
+    H, W = todo.shape
+    out = []
+    for r in range(H):
+        row = todo[r]
+        if not row.any():
+            continue
+        c = 0
+        while c < W:
+            if not row[c]:
+                c += 1
+                continue
+            c1 = c
+            while c1 < W and row[c1]:
+                c1 += 1
+            r1 = r + 1
+            while r1 < H and todo[r1, c:c1].all():
+                r1 += 1
+            todo[r:r1, c:c1] = False
+            out.append((c, r, c1, r1))
+            c = c1
+    return out
 
 
 def _det(ax, ay, bx, by):
@@ -212,7 +277,7 @@ def orca(pos, vel, radius: float, v_pref, max_speed: float, neighbours, *, tau: 
             uvx, uvy = k * ux, k * uy
         lines.append((vx + share * uvx, vy + share * uvy, ddx, ddy))
         # a neighbour ahead (within 60 deg of where we want to go) and closing
-        if right_bias and dist_sq < 9.0:
+        if right_bias and not still and dist_sq < 9.0:
             pn = math.hypot(prx, pry)
             if pn > EPS:
                 cos_a = (rx * prx + ry * pry) / (math.sqrt(dist_sq) * pn)
@@ -225,4 +290,63 @@ def orca(pos, vel, radius: float, v_pref, max_speed: float, neighbours, *, tau: 
     k, res = _lp2(lines, max_speed, (prx, pry), False)
     if k < len(lines):
         res = _lp3(lines, n_obst, k, max_speed, res)
+    return res
+
+
+def brake_speed(gap: float, decel: float, lag: float) -> float:
+    """The largest speed u toward an obstacle `gap` m away that can still stop in front of it: reacting
+    after `lag` s and braking at `decel`, u * lag + u^2 / (2 decel) <= gap."""
+    if gap <= 0.0:
+        return 0.0
+    dl = decel * lag
+    return -dl + math.sqrt(dl * dl + 2.0 * decel * gap)
+
+
+def safety_filter(pos, vel, radius: float, cmd, max_speed: float, max_accel: float, neighbours=(),
+                  walls: WallField | None = None, *, lag: float = 0.1, brake: float = 0.75,
+                  margin: float = 0.05, wall_margin: float = 0.02, share: float = 0.5,
+                  sense_range: float = 3.0):
+    """The velocity closest to `cmd` whose component toward every neighbour and every nearby wall is slow
+    enough to stop in time (the last, hard layer: it may stop the robot, it never drives it into contact).
+
+    Toward a neighbour j at gap g (centre distance - radii - margin) the allowed closing speed u satisfies
+    u * lag + u^2 / (2 b) <= share * g + (j's stopping distance if j moves away), with b = brake * max_accel:
+    both robots of a pair applying it with share 1/2 stop within g. Toward a wall (nearest point of each
+    blocked rectangle within reach) the share is 1. A half-plane each, solved with the ORCA LP; v = 0
+    satisfies all of them, so the problem is always feasible. Distances between circles moving straight
+    are convex in time, so constraining the radial component is conservative.
+    """
+    x, y = pos
+    cx, cy = cmd
+    b = brake * max_accel
+    lines = []
+    violated = False
+    for nb in neighbours:
+        rx, ry = nb.x - x, nb.y - y
+        d = math.hypot(rx, ry)
+        if d > sense_range or d < EPS:
+            continue
+        nx, ny = rx / d, ry / d
+        budget = share * (d - radius - nb.radius - margin)
+        away = nb.vx * nx + nb.vy * ny
+        if away > 0.0:
+            budget += away * away / (2.0 * max_accel)
+        u = brake_speed(budget, b, lag)
+        lines.append((nx * u, ny * u, -ny, nx))
+        if cx * nx + cy * ny > u + 1e-9:
+            violated = True
+    if walls is not None:
+        reach = radius + wall_margin + max_speed * lag + max_speed * max_speed / (2.0 * b) + 0.05
+        for d, nx, ny in walls.near(x, y, reach):
+            if d <= 0.0:
+                continue
+            u = brake_speed(d - radius - wall_margin, b, lag)
+            lines.append((nx * u, ny * u, -ny, nx))
+            if cx * nx + cy * ny > u + 1e-9:
+                violated = True
+    if not violated:
+        return (cx, cy)
+    k, res = _lp2(lines, max_speed, (cx, cy), False)
+    if k < len(lines):  # numerically infeasible (cannot happen with exact arithmetic): stop
+        return (0.0, 0.0)
     return res

@@ -11,9 +11,75 @@ from __future__ import annotations
 
 import math
 
-from robot_agent.avoidance import Neighbour, WallField, orca
+from robot_agent.avoidance import Neighbour, WallField, orca, safety_filter
 
-__all__ = ["Follower", "Neighbour", "WallField", "cruise_speed", "travel_time"]
+__all__ = ["Follower", "Neighbour", "WallField", "centre_path", "cruise_speed", "travel_time"]
+
+
+def _simplify(pts, tol: float):
+    """Ramer-Douglas-Peucker: drop points within `tol` of the chord (keeps the ends)."""
+    if len(pts) < 3:
+        return list(pts)
+    keep = [False] * len(pts)
+    keep[0] = keep[-1] = True
+    stack = [(0, len(pts) - 1)]
+    while stack:
+        i, j = stack.pop()
+        (ax, ay), (bx, by) = pts[i], pts[j]
+        ex, ey = bx - ax, by - ay
+        L = math.hypot(ex, ey)
+        best, bk = -1.0, -1
+        for k in range(i + 1, j):
+            px, py = pts[k]
+            d = abs(ex * (py - ay) - ey * (px - ax)) / L if L > 1e-12 else math.hypot(px - ax, py - ay)
+            if d > best:
+                best, bk = d, k
+        if best > tol:
+            keep[bk] = True
+            stack += [(i, bk), (bk, j)]
+    return [p for p, k in zip(pts, keep) if k]
+
+
+def centre_path(path, walls: WallField, clearance: float = 1.0, max_shift: float = 0.6, step: float = 0.2,
+                taper: float = 0.8, tol: float = 0.04):
+    """Move a planned polyline away from walls toward the middle of its corridor (up to `max_shift`, so
+    that it keeps `clearance` from walls where there is room), keeping both ends fixed and fading the
+    shift in and out over `taper` * shift of arc length. Grid planners hug the inflated obstacles, which
+    is where the stations of an aisle are and where corners get scraped; aisle centres are neither."""
+    pts = [tuple(map(float, p)) for p in path]
+    if len(pts) < 2:
+        return pts
+    dense = [pts[0]]
+    for a, b in zip(pts, pts[1:]):
+        L = math.hypot(b[0] - a[0], b[1] - a[1])
+        n = max(1, int(math.ceil(L / step)))
+        dense += [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)]
+    cum = [0.0]
+    for a, b in zip(dense, dense[1:]):
+        cum.append(cum[-1] + math.hypot(b[0] - a[0], b[1] - a[1]))
+    total = cum[-1]
+    out = [dense[0]]
+    for p, sp in zip(dense[1:-1], cum[1:-1]):
+        cap = min(max_shift, min(sp, total - sp) / taper)
+        x, y = p
+        moved = 0.0
+        for _ in range(4):
+            w = walls.nearest(x, y)
+            if w is None or w[0] >= clearance or moved >= cap - 1e-9:
+                break
+            d, nx, ny = w
+            k = min(0.6 * (clearance - d), cap - moved)
+            qx, qy = x - nx * k, y - ny * k
+            w2 = walls.nearest(qx, qy)
+            if w2 is None or w2[0] <= d:
+                break
+            x, y, moved = qx, qy, moved + k
+        out.append((x, y))
+    out.append(dense[-1])
+    # a light smoothing of the shifted samples (ends fixed), then few long segments
+    sm = [out[0]] + [((a[0] + 2 * b[0] + c[0]) / 4, (a[1] + 2 * b[1] + c[1]) / 4)
+                     for a, b, c in zip(out, out[1:], out[2:])] + [out[-1]]
+    return _simplify(sm, tol)
 
 
 def travel_time(length: float, speed: float, accel: float) -> float:
@@ -46,12 +112,18 @@ class Follower:
     def __init__(self, path, max_speed: float, max_accel: float, radius: float, tolerance: float = 0.1, *,
                  lookahead: float = 0.6, dt: float = 0.1, walls: WallField | None = None,
                  avoid: bool = True, min_speed: float = 0.25, tau: float = 2.0, margin: float = 0.1,
-                 lane_offset: float = 0.35, stall_time: float = 1.5, evade_time: float = 1.2) -> None:
+                 lane_offset: float = 0.35, stall_time: float = 1.5, evade_time: float = 1.2,
+                 safety: bool = True, safety_lag: float | None = None, safety_brake: float = 0.75,
+                 safety_margin: float = 0.05, centre: bool = True, centre_clearance: float = 1.0,
+                 detour: bool = True) -> None:
         pts = [tuple(map(float, p)) for p in path]
         if not pts:
             raise ValueError("a path needs at least one point")
         if len(pts) == 1:
             pts = pts * 2
+        self.detour = detour
+        if centre and walls is not None and len(pts) >= 2:
+            pts = centre_path(pts, walls, clearance=centre_clearance)
         self.path = pts
         self.max_speed = float(max_speed)
         self.max_accel = float(max_accel)
@@ -67,6 +139,10 @@ class Follower:
         self.lane_offset = float(lane_offset)
         self.stall_time = float(stall_time)
         self.evade_time = float(evade_time)
+        self.safety = safety
+        self.safety_lag = self.dt if safety_lag is None else float(safety_lag)
+        self.safety_brake = float(safety_brake)
+        self.safety_margin = float(safety_margin)
         self._moving_at: float | None = None
         self._evade_until = -math.inf
         self._evades = 0
@@ -126,6 +202,15 @@ class Follower:
 
     # --- control -----------------------------------------------------------------------------------
     def command(self, pose, velocity, neighbours=(), t: float = 0.0) -> tuple[float, float]:
+        """The velocity to apply for the next control period (world frame, m/s)."""
+        v = self._command(pose, velocity, neighbours, t)
+        if self.safety and (v[0] or v[1]):
+            v = safety_filter(pose, velocity, self.radius, v, self.max_speed, self.max_accel, neighbours,
+                              self.walls, lag=self.safety_lag, brake=self.safety_brake,
+                              margin=self.safety_margin)
+        return v
+
+    def _command(self, pose, velocity, neighbours=(), t: float = 0.0) -> tuple[float, float]:
         x, y = float(pose[0]), float(pose[1])
         gx, gy = self.goal
         dgoal = math.hypot(gx - x, gy - y)
@@ -155,7 +240,11 @@ class Follower:
             v = min(v, 1.5 * dgoal)  # final approach: proportional
         else:
             tx, ty = self._point_at(s + self.lookahead)
-            tx, ty = self._keep_right(tx, ty, x, y, self.length - s)
+            det = self._detour(x, y, s, neighbours) if neighbours and self.detour else None
+            if det is not None:
+                tx, ty = det
+            else:
+                tx, ty = self._keep_right(tx, ty, x, y, self.length - s)
         dx, dy = tx - x, ty - y
         dn = math.hypot(dx, dy)
         if dn < 1e-9:
@@ -167,6 +256,65 @@ class Follower:
             return orca((x, y), (velocity[0], velocity[1]), self.radius, pref, self.max_speed, neighbours,
                         tau=self.tau, dt=self.dt, margin=self.margin, walls=self.walls)
         return pref
+
+    def _detour(self, x: float, y: float, s: float, neighbours):
+        """A pursuit point around a standing robot (parked at a station, loading, failed) that blocks the
+        path ahead, on the side with room (the wider wall clearance, right on a tie); None if none blocks
+        or there is no room on either side (then avoidance and the safety filter hold the robot back)."""
+        if self.walls is None:
+            return None
+        gx, gy = self.goal
+        best = None
+        for nb in neighbours:
+            if nb.vx * nb.vx + nb.vy * nb.vy > 0.05 * 0.05:
+                continue
+            if (nb.x - x) ** 2 + (nb.y - y) ** 2 > 9.0:
+                continue
+            clear = self.radius + nb.radius
+            if math.hypot(nb.x - gx, nb.y - gy) < clear:  # it stands on our goal: nothing to go around
+                continue
+            # closest path point to the neighbour, ahead of us (from s - 1 m to s + 3 m)
+            s_nb, d_nb = self._closest_on_path(nb.x, nb.y, s - 1.0, s + 3.0)
+            if s_nb is None or d_nb > clear + 0.15 or s_nb < s - 0.9 or s_nb > self.length - 0.3:
+                continue
+            if best is None or s_nb < best[0]:
+                best = (s_nb, nb)
+        if best is None:
+            return None
+        s_nb, nb = best
+        ax, ay = self._point_at(max(s_nb - 0.3, 0.0))
+        bx, by = self._point_at(min(s_nb + 0.3, self.length))
+        ex, ey = bx - ax, by - ay
+        en = math.hypot(ex, ey)
+        if en < 1e-9:
+            return None
+        ex, ey = ex / en, ey / en
+        off = self.radius + nb.radius + 0.2
+        options = []
+        for side, (nx, ny) in (("right", (ey, -ex)), ("left", (-ey, ex))):
+            cx, cy = nb.x + nx * off, nb.y + ny * off
+            w = self.walls.nearest(cx, cy)
+            if w is not None and w[0] >= self.radius + 0.08:
+                options.append((w[0] + (0.01 if side == "right" else 0.0), nx, ny))
+        if not options:
+            return None
+        _, nx, ny = max(options)
+        u = min(0.9, s - s_nb + self.lookahead)
+        return (nb.x + nx * off + ex * u, nb.y + ny * off + ey * u)
+
+    def _closest_on_path(self, px: float, py: float, s0: float, s1: float):
+        best_s, best_d = None, math.inf
+        for i in range(len(self.path) - 1):
+            if self._cum[i + 1] < s0 or self._cum[i] > s1:
+                continue
+            (ax, ay), (bx, by) = self.path[i], self.path[i + 1]
+            ex, ey = bx - ax, by - ay
+            L2 = ex * ex + ey * ey
+            u = 0.0 if L2 < 1e-12 else max(0.0, min(1.0, ((px - ax) * ex + (py - ay) * ey) / L2))
+            d = math.hypot(ax + u * ex - px, ay + u * ey - py)
+            if d < best_d:
+                best_d, best_s = d, self._cum[i] + u * math.sqrt(L2)
+        return best_s, best_d
 
     _EVADE_ANGLES = (-math.pi / 2, math.pi / 2, -2.6, 2.6, math.pi)
 

@@ -102,7 +102,7 @@ def test_followers_crossing_aisles_arrive_without_contact(warehouse, planner, wa
 def test_without_avoidance_the_same_crossing_collides(warehouse, planner, walls):
     """The avoidance test above can fail: with avoidance off the head-on pair does collide."""
     w = World(warehouse, dt=0.1, substeps=5)
-    fs = {"a": make(w, planner, walls, "a", (10.0, 7.0), (30.0, 7.0), avoid=False, lane_offset=0.0),
-          "b": make(w, planner, walls, "b", (30.0, 7.0), (10.0, 7.0), avoid=False, lane_offset=0.0)}
+    fs = {"a": make(w, planner, walls, "a", (10.0, 7.0), (30.0, 7.0), avoid=False, lane_offset=0.0, safety=False),
+          "b": make(w, planner, walls, "b", (30.0, 7.0), (10.0, 7.0), avoid=False, lane_offset=0.0, safety=False)}
     drive_until_done(w, fs, 40.0)
     assert w.counts["robot-robot"] >= 1
