@@ -10,6 +10,7 @@ unknown kinds, wrong versions and wrong primitive types are all reported.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 import typing
 from typing import Any, TypeVar
@@ -65,65 +66,113 @@ _PRIMS = {int: (int,), float: (int, float), str: (str,), bool: (bool,), bytes: (
 
 
 def _check(value: Any, tp: Any, where: str) -> Any:
-    """Check primitives and containers against an annotation; coerce ints to floats and lists to tuples."""
+    """Check `value` against the annotation `tp`; coerce ints to floats and lists to tuples."""
+    return _checker(tp)(value, where)
+
+
+@functools.lru_cache(maxsize=None)
+def _checker(tp: Any):
+    """A validating converter for one annotation, built once per type (decoding is on hot paths)."""
     origin = typing.get_origin(tp)
     if tp is Any or tp is object:
-        return value
+        return lambda v, where: v
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _check(value, a, where)
-            except WireError as e:
-                errors.append(str(e))
-        raise WireError(errors[0] if errors else f"{where}: unexpected {value!r}")
+        optional = type(None) in args
+        subs = [_checker(a) for a in args if a is not type(None)]
+
+        def union(v, where):
+            if v is None and optional:
+                return None
+            first = None
+            for sub in subs:
+                try:
+                    return sub(v, where)
+                except WireError as e:
+                    first = first or e
+            raise first or WireError(f"{where}: unexpected {v!r}")
+        return union
     if tp in _PRIMS:
-        if isinstance(value, bool) and tp is not bool:
-            raise WireError(f"{where}: expected {tp.__name__}, got bool")
-        if not isinstance(value, _PRIMS[tp]):
-            raise WireError(f"{where}: expected {tp.__name__}, got {type(value).__name__}")
-        return float(value) if tp is float else value
+        ok, name, is_float = _PRIMS[tp], tp.__name__, tp is float
+
+        def prim(v, where):
+            if isinstance(v, bool) and tp is not bool or not isinstance(v, ok):
+                raise WireError(f"{where}: expected {name}, got {type(v).__name__}")
+            return float(v) if is_float else v
+        return prim
     if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise WireError(f"{where}: expected a list, got {type(value).__name__}")
         args = typing.get_args(tp)
         if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise WireError(f"{where}: expected {len(args)} items, got {len(value)}")
-            return tuple(_check(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+            subs = [_checker(a) for a in args]
+            n = len(subs)
+
+            def fixed(v, where):
+                if not isinstance(v, (list, tuple)):
+                    raise WireError(f"{where}: expected a list, got {type(v).__name__}")
+                if len(v) != n:
+                    raise WireError(f"{where}: expected {n} items, got {len(v)}")
+                return tuple(sub(x, where) for sub, x in zip(subs, v))
+            return fixed
         inner = args[0] if args else Any
-        out = [_check(v, inner, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(out) if origin is tuple else out
+        make = tuple if origin is tuple else list
+        if inner is float:  # the bulk of cost rows: one pass, no call per item
+            def floats(v, where):
+                if not isinstance(v, (list, tuple)):
+                    raise WireError(f"{where}: expected a list, got {type(v).__name__}")
+                if all(type(x) is float for x in v):
+                    return make(v)
+                for x in v:
+                    if isinstance(x, bool) or not isinstance(x, (int, float)):
+                        raise WireError(f"{where}: expected numbers, got {type(x).__name__}")
+                return make(float(x) for x in v)
+            return floats
+        sub = _checker(inner)
+
+        def seq(v, where):
+            if not isinstance(v, (list, tuple)):
+                raise WireError(f"{where}: expected a list, got {type(v).__name__}")
+            return make(sub(x, where) for x in v)
+        return seq
     if origin is dict:
-        if not isinstance(value, dict):
-            raise WireError(f"{where}: expected a map, got {type(value).__name__}")
         kt, vt = (typing.get_args(tp) + (Any, Any))[:2]
-        return {_check(k, kt, f"{where} key"): _check(v, vt, f"{where}[{k!r}]") for k, v in value.items()}
+        kc, vc = _checker(kt), _checker(vt)
+
+        def mapping(v, where):
+            if not isinstance(v, dict):
+                raise WireError(f"{where}: expected a map, got {type(v).__name__}")
+            return {kc(k, where): vc(x, where) for k, x in v.items()}
+        return mapping
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise WireError(f"{where}: expected a map, got {type(value).__name__}")
-        return _build(tp, value, where)
+        def nested(v, where):
+            if not isinstance(v, dict):
+                raise WireError(f"{where}: expected a map, got {type(v).__name__}")
+            return _build(tp, v, where)
+        return nested
     if isinstance(tp, type) and hasattr(tp, "__members__"):  # Enum
-        try:
-            return tp(value)
-        except ValueError:
-            raise WireError(f"{where}: {value!r} is not one of {[m.value for m in tp]}") from None
-    return value
+        def enum(v, where):
+            try:
+                return tp(v)
+            except ValueError:
+                raise WireError(f"{where}: {v!r} is not one of {[m.value for m in tp]}") from None
+        return enum
+    return lambda v, where: v
+
+
+@functools.lru_cache(maxsize=None)
+def _fields(cls) -> tuple:
+    hints = typing.get_type_hints(cls)
+    return tuple((f.name, _checker(hints.get(f.name, Any)),
+                  f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+                 for f in dataclasses.fields(cls))
 
 
 def _build(cls, body: dict, where: str):
-    hints = typing.get_type_hints(cls)
     kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name in body:
-            kwargs[f.name] = _check(body[f.name], hints.get(f.name, Any), f"{where}.{f.name}")
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise WireError(f"{where}: missing field {f.name!r}")
+    for name, check, required in _fields(cls):
+        if name in body:
+            kwargs[name] = check(body[name], where + "." + name)
+        elif required:
+            raise WireError(f"{where}: missing field {name!r}")
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
