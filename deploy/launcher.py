@@ -500,7 +500,7 @@ class Launcher:
                 self._drawn = 0
                 self.say(f"{c.name} (pid {c.pid}) exited with {c.proc.returncode}")
 
-    def run(self, stop, duration: float | None, json_status: Path | None) -> int:
+    def run(self, stop, duration: float | None, json_status: Path | None, until_done: bool = False) -> int:
         rc = 0
         try:
             if not self.start_all(stop):
@@ -529,9 +529,13 @@ class Launcher:
                 if duration is not None and now - t_start >= duration:
                     break
                 self.check_children(reported)
-                if time.monotonic() - last_view >= self.view_every:
+                if time.monotonic() - last_view >= self.view_every or until_done and not pending:
                     last_view = time.monotonic()
-                    self.view(self.status())
+                    st = self.status()
+                    self.view(st)
+                    if until_done and not pending and st is not None and self._all_ended(st):
+                        self.say(f"t={self.clock.now():8.2f} every scripted task has ended")
+                        break
                 wait = 0.5 if self.tty else 0.25
                 if pending:
                     speed = self.clock.speed if self.clock.speed > 0 else 1.0
@@ -554,6 +558,14 @@ class Launcher:
             self.stop_all()
         return rc
 
+    def _all_ended(self, st) -> bool:
+        """Every submitted task is delivered, late, failed or rejected (rejected at submission counts)."""
+        ended = {"delivered", "late", "failed", "rejected"}
+        for _, rep in self.submitted:
+            if rep.accepted and (st.tasks or {}).get(rep.task, {}).get("state") not in ended:
+                return False
+        return True
+
     def stop_all(self) -> None:
         if self.session is not None:
             self._decl.clear()
@@ -572,6 +584,9 @@ def parse_args(argv):
     ap.add_argument("config", help="fleet TOML (see deploy/configs/fleet.toml)")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many world seconds")
     ap.add_argument("--json-status", type=Path, default=None, help="write the final coordinator status here")
+    ap.add_argument("--until-done", action="store_true",
+                    help="stop once every scripted task has ended (delivered, late, failed or rejected); "
+                         "--duration stays the upper bound")
     ap.add_argument("--router", default=None, help="override the config's router endpoint")
     ap.add_argument("--ns", default=None, help="override the config's namespace")
     ap.add_argument("--world-speed", default=None, help="override the config's world speed (number or max)")
@@ -602,7 +617,7 @@ def run(a) -> int:
         return 0
     stop = StopFlag()
     duration = a.duration if a.duration is not None else cfg.duration
-    return Launcher(cfg, view_every=a.view_every, echo=a.echo).run(stop, duration, a.json_status)
+    return Launcher(cfg, view_every=a.view_every, echo=a.echo).run(stop, duration, a.json_status, a.until_done)
 
 
 def main(argv=None) -> int:

@@ -222,13 +222,14 @@ def test_jitfleet_up_runs_the_scripted_fleet_and_writes_the_final_status(tmp_pat
     src = src.replace('ns = "demo"', f'ns = "up{free_port()}"').replace('map = "warehouse.yaml"', "")
     path = _config(tmp_path, src)
     out = tmp_path / "status.json"
-    up = Child("up", [sys.executable, "-m", "deploy.cli", "up", path, "--duration", "135",
+    up = Child("up", [sys.executable, "-m", "deploy.cli", "up", path, "--duration", "300", "--until-done",
                       "--json-status", str(out), "--view-every", "1"])
     try:
         for name in ("router", "world", "coordinator", "agent-r1", "agent-c2"):
             line = up.wait_for(lambda ln, n=name: ln.startswith(f"started {n} "), 60)
             assert "pid" in line
         up.wait_for(lambda ln: ln.startswith("fleet up:"), 30)
+        up.wait_for(lambda ln: "every scripted task has ended" in ln, 120)
         assert up.proc.wait(60) == 0, up.lines[-20:]
     finally:
         up.stop()
