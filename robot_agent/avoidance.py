@@ -303,24 +303,33 @@ def brake_speed(gap: float, decel: float, lag: float) -> float:
 
 
 def safety_filter(pos, vel, radius: float, cmd, max_speed: float, max_accel: float, neighbours=(),
-                  walls: WallField | None = None, *, lag: float = 0.1, brake: float = 0.75,
-                  margin: float = 0.05, wall_margin: float = 0.02, share: float = 0.5,
+                  walls: WallField | None = None, *, dt: float = 0.1, lag: float | None = None,
+                  brake: float = 0.75, margin: float = 0.05, wall_margin: float = 0.05, share: float = 0.5,
                   sense_range: float = 3.0):
-    """The velocity closest to `cmd` whose component toward every neighbour and every nearby wall is slow
-    enough to stop in time (the last, hard layer: it may stop the robot, it never drives it into contact).
+    """The command closest to `cmd` after which the robot's velocity toward every neighbour and every
+    nearby wall is slow enough to stop in time (the last, hard layer: it may stop the robot, it never
+    drives it into contact).
 
     Toward a neighbour j at gap g (centre distance - radii - margin) the allowed closing speed u satisfies
     u * lag + u^2 / (2 b) <= share * g + (j's stopping distance if j moves away), with b = brake * max_accel:
-    both robots of a pair applying it with share 1/2 stop within g. Toward a wall (nearest point of each
-    blocked rectangle within reach) the share is 1. A half-plane each, solved with the ORCA LP; v = 0
-    satisfies all of them, so the problem is always feasible. Distances between circles moving straight
-    are convex in time, so constraining the radial component is conservative.
+    both robots of a pair applying it with share 1/2 stop within g. Toward a wall (the nearest point of each
+    blocked rectangle within reach) the share is 1. Distances between circles moving straight are convex in
+    time, so constraining the radial component is conservative.
+
+    The constraints are put on the velocity the robot will actually have after one control period `dt`:
+    the body follows a command with at most max_accel, along the difference between command and velocity,
+    so a command that satisfies the constraints can still be reached along a path that breaks them (turning
+    away from a neighbour while drifting into a wall). If that happens the command is chosen within the
+    reachable disc |v' - v| <= max_accel * dt (an LP, the ORCA one), so the body gets there within the
+    period; if even that is infeasible (it is already too fast toward something), the one that violates
+    the constraints least, i.e. the hardest braking.
     """
+    lag = dt if lag is None else lag
     x, y = pos
-    cx, cy = cmd
+    vx, vy = float(vel[0]), float(vel[1])
+    cx, cy = float(cmd[0]), float(cmd[1])
     b = brake * max_accel
-    lines = []
-    violated = False
+    cons = []
     for nb in neighbours:
         rx, ry = nb.x - x, nb.y - y
         d = math.hypot(rx, ry)
@@ -331,22 +340,30 @@ def safety_filter(pos, vel, radius: float, cmd, max_speed: float, max_accel: flo
         away = nb.vx * nx + nb.vy * ny
         if away > 0.0:
             budget += away * away / (2.0 * max_accel)
-        u = brake_speed(budget, b, lag)
-        lines.append((nx * u, ny * u, -ny, nx))
-        if cx * nx + cy * ny > u + 1e-9:
-            violated = True
+        cons.append((nx, ny, brake_speed(budget, b, lag)))
     if walls is not None:
         reach = radius + wall_margin + max_speed * lag + max_speed * max_speed / (2.0 * b) + 0.05
         for d, nx, ny in walls.near(x, y, reach):
-            if d <= 0.0:
-                continue
-            u = brake_speed(d - radius - wall_margin, b, lag)
-            lines.append((nx * u, ny * u, -ny, nx))
-            if cx * nx + cy * ny > u + 1e-9:
-                violated = True
-    if not violated:
+            if d > 0.0:
+                cons.append((nx, ny, brake_speed(d - radius - wall_margin, b, lag)))
+    if not cons:
         return (cx, cy)
-    k, res = _lp2(lines, max_speed, (cx, cy), False)
-    if k < len(lines):  # numerically infeasible (cannot happen with exact arithmetic): stop
-        return (0.0, 0.0)
-    return res
+    # the velocity the body reaches within dt under this command
+    dvx, dvy = cx - vx, cy - vy
+    R = max_accel * dt
+    dn = math.hypot(dvx, dvy)
+    k = 1.0 if dn <= R else R / dn
+    ex, ey = vx + dvx * k, vy + dvy * k
+    if all(ex * nx + ey * ny <= u + 1e-9 for nx, ny, u in cons) and \
+            all(cx * nx + cy * ny <= u + 1e-9 for nx, ny, u in cons):
+        return (cx, cy)
+    # LP in w = v' - v over the reachable disc: (v + w) . n <= u
+    lines = [(nx * (u - vx * nx - vy * ny), ny * (u - vx * nx - vy * ny), -ny, nx) for nx, ny, u in cons]
+    kk, w = _lp2(lines, R, (dvx, dvy), False)
+    if kk < len(lines):
+        w = _lp3(lines, 0, kk, R, w)
+    ox, oy = vx + w[0], vy + w[1]
+    on = math.hypot(ox, oy)
+    if on > max_speed:
+        ox, oy = ox / on * max_speed, oy / on * max_speed
+    return (ox, oy)

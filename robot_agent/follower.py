@@ -206,7 +206,7 @@ class Follower:
         v = self._command(pose, velocity, neighbours, t)
         if self.safety and (v[0] or v[1]):
             v = safety_filter(pose, velocity, self.radius, v, self.max_speed, self.max_accel, neighbours,
-                              self.walls, lag=self.safety_lag, brake=self.safety_brake,
+                              self.walls, dt=self.dt, lag=self.safety_lag, brake=self.safety_brake,
                               margin=self.safety_margin)
         return v
 

@@ -1,7 +1,8 @@
 """sim2d benchmark: world speed and just-in-time driving, pure (no Zenoh).
 
-    .venv/bin/python -m tests.bench.bench_world            # markdown table on stdout
-    .venv/bin/python -m tests.bench.bench_world --quick    # shorter runs (a smoke check)
+    .venv/bin/python -m tests.bench.bench_world                  # markdown section on stdout, seeds 1-5
+    .venv/bin/python -m tests.bench.bench_world --quick          # shorter runs (a smoke check)
+    .venv/bin/python -m tests.bench.bench_world --seeds 6,7,8 --plan-factor 0.6 --no-speed
 
 1. Simulated seconds per wall second with 1, 10 and 50 robots on the bundled map: the pure World and the
    Follower (pure pursuit + ORCA) driving random station-to-station legs, one command per robot per
@@ -187,35 +188,79 @@ def run_stream(n_robots: int, sim_s: float, seed: int = 1) -> Result:
     return res
 
 
+def _pct(a: int, b: int) -> str:
+    return f"{100.0 * a / b:.1f} %" if b else "-"
+
+
 def main(argv=None) -> int:
+    """Print the benchmark as a markdown section; 0 if the targets are met, else 1."""
+    global PLAN_FACTOR
     ap = argparse.ArgumentParser(prog="bench_world", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short runs (smoke check)")
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", default="1,2,3,4,5", help="comma-separated seeds of the task stream (1,2,3,4,5)")
+    ap.add_argument("--seed", type=int, help="one seed only (same as --seeds N)")
+    ap.add_argument("--plan-factor", type=float, default=PLAN_FACTOR,
+                    help=f"planning speed as a share of the maximum ({PLAN_FACTOR})")
+    ap.add_argument("--no-speed", action="store_true", help="skip the 1/10/50-robot speed table")
     args = ap.parse_args(argv)
+    seeds = [args.seed] if args.seed is not None else [int(x) for x in args.seeds.split(",") if x.strip()]
+    PLAN_FACTOR = args.plan_factor
     speed_s = 20.0 if args.quick else 120.0
     stream_s = 60.0 if args.quick else 600.0
-    print("| robots | simulated s | wall s | simulated s / wall s |")
-    print("|---:|---:|---:|---:|")
-    for n in (1, 10, 50):
-        r = run_stream(n, speed_s, seed=args.seed)
-        print(f"| {n} | {r.sim_s:.0f} | {r.wall_s:.2f} | {r.rate:.0f}x |")
-    sys.stdout.flush()
-    r = run_stream(20, stream_s, seed=args.seed)
-    share = 100.0 * r.on_time / r.deliveries if r.deliveries else 0.0
+    t_all = time.perf_counter()
+    print("## sim2d: world speed, on-time delivery and contacts (tests/bench/bench_world.py)")
     print()
-    print("| task stream | robots | simulated s | wall s | sim/wall | deliveries | on time | robot-robot contacts | robot-wall contacts |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    print(f"| random, seed {args.seed} | 20 | {r.sim_s:.0f} | {r.wall_s:.1f} | {r.rate:.0f}x | {r.deliveries} | "
-          f"{r.on_time} ({share:.1f} %) | {r.rr} | {r.rw} |")
-    if r.late:
-        print(f"\nlate deliveries (robot, tD): {r.late[:10]}{' ...' if len(r.late) > 10 else ''}")
-    ok = share >= 99.5 and r.rr == 0 and r.rate >= 20
-    print(f"\ntargets (>= 99.5 % on time, 0 robot-robot contacts, >= 20x with 20 robots): {'met' if ok else 'NOT met'}")
+    print(f"Pure world (no Zenoh), r = {RADIUS} m, V = {VMAX} m/s, a = {AMAX} m/s², control {1 / DT:.0f} Hz "
+          f"with {SUBSTEPS} sub-steps; follower = pure pursuit over the corridor-centred path + ORCA + "
+          "detour around standing robots + braking-distance safety filter.")
+    if not args.no_speed:
+        print()
+        print("| robots | simulated s | wall s | simulated s / wall s |")
+        print("|---:|---:|---:|---:|")
+        for n in (1, 10, 50):
+            r = run_stream(n, speed_s, seed=seeds[0] if seeds else 1)
+            print(f"| {n} | {r.sim_s:.0f} | {r.wall_s:.2f} | {r.rate:.0f}x |")
+        sys.stdout.flush()
+    print()
+    print(f"Random task stream, 20 robots, {stream_s:.0f} simulated s per seed, planning speed "
+          f"{PLAN_FACTOR:g}·V; on time = arrived before tD and delivered within {ON_TIME_WINDOW} s of it.")
+    print()
+    print("| seed | wall s | sim/wall | deliveries | on time | robot-robot contacts | robot-wall contacts | "
+          "stuck at the end |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    tot = Result(20, 0.0, 0.0)
+    per_seed_ok = True
+    late_all = []
+    for seed in seeds:
+        r = run_stream(20, stream_s, seed=seed)
+        print(f"| {seed} | {r.wall_s:.1f} | {r.rate:.0f}x | {r.deliveries} | {r.on_time} "
+              f"({_pct(r.on_time, r.deliveries)}) | {r.rr} | {r.rw} | {r.stuck} |")
+        sys.stdout.flush()
+        tot.sim_s += r.sim_s
+        tot.wall_s += r.wall_s
+        tot.deliveries += r.deliveries
+        tot.on_time += r.on_time
+        tot.rr += r.rr
+        tot.rw += r.rw
+        tot.stuck += r.stuck
+        late_all += [(seed, *x) for x in r.late]
+        if r.deliveries and 100.0 * r.on_time / r.deliveries < 99.5:
+            per_seed_ok = False
+    print(f"| **all {len(seeds)}** | {tot.wall_s:.1f} | {tot.rate:.0f}x | {tot.deliveries} | {tot.on_time} "
+          f"({_pct(tot.on_time, tot.deliveries)}) | {tot.rr} | {tot.rw} | {tot.stuck} |")
+    if late_all:
+        shown = [(sd, rid, round(tD, 1), None if arr is None else round(arr, 1)) for sd, rid, tD, arr, _ in late_all]
+        print(f"\nlate (seed, robot, tD, arrived): {shown[:10]}{' ...' if len(shown) > 10 else ''}")
+    share = 100.0 * tot.on_time / tot.deliveries if tot.deliveries else 0.0
+    ok = share >= 99.5 and tot.rr == 0 and tot.rate >= 20
+    print(f"\nTargets (>= 99.5 % on time over all seeds, 0 robot-robot contacts, >= 20x with 20 robots): "
+          f"{'met' if ok else 'NOT met'}; >= 99.5 % on every single seed: {'yes' if per_seed_ok else 'no'}. "
+          f"({time.perf_counter() - t_all:.0f} s wall in all)")
     return 0 if ok else 1
 
 
 def run(report=None) -> int:
-    """Entry point for a bench runner: `report` is ignored, the table goes to stdout."""
+    """Entry point for a bench runner: `report` is ignored, the section goes to stdout."""
     return main([])
 
 
