@@ -8,6 +8,7 @@ import io
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -47,7 +48,7 @@ def _plots_ok(rep: dict, run_dir: Path) -> None:
             im.verify()
         with Image.open(p) as im:
             assert im.format == "PNG" and im.size[0] > 400 and im.size[1] > 200
-            assert len(set(im.convert("L").getdata())) > 8, f"{name} is blank"
+            assert len(np.unique(np.asarray(im.convert("L")))) > 8, f"{name} is blank"
     assert set(rep["files"]) >= {"report", "map", "active", "ruf"}
 
 
