@@ -33,11 +33,11 @@ from shared.plan import Plan, RejectCode, Rejection
 from shared.verify import PlanRejected, verify
 
 METHODS = ("lexicographic", "dream", "milp")
-SPARSE_ABOVE = 300  # tasks in one class solve above which candidate edges are pruned
+SPARSE_ABOVE = 1000  # tasks in one class solve above which candidate edges are pruned
 LAGRANGIAN = True
 LAGRANGE_ITERS = 12  # subgradient iterations of the Lagrangian labelling
 SEARCH_BUDGET = 400  # class solves the heterogeneous label search may spend
-HORIZON_ABOVE = 3000  # sparse class solves above this many tasks use the rolling horizon
+HORIZON_ABOVE = 1500  # sparse class solves above this many tasks use the rolling horizon
 HORIZON_BLOCK = 1000  # tasks per window of the rolling horizon (sparse, time-sorted problems)
 HORIZON_OVERLAP = 0  # tasks at the end of a window re-solved by the next one
 SWAP_WINDOW = 6  # swap partners tried per task, nearest in delivery time
@@ -74,11 +74,14 @@ def _take(sub, idx: np.ndarray):
 
 
 def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
-                candidates: int | None = None, order: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+                candidates: int | None = None, order: np.ndarray | None = None,
+                col_costs: bool = False):
     """Assign each column (task) one predecessor row: a robot (rows 0..R-1) or a task (rows R..R+M-1).
 
     `first` is [R, M], `sub` is [M, M] dense or a sparse matrix of feasible entries only. Returns
-    pred[M] (row index, or -1 = rejected) and the distance of the used entries.
+    pred[M] (row index, or -1 = rejected) and the distance of the used entries (and, with
+    col_costs=True, each column's used distance, 0 for rejected ones). A sparse `sub` is solved by
+    sparse matching; a dense one by scipy's dense LSA up to SPARSE_ABOVE tasks, pruned above.
 
     Rejecting task k is modelled as k being its own predecessor (row R+k, column k) at a cost larger
     than any set of feasible entries. That uses up k's row, so no chain can hang off a rejected task,
@@ -89,10 +92,11 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     R, M = first.shape
     if M == 0:
         return np.zeros(0, dtype=np.int64), 0.0
-    if sp.issparse(sub) and M > HORIZON_ABOVE:
+    sparse_in = sp.issparse(sub)
+    if sparse_in and M > HORIZON_ABOVE and not col_costs:
         return solve_class_horizon(first, sub, kappa, robot_weight)
     fv = _valid(first, kappa)
-    if sp.issparse(sub):
+    if sparse_in:
         sub = sp.coo_array(sub)
         keep = sub.row != sub.col
         sr, sc, sd = sub.row[keep], sub.col[keep], sub.data[keep]
@@ -117,7 +121,7 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     r = np.concatenate([fr, R + sr, R + diag])
     c = np.concatenate([fc, sc, diag])
     d = np.concatenate([fd + w[fr], sd, np.full(M, reject)])
-    if M <= SPARSE_ABOVE:
+    if M <= SPARSE_ABOVE and not sparse_in:
         C = np.full((R + M, M), np.inf)
         C[r, c] = d
         rows, cols = linear_sum_assignment(C)
@@ -131,7 +135,14 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     own = rows == R + cols
     pred[cols[own]] = -1
     ok = ~own
-    dist = float(used[ok].sum() - w[rows[ok & (rows < R)]].sum())
+    cost = np.where(ok, used, 0.0)
+    robot = ok & (rows < R)
+    cost[robot] -= w[rows[robot]]
+    dist = float(cost.sum())
+    if col_costs:
+        per_col = np.zeros(M)
+        per_col[cols] = cost
+        return pred, dist, per_col
     return pred, dist
 
 
@@ -171,7 +182,7 @@ def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.n
         f = np.vstack([first[np.ix_(robots, cols)], np.where(np.isfinite(ends), ends, kappa)])
         w = np.concatenate([np.asarray(robot_weight, dtype=float)[robots], np.zeros(len(rows_k))])
         inner = local_sub.tocsr()[len(rows_k):]
-        bp, _ = solve_class(f, inner, kappa, w)
+        bp, _, bcost = solve_class(f, inner, kappa, w, col_costs=True)
         nr = len(robots)
         for jj, p in enumerate(bp):
             j = j0 + jj
@@ -179,7 +190,7 @@ def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.n
                 break
             if p < 0:
                 continue
-            dist += float(f[p, jj]) if p < nr + len(rows_k) else float(inner[p - nr - len(rows_k), jj])
+            dist += float(bcost[jj])
             if p < nr:
                 pred[j] = robots[p]
                 robot_free[robots[p]] = False

@@ -131,7 +131,7 @@ class Problem:
         return np.array([r.mode == Mode.REST for r in self.robots], dtype=bool)
 
 
-DENSE_LIMIT = 2500  # above this many tasks, subsequent costs are sparse candidates (rolling horizon)
+DENSE_LIMIT = 300  # above this many tasks, subsequent costs are sparse candidates (rolling horizon)
 
 
 def build_problem(robots: list[Robot], tasks: list[Task], now: float = 0.0,

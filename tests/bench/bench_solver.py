@@ -19,8 +19,8 @@ import time
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from coordinator.solver import literal_orphans, solve
-from shared.costs import KAPPA, build_problem
+from coordinator.solver import HORIZON_ABOVE, HORIZON_BLOCK, literal_orphans, solve
+from shared.costs import DENSE_LIMIT, build_problem
 from shared.generate import heterogeneous, random_tasks
 from shared.maps import OccupancyMap
 from shared.model import Robot
@@ -40,6 +40,7 @@ def one_class(M: int, seed: int = 1):
 
 def dense_lsa(problem):
     """The paper's formulation as one dense rectangular LSA, with the same lexicographic weights."""
+    t0 = time.perf_counter()  # timed like jitfleet's solve: from the matrices to the assignment
     first, sub, kappa = problem.first, problem.subsequent[0], problem.kappa
     R, M = first.shape
     fv = np.isfinite(first) & (first < kappa)
@@ -51,7 +52,6 @@ def dense_lsa(problem):
     C[:R][fv] = (first + bound)[fv]
     C[R:][sv] = sub[sv]
     C[R + np.arange(M), np.arange(M)] = reject
-    t0 = time.perf_counter()
     rows, cols = linear_sum_assignment(C)
     ms = (time.perf_counter() - t0) * 1e3
     used = C[rows, cols]
@@ -71,24 +71,31 @@ def timed(fn, repeat):
 
 
 def table_scaling(sizes, dense_max: int, log) -> list[str]:
-    lines = ["| tasks | paper i7-8700 (ms) | jitfleet solve (ms) | dense scipy LSA (ms) | speed-up | robots jitfleet / dense | rejected | cost gap vs dense | method |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    lines = ["| tasks | paper i7-8700 (ms) | jitfleet build (ms) | jitfleet solve (ms) | dense build (ms) | dense scipy LSA (ms) | solve speed-up | robots jitfleet / dense | rejected | cost gap vs dense | jitfleet method |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for M in sizes:
         log(f"  one class, {M} tasks ...")
         robots, tasks = one_class(M)
-        problem = build_problem(robots, tasks, 0.0)
+        t0 = time.perf_counter()
+        problem = build_problem(robots, tasks, 0.0)  # jitfleet's own choice: dense, or sparse candidates
+        build_ms = (time.perf_counter() - t0) * 1e3
         repeat = 5 if M <= 500 else 1
-        runs = [solve(problem, check=False) for _ in range(repeat)]
-        ms = statistics.median(p.solve_ms for p in runs)
+        ms = statistics.median(solve(problem, check=False).solve_ms for _ in range(repeat))
         plan = solve(problem)  # and once verified, as the coordinator does
-        how = "dense LSA" if M <= 300 else ("sparse candidates" if M <= 3000 else "rolling horizon")
+        how = ("dense LSA" if M <= DENSE_LIMIT else "sparse candidates" if M <= HORIZON_ABOVE
+               else f"rolling horizon ({HORIZON_BLOCK}-task windows)")
         if M <= dense_max:
-            (dms, drob, drej, ddist), _ = timed(lambda: dense_lsa(problem), 1 if M > 500 else 3)
+            t0 = time.perf_counter()
+            dense = build_problem(robots, tasks, 0.0, sparse=False)
+            dbuild = (time.perf_counter() - t0) * 1e3
+            (dms, drob, drej, ddist), _ = timed(lambda: dense_lsa(dense), 1 if M > 500 else 3)
+            dms = statistics.median(dense_lsa(dense)[0] for _ in range(repeat))
             gap = (plan.total_distance / ddist - 1) * 100 if ddist else 0.0
-            lines.append(f"| {M} | {PAPER_MS.get(M, '')} | {ms:.2f} | {dms:.2f} | {dms / ms:.1f}x | "
-                         f"{plan.robots_used} / {drob} | {len(plan.rejected)} / {drej} | {gap:+.3f} % | {how} |")
+            lines.append(f"| {M} | {PAPER_MS.get(M, '')} | {build_ms:.1f} | {ms:.2f} | {dbuild:.1f} | {dms:.2f} | "
+                         f"{dms / ms:.1f}x | {plan.robots_used} / {drob} | {len(plan.rejected)} / {drej} | "
+                         f"{gap:+.3f} % | {how} |")
         else:
-            lines.append(f"| {M} | | {ms:.2f} | not run (dense matrix too large for this run) | | "
+            lines.append(f"| {M} | | {build_ms:.1f} | {ms:.2f} | - | not run ({M}x{M} dense matrices) | | "
                          f"{plan.robots_used} / - | {len(plan.rejected)} / - | - | {how} |")
     return lines
 

@@ -181,10 +181,10 @@ def test_large_instances_go_sparse_and_stay_verified():
 
     rng = np.random.default_rng(5)
     robots = [Robot(f"R{i}", (float(x), float(y)), 1.0) for i, (x, y) in enumerate(rng.uniform(0, 40, (40, 2)))]
-    tasks = random_tasks(3500, rng, rate=0.5)
+    tasks = random_tasks(2000, rng, rate=0.5)
     problem = build_problem(robots, tasks, 0.0)
     assert sp.issparse(problem.subsequent[0])
-    plan = solve(problem)  # rolling horizon above 3000 tasks; verified inside solve()
+    plan = solve(problem)  # rolling horizon above 1500 tasks; verified inside solve()
     assert not plan.rejected and plan.robots_used <= 40
 
 
