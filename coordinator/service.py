@@ -56,6 +56,7 @@ class Config:
     submit_timeout: float = 4.0
     grace: float = 3.0
     log_level: str = "INFO"
+    overdue_grace: float = 10.0
 
 
 def parse_args(argv) -> Config:
@@ -83,14 +84,19 @@ def parse_args(argv) -> Config:
                     help="wall seconds a submission may wait for its plan before it is answered 'busy'")
     ap.add_argument("--grace", type=float, default=3.0,
                     help="wall seconds after start before robots holding reloaded tasks count as failed")
+    ap.add_argument("--overdue-grace", type=float, default=10.0,
+                    help="fleet seconds after delivery time + tolerance before an accepted task without a "
+                         "delivery report is marked failed (default 10)")
     ap.add_argument("--log-level", default="INFO", help="logging level on stderr (default INFO)")
     a = ap.parse_args(argv)
     if a.speed_factor <= 0 or a.speed_factor > 1.0:
         ap.error(f"--speed-factor must be in (0, 1], got {a.speed_factor}")
     if a.row_deadline <= 0:
         ap.error(f"--row-deadline must be > 0, got {a.row_deadline}")
+    if a.overdue_grace < 0:
+        ap.error(f"--overdue-grace must be >= 0, got {a.overdue_grace}")
     return Config(a.connect, a.ns, a.map, a.method, a.speed_factor, a.row_deadline, a.ledger, a.world,
-                  a.tolerance, a.submit_timeout, a.grace, a.log_level)
+                  a.tolerance, a.submit_timeout, a.grace, a.log_level, a.overdue_grace)
 
 
 # --- what the callbacks enqueue -------------------------------------------------------------------
@@ -142,6 +148,7 @@ class Service:
         self.started_wall = time.monotonic()
         self.reconciled = False
         self._hello_wall = 0.0
+        self._overdue_wall = 0.0
         self._decl: list = []
 
     # callbacks (Zenoh threads): enqueue only
@@ -321,6 +328,9 @@ class Service:
         if not self.reconciled and wall - self.started_wall > self.cfg.grace:
             self.reconciled = True
             st.reconcile_absent(self.now())
+        if self.clock.synced() and wall - self._overdue_wall >= 0.2:
+            self._overdue_wall = wall
+            st.check_overdue(self.now())
         if st.wants_round() and self.clock.synced():
             rnd = st.begin_round(self.now(), wall, self.clock.speed)
             self.pub_request.put(encode(rnd.request))
@@ -423,7 +433,8 @@ def run(cfg: Config) -> int:
     # Plan ids only grow, across restarts too (agents ignore older ones): above the ledger's and the clock's.
     first_id = max(int(ledger.get_meta("last_plan_id", "0")) + 1, int(time.time() * 1000))
     state = CoordinatorState(omap, method=cfg.method, speed_factor=cfg.speed_factor, row_deadline=cfg.row_deadline,
-                             tolerance=cfg.tolerance, first_plan_id=first_id, submit_timeout=cfg.submit_timeout)
+                             tolerance=cfg.tolerance, first_plan_id=first_id, submit_timeout=cfg.submit_timeout,
+                             overdue_grace=cfg.overdue_grace)
     state.restore(recs)
     clock = WorldClock() if cfg.world else WallClock(start=time.time())
 

@@ -65,6 +65,7 @@ class Trigger(str, Enum):
     RETRY = "retry"
     STALE_PLAN = "stale_plan"
     STARTUP = "startup"
+    OVERDUE = "overdue"
 
 
 @dataclass(slots=True)
@@ -100,6 +101,11 @@ class RobotRec:
     loaded: str | None = None  # task whose item is on board
     chain: list[str] = field(default_factory=list)  # planned, uncommitted tasks in order
     failed_reason: str = ""
+    busy_until: float = -float("inf")  # fleet time the unloading of its last delivered task ends
+
+    def active_at(self, t: float) -> bool:
+        """Counted active (RUF): from its first task's start until its last task's unloading ends."""
+        return self.live and self.mode != Mode.FAILED and (self.committed is not None or t < self.busy_until)
 
     @property
     def candidate(self) -> bool:
@@ -125,6 +131,7 @@ class Pending:
     task: Task
     token: Any  # opaque to the state machine: the service's handle for the reply
     wall: float  # when it arrived
+    retries: int = 0  # rounds that could not decide it because candidate agents were missing
 
 
 @dataclass(slots=True)
@@ -154,6 +161,7 @@ class RoundResult:
     solve_ms: float = 0.0
     local_rows: int = 0  # rows the coordinator computed itself
     error: str = ""
+    deferred: list[str] = field(default_factory=list)  # submissions kept for the next round (agents missing)
 
 
 class Utilisation:
@@ -195,7 +203,7 @@ class CoordinatorState:
     def __init__(self, omap: OccupancyMap | None = None, *, method: str = "lexicographic",
                  speed_factor: float = 0.8, row_deadline: float = 0.5, tolerance: float = 1.0,
                  first_plan_id: int = 1, initial_delay: float | None = None, ewma_alpha: float = 0.3,
-                 submit_timeout: float = 4.0, retry_limit: int = 3) -> None:
+                 submit_timeout: float = 4.0, retry_limit: int = 3, overdue_grace: float = 10.0) -> None:
         self.map = omap
         self.map_version = omap.version if omap is not None else 0
         self._base_map = omap
@@ -208,6 +216,7 @@ class CoordinatorState:
         self.alpha = ewma_alpha
         self.submit_timeout = submit_timeout
         self.retry_limit = retry_limit
+        self.overdue_grace = overdue_grace  # fleet seconds after delivery_time + tolerance: no report = failed
         self.robots: dict[str, RobotRec] = {}
         self.tasks: dict[str, TaskRec] = {}
         self.pending: list[Pending] = []
@@ -249,8 +258,16 @@ class CoordinatorState:
     def _trigger(self, why: Trigger) -> None:
         self.triggers.add(why)
 
+    def _active(self, t: float) -> list[str]:
+        return [r.id for r in self.robots.values() if r.active_at(t)]
+
     def _mark_util(self, now: float) -> None:
-        self.util.mark(now, [r.id for r in self.robots.values() if r.live and r.mode == Mode.ACTIVE])
+        """Bring the utilisation up to `now`, marking each unloading end passed since the last mark."""
+        last = self.util._t
+        if last is not None:
+            for end in sorted({r.busy_until for r in self.robots.values() if last < r.busy_until <= now}):
+                self.util.mark(end, self._active(end))
+        self.util.mark(now, self._active(now))
 
     # --- restore from the ledger -------------------------------------------------------------------
     def restore(self, recs: list[TaskRec]) -> None:
@@ -276,6 +293,7 @@ class CoordinatorState:
     # --- robots ------------------------------------------------------------------------------
     def on_alive(self, rid: str, alive: bool, now: float) -> None:
         """Liveliness: PUT (alive) or DELETE (lost -> failure handling)."""
+        self._mark_util(now)
         r = self.robots.get(rid)
         if alive:
             if r is None:
@@ -335,6 +353,7 @@ class CoordinatorState:
         r = self.robots.get(rid)
         if r is None:
             return
+        self._mark_util(now)
         r.live = False
         if r.mode == Mode.FAILED:
             return
@@ -362,6 +381,12 @@ class CoordinatorState:
 
     # --- agent reports ------------------------------------------------------------------------------
     def on_report(self, rep: AgentReport, now: float) -> str | None:
+        self._mark_util(now)  # close the intervals up to now with the state before the report
+        err = self._on_report(rep, now)
+        self._mark_util(now)
+        return err
+
+    def _on_report(self, rep: AgentReport, now: float) -> str | None:
         r = self.robots.get(rep.robot)
         if r is None or r.spec is None:
             return f"report from unknown robot {rep.robot!r}"
@@ -398,6 +423,7 @@ class CoordinatorState:
             if r.loaded == rec.task.id:
                 r.loaded = None
             r.chain = [x for x in r.chain if x != rec.task.id]
+            r.busy_until = max(r.busy_until, t + rec.task.unload_time)
             r.reported = Availability(tuple(rec.task.delivery), max(t, rec.task.delivery_time) +
                                       rec.task.unload_time, r.mode.value)
             if abs(off) > self.tolerance:
@@ -427,6 +453,8 @@ class CoordinatorState:
                 crec = self.tasks.get(claimed)
                 if crec is None:
                     return f"{r.id} claims unknown task {claimed!r}"
+                if crec.state in TERMINAL:
+                    return None  # already ended here (e.g. overdue): the agent gives it up by itself
                 err = self._commit(r, crec, TaskState.STARTED if crec.state != TaskState.PICKED else crec.state, now)
                 self._trigger(Trigger.CONFLICT)
                 return err
@@ -470,6 +498,39 @@ class CoordinatorState:
             r.mode = Mode.ACTIVE
             self._mark_util(now)
         return None
+
+    # --- overdue tasks -------------------------------------------------------------------------------
+    def check_overdue(self, now: float) -> list[str]:
+        """Fail every accepted task past delivery_time + tolerance + grace without a delivery report.
+
+        Nothing stays silently stuck: a robot blocked on its way (or an agent that lost the task) would
+        otherwise keep it "started" forever. Returns the ids failed; a replan follows.
+        """
+        out = []
+        self._mark_util(now)
+        for rec in self.tasks.values():
+            if rec.state not in OPEN and rec.state not in COMMITTED:
+                continue
+            due = rec.task.delivery_time + self.tolerance + self.overdue_grace
+            if now <= due:
+                continue
+            rid = rec.robot
+            where = f" (robot {rid}, {rec.state.value})" if rid else f" ({rec.state.value})"
+            reason = f"no delivery report by {due:.1f} s (delivery time {rec.task.delivery_time:g} s){where}"
+            self._set(rec, TaskState.FAILED, reason=reason, code="overdue")
+            self.event(now, "task_failed", rid, rec.task.id, reason)
+            r = self.robots.get(rid) if rid else None
+            if r is not None:
+                if r.committed == rec.task.id:
+                    r.committed = None
+                if r.loaded == rec.task.id:
+                    r.loaded = None
+                r.chain = [x for x in r.chain if x != rec.task.id]
+            out.append(rec.task.id)
+        if out:
+            self._trigger(Trigger.OVERDUE)
+            self._mark_util(now)
+        return out
 
     # --- map --------------------------------------------------------------------------------------
     def on_map(self, version: int, closures, now: float) -> str | None:
@@ -722,13 +783,15 @@ class CoordinatorState:
             log.info(result.error)
             return result
         result.plan = plan
-        result.assignment = self._apply(plan, problem, rnd, missing, now, result)
+        result.assignment = self._apply(plan, problem, rnd, missing, now, result, wall)
         alpha = self.alpha
         elapsed = wall - rnd.started_wall + plan.solve_ms / 1e3
         self.delay_wall = (1 - alpha) * self.delay_wall + alpha * elapsed
         self.last_plan = {"id": rnd.plan_id, "t_ref": rnd.request.t_ref, "tasks": len(rnd.tasks),
                           "robots_used": plan.robots_used, "missing": missing, "solve_ms": round(plan.solve_ms, 3),
-                          "rows_ms": round(rows_ms, 3), "local_rows": local, "rejected": len(plan.rejected),
+                          "rows_ms": round(rows_ms, 3), "local_rows": local,
+                          "rejected": len([r for r in plan.rejected if r.task not in result.deferred]),
+                          "deferred": list(result.deferred),
                           "triggers": sorted(t.value for t in rnd.triggers), "method": plan.method,
                           "candidates": len(rnd.robots), "expected_delay_s": round(self.delay_wall, 4)}
         self.round = None
@@ -760,17 +823,42 @@ class CoordinatorState:
         best_plan.rejected = list(best_plan.rejected) + extra
         return best_plan, best_problem
 
+    def _may_serve(self, rid: str, task: Task) -> bool:
+        r = self.robots.get(rid)
+        return r is not None and r.candidate and r.spec is not None and task.skills <= frozenset(r.spec.skills)
+
+    def _defer(self, p: Pending, missing: list[str], wall: float | None) -> bool:
+        """Keep an undecided submission for the next round when agents that could serve it were missing."""
+        if not missing or p.retries >= self.retry_limit:
+            return False
+        if wall is not None and wall - p.wall >= self.submit_timeout:
+            return False
+        if not any(self._may_serve(rid, p.task) for rid in missing):
+            return False
+        p.retries += 1
+        self.pending.append(p)
+        self._trigger(Trigger.RETRY)
+        log.info("submission %s deferred to the next round (%d/%d): agents %s missing", p.task.id, p.retries,
+                 self.retry_limit, ", ".join(missing))
+        return True
+
     def _apply(self, plan: Plan, problem: Problem, rnd: Round, missing: list[str], now: float,
-               result: RoundResult) -> Assignment:
+               result: RoundResult, wall: float | None = None) -> Assignment:
         times = verify(plan, problem).times
+        self._mark_util(now)
         pending = {p.task.id: p for p in rnd.pending}
         rej = {r.task: r for r in plan.rejected}
         robot_of = plan.robot_of()
+        deferred: list[str] = []
         for t in rnd.tasks:
             planned = {k: round(getattr(times[t.id], k), 3) for k in ("arrive_pickup", "arrive_delivery",
                                                                      "deliver", "free")} if t.id in times else {}
             if t.id in pending:
                 p = pending[t.id]
+                if t.id not in robot_of and self._defer(p, missing, wall):
+                    deferred.append(t.id)
+                    result.deferred.append(t.id)
+                    continue  # maybe rejected only because agents were missing: decided by the next round
                 if not problem.robots:
                     why = ("no robot is available (none registered and live)" if not missing else
                            f"no agent answered in time (missing: {', '.join(missing)})")
@@ -838,10 +926,12 @@ class CoordinatorState:
                 self.event(now, "rested", rid, detail=f"plan {rnd.plan_id}")
         self._mark_util(now)
         named = set(first.values()) | set(nxt) | set(nxt.values())
+        n_rej = len([r for r in plan.rejected if r.task not in deferred])
+        more = f", {len(deferred)} deferred to the next round" if deferred else ""
         msgs = [TaskMsg.of(t) for t in rnd.tasks if t.id in named]
         self.event(now, "plan", detail=f"plan {rnd.plan_id}: {len(rnd.tasks)} open task(s), "
-                   f"{plan.robots_used} robot(s), {len(plan.rejected)} rejected, missing {missing or 'none'}",
-                   plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing,
+                   f"{plan.robots_used} robot(s), {n_rej} rejected{more}, missing {missing or 'none'}",
+                   plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing, deferred=deferred,
                    solve_ms=round(plan.solve_ms, 3), rows_ms=round(result.rows_ms, 3))
         return Assignment(rnd.plan_id, rnd.request.t_ref, first, nxt, msgs,
                           [r for r in plan.activated if r in first], sorted(rest), missing)
@@ -857,7 +947,11 @@ class CoordinatorState:
                                   stale_rows=self.stale_rows, pending=len(self.pending),
                                   in_flight=self.round.plan_id if self.round else None),
                 "events": dict(sorted(self.event_counts.items())),
-                "utilisation": self.util.summary(now), "task_counts": counts}
+                "utilisation": self._utilisation(now), "task_counts": counts}
+
+    def _utilisation(self, now: float) -> dict[str, Any]:
+        self._mark_util(now)
+        return self.util.summary(now)
 
 
 def _subproblem(p: Problem, cols: list[int]) -> Problem:

@@ -308,12 +308,27 @@ def test_conflict_report_commits_the_agents_task_and_replans():
     assert Trigger.CONFLICT in st.triggers and st.robots["A"].chain == []
 
 
-def test_utilisation_counts_time_with_n_active():
-    st = make(A, B)  # both active from t=0
-    st.on_alive("B", False, 4.0)
-    s = st.util.summary(10.0)
-    assert s["seconds_by_active"] == {"1": 6.0, "2": 4.0}
-    assert s["mean_active"] == pytest.approx((2 * 4 + 1 * 6) / 10)
+def _rep(rid, kind, t, task=None, pose=(0, 0)):
+    return AgentReport(rid, kind, t, pose, task)
+
+
+def test_utilisation_counts_a_robot_from_its_first_start_to_its_last_unloading_end():
+    st = make(A, B)  # both registered active at t=0, with nothing to do: not active yet
+    st.submit(submit((1, 0), (3, 0), 10.0, tid="t1", unload=2.0), 0.0, 0.0, 1)
+    st.submit(submit((11, 0), (13, 0), 12.0, tid="t2"), 0.0, 0.0, 2)
+    run_round(st, [A, B])
+    assert st.tasks["t1"].robot == "A" and st.tasks["t2"].robot == "B"
+    assert st.on_report(_rep("A", "started", 2.0, "t1"), 2.0) is None
+    assert st.on_report(_rep("B", "started", 4.0, "t2"), 4.0) is None
+    assert st.on_report(_rep("A", "delivered", 10.0, "t1", (3, 0)), 10.0) is None
+    # A drives to its charger and reports resting much later: still inactive since 12 (10 + unload 2)
+    assert st.on_report(_rep("A", "state", 11.0), 11.0) is None
+    st.on_alive("B", False, 20.0)  # B fails at 20 (t2 on board): inactive from then on
+    assert st.on_report(_rep("A", "resting", 25.0), 25.0) is None
+    s = st.status(30.0)["utilisation"]
+    assert s["robot_active_seconds"] == {"A": 10.0, "B": 16.0}
+    # 0-2: none, 2-4: A, 4-12: A and B, 12-20: B, 20-30: none
+    assert s["seconds_by_active"] == {"0": 12.0, "1": 10.0, "2": 8.0}
 
 
 def test_restore_reopens_planned_and_reconciles_absent_robots():
@@ -332,3 +347,73 @@ def test_restore_reopens_planned_and_reconciles_absent_robots():
     st.reconcile_absent(3.0)  # B never came back
     assert st.tasks["k"].state == TaskState.FAILED and "item on board" in st.tasks["k"].reason
     assert st.tasks["s"].state == TaskState.STARTED and st.tasks["s"].robot == "A"
+
+
+def test_submission_rejected_while_its_agents_were_missing_is_retried_not_rejected():
+    # Only B can make t1 in time (it is next to it); B's rows are late: the round must not reject t1.
+    st = make(A, B)
+    st.submit(submit((11, 0), (12, 0), 3.0, tid="t1"), 0.0, 0.0, "tok")
+    _, res = run_round(st, [A, B], answer={"A"})
+    assert res.missing == ["B"] and res.replies == [] and res.deferred == ["t1"]
+    assert "t1" not in st.tasks and [p.task.id for p in st.pending] == ["t1"]
+    assert Trigger.RETRY in st.triggers
+    plan_ev = [e for e in st.drain_events() if e.kind == "plan"][-1]
+    assert "missing ['B']" in plan_ev.detail and "0 rejected" in plan_ev.detail and "deferred" in plan_ev.detail
+    _, res2 = run_round(st, [A, B], wall=0.1)  # B's rows arrive this time
+    rep = replies(res2)["t1"]
+    assert rep.accepted and rep.robot == "B" and rep.task == "t1"
+
+
+def test_retries_of_a_submission_are_bounded_and_the_rejection_names_the_missing_agents():
+    st = make(A, B, retry_limit=2)
+    st.submit(submit((11, 0), (12, 0), 3.0, tid="t1"), 0.0, 0.0, "tok")
+    for k in range(2):
+        _, res = run_round(st, [A, B], wall=0.1 * k, answer={"A"})
+        assert res.replies == []
+    _, res = run_round(st, [A, B], wall=0.3, answer={"A"})
+    rep = replies(res)["t1"]
+    assert not rep.accepted and st.tasks["t1"].state == TaskState.REJECTED and st.pending == []
+
+
+def test_submission_no_missing_agent_could_serve_is_rejected_at_once():
+    st = make(A, B)  # B (missing) lacks the skill too
+    st.submit(submit((1, 0), (2, 0), 30.0, skills=["cold"], tid="t1"), 0.0, 0.0, "tok")
+    _, res = run_round(st, [A, B], answer={"A"})
+    assert not replies(res)["t1"].accepted and st.pending == []
+
+
+def test_submission_is_not_retried_past_the_submit_timeout():
+    st = make(A, B, submit_timeout=1.0)
+    st.submit(submit((11, 0), (12, 0), 3.0, tid="t1"), 0.0, 0.0, "tok")
+    _, res = run_round(st, [A, B], wall=2.0, answer={"A"})
+    assert not replies(res)["t1"].accepted
+
+
+def test_committed_task_without_delivery_report_fails_after_tolerance_and_grace():
+    st = make(A, B, overdue_grace=5.0)  # tolerance 1.0
+    st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok")
+    run_round(st, [A, B])
+    assert st.on_report(AgentReport("A", "started", 1.0, (0, 0), "t1"), 1.0) is None
+    assert st.on_report(AgentReport("A", "picked", 3.0, (1, 0), "t1"), 3.0) is None
+    st.triggers.clear()
+    assert st.check_overdue(26.0) == []  # 20 + 1 + 5 = 26: not yet
+    assert st.check_overdue(26.5) == ["t1"]
+    rec = st.tasks["t1"]
+    assert rec.state == TaskState.FAILED and rec.code == "overdue"
+    assert rec.reason.startswith("no delivery report by 26.0 s") and "A" in rec.reason
+    assert st.robots["A"].committed is None and st.robots["A"].loaded is None
+    assert Trigger.OVERDUE in st.triggers
+    ev = [e for e in st.drain_events() if e.kind == "task_failed"]
+    assert ev and ev[-1].task == "t1"
+    # the agent still claims it for a moment (it gives up by itself): no error, no resurrection
+    rep = AgentReport("A", "state", 27.0, (1, 0), None, availability=Availability((3, 0), 21.0, "active", "t1"))
+    assert st.on_report(rep, 27.0) is None and st.tasks["t1"].state == TaskState.FAILED
+    assert st.check_overdue(40.0) == []
+
+
+def test_planned_task_nobody_started_also_fails_when_overdue():
+    st = make(A, overdue_grace=2.0)
+    st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok")
+    run_round(st, [A])
+    assert st.tasks["t1"].state == TaskState.PLANNED
+    assert st.check_overdue(23.5) == ["t1"] and st.tasks["t1"].state == TaskState.FAILED
