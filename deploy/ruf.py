@@ -5,8 +5,9 @@ Poisson task arrival, replans every task not yet started with `coordinator.solve
 of the bundled warehouse map (`shared.costs.build_problem`), the way the coordinator does (tasks a robot
 has started stay with it; the robot's availability is its committed task's (D, tD + tu); a new task that
 no robot can serve in time, or whose admission would drop an accepted one, is rejected). Each robot's
-active intervals come from its chain's times (`shared.verify.verify(...).times`: from leaving for its
-first task to the end of unloading its last), and
+active intervals come from its chain's times (`shared.verify.verify(...).times`): a robot is active for a
+task from its latest departure (the delivery time minus the travel and loading time: a just-in-time robot
+rests until it must leave) to the end of unloading; overlapping or touching intervals merge. Then
 
     RUF(n) = time with exactly n robots active / total time * 100      (paper §4.2)
 
@@ -120,7 +121,8 @@ def study(rate: float, duration: float, seed: int, robots: int = 10, speed: floa
     end = max([tt.free for tt in executed.values()] + [duration])
     intervals = {}
     for rid, tts in committed.items():
-        ivs = sorted((tt.depart, tt.free) for tt in tts)
+        # Latest departure that still makes the delivery: tD - (travel + load) = deliver - (arrive - depart).
+        ivs = sorted((max(tt.depart, tt.deliver - (tt.arrive_delivery - tt.depart)), tt.free) for tt in tts)
         merged = []
         for a, b in ivs:
             if merged and a <= merged[-1][1] + 1e-9:
