@@ -34,7 +34,6 @@ from shared.verify import PlanRejected, verify
 
 METHODS = ("lexicographic", "dream", "milp")
 SPARSE_ABOVE = 1000  # tasks in one class solve above which candidate edges are pruned
-LAGRANGIAN = True
 LAGRANGE_ITERS = 12  # subgradient iterations of the Lagrangian labelling
 SEARCH_BUDGET = 400  # class solves the heterogeneous label search may spend
 HORIZON_ABOVE = 1500  # sparse class solves above this many tasks use the rolling horizon
@@ -76,9 +75,11 @@ def _take(sub, idx: np.ndarray):
 def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
                 candidates: int | None = None, order: np.ndarray | None = None,
                 col_costs: bool = False):
-    """Assign each column (task) one predecessor row: a robot (rows 0..R-1) or a task (rows R..R+M-1).
+    """Assign each column (task) one predecessor row: a robot (rows 0..R-1) or a task row (R..R+K-1).
 
-    `first` is [R, M], `sub` is [M, M] dense or a sparse matrix of feasible entries only. Returns
+    `first` is [R, M]; `sub` is [K, M] with K = M (one class), or K = L*M (the paper's literal rows:
+    block c holds "class c has just done task k"), dense or a sparse matrix of feasible entries only;
+    row k (mod M) is task k's, never its own predecessor. Returns
     pred[M] (row index, or -1 = rejected) and the distance of the used entries (and, with
     col_costs=True, each column's used distance, 0 for rejected ones). A sparse `sub` is solved by
     sparse matching; a dense one by scipy's dense LSA up to SPARSE_ABOVE tasks, pruned above.
@@ -92,17 +93,19 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     R, M = first.shape
     if M == 0:
         return np.zeros(0, dtype=np.int64), 0.0
+    K = sub.shape[0]
     sparse_in = sp.issparse(sub)
-    if sparse_in and M > HORIZON_ABOVE and not col_costs:
+    if sparse_in and M > HORIZON_ABOVE and K == M and not col_costs:
         return solve_class_horizon(first, sub, kappa, robot_weight)
     fv = _valid(first, kappa)
     if sparse_in:
         sub = sp.coo_array(sub)
-        keep = sub.row != sub.col
+        keep = sub.row % M != sub.col
         sr, sc, sd = sub.row[keep], sub.col[keep], sub.data[keep]
     else:
         sv = _valid(sub, kappa)
-        np.fill_diagonal(sv, False)
+        for b in range(K // M):
+            np.fill_diagonal(sv[b * M:(b + 1) * M], False)
         if candidates is not None and M > candidates * 4:
             pruned = _prune(sub, sv, candidates, order)
             sr, sc, sd = pruned.row, pruned.col, pruned.data
@@ -122,12 +125,12 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     c = np.concatenate([fc, sc, diag])
     d = np.concatenate([fd + w[fr], sd, np.full(M, reject)])
     if M <= SPARSE_ABOVE and not sparse_in:
-        C = np.full((R + M, M), np.inf)
+        C = np.full((R + K, M), np.inf)
         C[r, c] = d
         rows, cols = linear_sum_assignment(C)
         used = C[rows, cols]
     else:
-        G = sp.csr_matrix((d + 1.0, (r, c)), shape=(R + M, M))  # +1: no zero weights in a sparse graph
+        G = sp.csr_matrix((d + 1.0, (r, c)), shape=(R + K, M))  # +1: no zero weights in a sparse graph
         rows, cols = min_weight_full_bipartite_matching(G)
         used = np.asarray(G[rows, cols]).ravel() - 1.0
     pred = np.full(M, -1, dtype=np.int64)
@@ -216,8 +219,8 @@ def _prune(sub: np.ndarray, valid: np.ndarray, k: int, order: np.ndarray | None 
     keep = np.zeros(sub.shape, dtype=bool)
     kk = min(k, R)
     scores = [masked]
-    if order is not None:
-        scores.append(np.where(valid, -np.asarray(order, dtype=float)[:R, None], np.inf))
+    if order is not None:  # rows of several blocks: row k is task k mod M
+        scores.append(np.where(valid, -np.asarray(order, dtype=float)[np.arange(R) % M, None], np.inf))
     for score in scores:
         idx = np.argpartition(score, kk - 1, axis=0)[:kk]
         keep[idx, np.broadcast_to(np.arange(M), idx.shape)] = True
@@ -290,75 +293,6 @@ def _eligible(problem: Problem, robot_ok: np.ndarray) -> np.ndarray:
     for c in range(L):
         out[c] = fv[cls == c].any(axis=0)
     return out
-
-
-def _relaxation_labels(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
-                       tasks: np.ndarray) -> np.ndarray:
-    """The paper's literal rows in one solve; label each task with its predecessor row's class."""
-    cls = problem.robot_class_index()
-    L = len(problem.classes)
-    rows = np.nonzero(robot_ok)[0]
-    first = problem.first[np.ix_(rows, tasks)]
-    subs = [problem.subsequent[c][np.ix_(tasks, tasks)] for c in range(L)]
-    M = len(tasks)
-    # Stack class rows: row R + c*M + k is "class c has just done task k".
-    big = np.vstack(subs)
-    pred, _ = solve_class_stacked(first, big, problem.kappa, weights[rows], [problem.tasks[j] for j in tasks])
-    labels = np.full(M, -1, dtype=np.int64)
-    R = len(rows)
-    for jj, p in enumerate(pred):
-        if p < 0:
-            continue
-        labels[jj] = cls[rows[p]] if p < R else (p - R) // M
-    # Tasks without a usable label take the eligible class whose best first entry is cheapest.
-    for jj, j in enumerate(tasks):
-        if labels[jj] < 0 or not elig[labels[jj], j]:
-            cands = np.nonzero(elig[:, j])[0]
-            best = min(cands, key=lambda c: problem.first[(cls == c) & robot_ok, j].min(initial=np.inf))
-            labels[jj] = best
-    return labels
-
-
-def solve_class_stacked(first: np.ndarray, stacked: np.ndarray, kappa: float, robot_weight: np.ndarray,
-                        problem_tasks=None):
-    """The paper's literal rows: robots, then L blocks of M task rows ("class c has just done k").
-
-    Solved as one assignment; rejecting k costs more than anything feasible and uses k's own row in
-    its first block. Returns pred[M] (row index into [robots; stacked], or -1 = rejected).
-    """
-    R, M = first.shape
-    if M == 0:
-        return np.zeros(0, dtype=np.int64), 0.0
-    L = stacked.shape[0] // M
-    sv = _valid(stacked, kappa)
-    for c in range(L):
-        np.fill_diagonal(sv[c * M:(c + 1) * M], False)
-    fv = _valid(first, kappa)
-    fr, fc = np.nonzero(fv)
-    if M > SPARSE_ABOVE:
-        due = np.array([t.delivery_time for t in problem_tasks], dtype=float) if problem_tasks else None
-        pr = _prune(stacked, sv, CANDIDATES, None if due is None else np.tile(due, L))
-        sr, sc, sd = pr.row, pr.col, pr.data
-    else:
-        sr, sc = np.nonzero(sv)
-        sd = stacked[sr, sc]
-    fd = first[fr, fc]
-    col_max = np.zeros(M)
-    np.maximum.at(col_max, fc, fd)
-    np.maximum.at(col_max, sc, sd)
-    bound = float(col_max.sum()) + 1.0
-    w = np.asarray(robot_weight, dtype=float) * bound
-    reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
-    diag = np.arange(M)
-    r = np.concatenate([fr, R + sr, R + diag])
-    c = np.concatenate([fc, sc, diag])
-    d = np.concatenate([fd + w[fr], sd, np.full(M, reject)])
-    G = sp.csr_matrix((d + 1.0, (r, c)), shape=(R + stacked.shape[0], M))
-    rows, cols = min_weight_full_bipartite_matching(G)
-    pred = np.full(M, -1, dtype=np.int64)
-    pred[cols] = rows
-    pred[cols[rows == R + cols]] = -1
-    return pred, 0.0
 
 
 def _packings(problem: Problem, elig: np.ndarray, tasks: np.ndarray, robot_ok: np.ndarray) -> list[list[set]]:
@@ -471,7 +405,7 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
             ClassSolution({}, {}, [], 0.0) for _ in range(L - 1)], K.solves
     elig = _eligible(problem, robot_ok)
     starts = _packings(problem, elig, tasks, robot_ok)
-    if LAGRANGIAN and not any(sp.issparse(m) for m in problem.subsequent):
+    if not any(sp.issparse(m) for m in problem.subsequent):
         lag, _ = _lagrangian_sets(problem, robot_ok, weights, elig, tasks, K)
         starts.append(lag)
     sets, sols, best = None, None, None
@@ -730,8 +664,9 @@ def literal_orphans(problem: Problem) -> int:
     L, M, N = len(problem.classes), len(problem.tasks), len(problem.robots)
     if M == 0:
         return 0
-    pred, _ = solve_class_stacked(problem.first, np.vstack(problem.subsequent), problem.kappa, np.zeros(N),
-                                  problem.tasks)
+    due = np.array([t.delivery_time for t in problem.tasks])
+    pred, _ = solve_class(problem.first, np.vstack(problem.subsequent), problem.kappa, np.zeros(N),
+                          CANDIDATES if M > SPARSE_ABOVE else None, due)
     orphans = 0
     for j in range(M):
         if pred[j] < 0:
