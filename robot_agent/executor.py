@@ -8,6 +8,17 @@ Phases of one task: TO_PICKUP -> LOADING (load_time) -> TO_DELIVERY (aims to be 
 before the delivery time) -> WAITING -> deliver at the exact time (the event carries the actual time)
 -> UNLOADING (unload_time) -> next task. With nothing left: TO_REST (to its charger) -> RESTING.
 
+Early robots do not wait on the station point (they would block a robot due there earlier): with time to
+spare after loading, the robot drives to a waiting spot 0.8-1.2 m off the station (robot_agent.waiting)
+-> HOLDING there -> leaves at delivery_time - (approach travel time + margin) -> TO_DELIVERY. If the
+station is taken at that moment it keeps approaching; the follower's avoidance does the rest.
+
+Giving up: while driving to the pick-up or the delivery point, a task whose delivery can no longer be
+met (now > delivery_time + `give_up_slack`, or now + the remaining path at maximum speed, plus loading
+and the delivery leg when still going to the pick-up, is later than that) is reported `failed` with a
+reason a person understands (path blocked when the robot made no progress, else by how much it would be
+late), and the robot moves on to its next task.
+
 Commitment (DESIGN §1, shared.msgs_fleet): the current task is committed from the moment the robot starts
 moving to its pick-up until it has unloaded. An assignment never takes it away: if the assignment gives
 the committed task to another robot, the robot keeps it and emits a `conflict`; otherwise the committed
@@ -34,6 +45,8 @@ class Phase(str, Enum):
     IDLE = "idle"
     TO_PICKUP = "to_pickup"
     LOADING = "loading"
+    TO_SPOT = "to_wait_spot"  # loaded, early: to the waiting spot beside the delivery station
+    HOLDING = "holding"  # loaded, early: waiting beside the delivery station
     TO_DELIVERY = "to_delivery"
     WAITING = "waiting"
     UNLOADING = "unloading"
@@ -41,8 +54,10 @@ class Phase(str, Enum):
     RESTING = "resting"
 
 
-COMMITTED_PHASES = (Phase.TO_PICKUP, Phase.LOADING, Phase.TO_DELIVERY, Phase.WAITING, Phase.UNLOADING)
-LOADED_PHASES = (Phase.TO_DELIVERY, Phase.WAITING)
+COMMITTED_PHASES = (Phase.TO_PICKUP, Phase.LOADING, Phase.TO_SPOT, Phase.HOLDING, Phase.TO_DELIVERY, Phase.WAITING,
+                    Phase.UNLOADING)
+LOADED_PHASES = (Phase.TO_SPOT, Phase.HOLDING, Phase.TO_DELIVERY, Phase.WAITING)
+MOVING_PHASES = (Phase.TO_PICKUP, Phase.TO_SPOT, Phase.TO_DELIVERY)
 
 
 @dataclass(slots=True)
@@ -84,7 +99,10 @@ def default_follower_factory(speed: float, accel: float, radius: float, omap=Non
 
 class Executor:
     def __init__(self, robot: str, oracle, charger: Point, follower_factory: Callable, *,
-                 margin: float = 2.0, pose: Point = (0.0, 0.0), rest: bool = False) -> None:
+                 margin: float = 2.0, pose: Point = (0.0, 0.0), rest: bool = False, speed: float | None = None,
+                 accel: float | None = None, give_up_slack: float = 1.0, stuck_time: float = 3.0,
+                 hold_early: bool = True, hold_min: float = 4.0, stations: Iterable[Point] = (),
+                 check_period: float = 0.5) -> None:
         self.robot = robot
         self.oracle = oracle
         self.charger = (float(charger[0]), float(charger[1]))
@@ -102,6 +120,22 @@ class Executor:
         self._phase_until = 0.0  # end of LOADING / UNLOADING
         self._want_rest = rest
         self.delivered: list[tuple[str, float]] = []  # (task, actual delivery time)
+        self.speed = speed  # max speed (None: no path-time check, only the delivery time itself)
+        self.accel = accel
+        self.give_up_slack = float(give_up_slack)
+        self.stuck_time = float(stuck_time)
+        self.hold_early = hold_early
+        self.hold_min = float(hold_min)  # world seconds of slack below which it drives straight onto the station
+        self.stations = [(float(p[0]), float(p[1])) for p in stations]  # never wait on one of these
+        self.check_period = float(check_period)
+        self.neighbours: list = []
+        self.spot: Point | None = None  # the current waiting spot
+        self._leave_at = 0.0  # HOLDING: when to leave the spot for the station
+        self._goal: Point | None = None  # goal of the current move
+        self._next_check = -math.inf
+        self._best_rem = math.inf
+        self._progress_t = 0.0
+        self._leg: dict = {}  # measured leg to the pick-up: start time, pose, plan distance, path length
 
     # --- inputs --------------------------------------------------------------------------------
     @property
@@ -150,6 +184,10 @@ class Executor:
         elif self.phase == Phase.TO_DELIVERY:
             self._move(self.current.delivery, self.current.delivery_time,
                        fail_reason="delivery point unreachable after map change")
+        elif self.phase in (Phase.TO_SPOT, Phase.HOLDING):
+            self.phase = Phase.TO_DELIVERY  # straight to the station: the spot may be cut off now
+            self._move(self.current.delivery, self.current.delivery_time,
+                       fail_reason="delivery point unreachable after map change")
         elif self.phase == Phase.TO_REST:
             self._go_rest()
 
@@ -163,6 +201,10 @@ class Executor:
     def step(self, pose: Point, velocity=(0.0, 0.0), neighbours=(), t: float = 0.0) -> tuple[float, float]:
         self.pose = (float(pose[0]), float(pose[1]))
         self.t = float(t)
+        self.neighbours = list(neighbours)
+        if self.phase in MOVING_PHASES and self.t >= self._next_check:
+            self._next_check = self.t + self.check_period
+            self._check_deliverable()
         for _ in range(4):  # a few phase changes may happen within one instant (zero load time, ...)
             if not self._advance():
                 break
@@ -176,6 +218,8 @@ class Executor:
             return self._phase_until
         if self.phase == Phase.WAITING:
             return self.current.delivery_time
+        if self.phase == Phase.HOLDING:
+            return self._leave_at
         return None
 
     def drain(self) -> list[ExecEvent]:
@@ -213,6 +257,12 @@ class Executor:
     def _emit(self, kind: str, task: str | None = None, detail: str = "", **data) -> None:
         self.events.append(ExecEvent(kind, self.t, task, detail, data))
 
+    def _follow(self, path, goal: Point, deadline: float | None, margin: float) -> None:
+        self.follower = self.make_follower(path, deadline, margin)
+        self._goal = (float(goal[0]), float(goal[1]))
+        self._best_rem = math.inf
+        self._progress_t = self.t
+
     def _move(self, goal: Point, deadline: float | None, fail_reason: str) -> bool:
         path = self.oracle.path(self.pose, tuple(goal))
         if path is None:
@@ -221,7 +271,7 @@ class Executor:
                                f"to ({goal[0]:.2f}, {goal[1]:.2f}) on map version "
                                f"{getattr(getattr(self.oracle, 'map', None), 'version', '?')}")
             return False
-        self.follower = self.make_follower(path, deadline, self.margin)
+        self._follow(path, goal, deadline, self.margin)
         return True
 
     def _fail_current(self, reason: str) -> None:
@@ -241,6 +291,8 @@ class Executor:
             self.phase = Phase.TO_PICKUP
             self._emit("started", task.id, f"to pick-up ({task.pickup[0]:g}, {task.pickup[1]:g})")
             if self._move(task.pickup, None, "pick-up unreachable"):
+                self._leg = {"t": self.t, "pose": self.pose, "plan": self._distance(self.pose, task.pickup),
+                             "path": float(getattr(self.follower, "length", math.nan))}
                 return
         self._idle()
 
@@ -269,6 +321,101 @@ class Executor:
         self.phase = Phase.RESTING
         self._emit("resting", None, f"at charger ({self.charger[0]:g}, {self.charger[1]:g})")
 
+    def _distance(self, a: Point, b: Point) -> float:
+        try:
+            d = float(self.oracle.distance(tuple(a), tuple(b)))
+        except Exception:
+            d = math.inf
+        return d if math.isfinite(d) else math.hypot(b[0] - a[0], b[1] - a[1])
+
+    def _travel(self, length: float) -> float:
+        """Time to drive `length` from rest to rest at full speed (0 without a known speed)."""
+        if not self.speed:
+            return 0.0
+        from robot_agent.follower import travel_time
+
+        return travel_time(length, self.speed, self.accel or self.speed)
+
+    def _to_delivery(self) -> None:
+        """After loading: straight to the station, or to a waiting spot beside it when early."""
+        cur = self.current
+        spot = self._waiting_spot(cur) if self.hold_early and self.speed else None
+        if spot is not None:
+            lead = self._travel(self._distance(spot, cur.delivery)) * 1.25 + self.margin + 0.5
+            leave = cur.delivery_time - lead
+            eta = self.t + self._travel(self._distance(self.pose, spot))
+            path = self.oracle.path(self.pose, spot) if leave - eta >= self.hold_min else None
+            if path is not None:  # (no path to the spot: straight to the station)
+                self.phase = Phase.TO_SPOT
+                self.spot, self._leave_at = spot, leave
+                self._follow(path, spot, leave, 0.0)
+                return
+        self.phase = Phase.TO_DELIVERY
+        self._move(cur.delivery, cur.delivery_time, "delivery point unreachable")
+
+    def _approach(self) -> None:
+        """Leave the waiting spot for the station point (occupied or not: avoidance handles a follower)."""
+        self.phase = Phase.TO_DELIVERY
+        self.spot = None
+        self._move(self.current.delivery, self.current.delivery_time, "delivery point unreachable")
+
+    def _waiting_spot(self, task: Task) -> Point | None:
+        from robot_agent.waiting import waiting_spot
+
+        st = tuple(task.delivery)
+        avoid = [p for p in self.stations if math.hypot(p[0] - st[0], p[1] - st[1]) > 0.05]
+        avoid += [(n.x, n.y) for n in self.neighbours if hasattr(n, "x")]
+        try:
+            return waiting_spot(self.oracle, st, avoid=avoid)
+        except Exception:
+            return None
+
+    def _remaining(self) -> float:
+        f, goal = self.follower, self._goal
+        rem = getattr(f, "remaining", None)
+        if callable(rem):
+            try:
+                return float(rem(self.pose))
+            except Exception:
+                pass
+        if goal is None:
+            return 0.0
+        return math.hypot(goal[0] - self.pose[0], goal[1] - self.pose[1])
+
+    def _check_deliverable(self) -> None:
+        """Give the current task up when its delivery can no longer be met (see the module doc)."""
+        cur, t = self.current, self.t
+        if cur is None:
+            return
+        rem = self._remaining()
+        if rem < self._best_rem - 0.2:
+            self._best_rem, self._progress_t = rem, t
+        extra_m, extra_s = 0.0, 0.0
+        if self.phase == Phase.TO_PICKUP:
+            extra_m, extra_s = self._distance(cur.pickup, cur.delivery), cur.load_time
+            where = "the pick-up"
+        else:
+            if self.phase == Phase.TO_SPOT and self.spot is not None:
+                extra_m = self._distance(self.spot, cur.delivery)
+            where = "the delivery point"
+        eta = t + ((rem + extra_m) / self.speed if self.speed else 0.0) + extra_s
+        limit = cur.delivery_time + self.give_up_slack
+        if eta <= limit and t <= limit:
+            return
+        stuck = t - self._progress_t
+        if stuck >= self.stuck_time and rem > 0.3:
+            reason = (f"could not reach {where}: path blocked (no progress for {stuck:.0f} s at "
+                      f"({self.pose[0]:.1f}, {self.pose[1]:.1f}), {rem:.1f} m from it)")
+        else:
+            reason = (f"would arrive {max(eta, t) - cur.delivery_time:.0f} s after the delivery time "
+                      f"({cur.delivery_time:g} s): {rem:.1f} m to {where} at t={t:.1f}")
+        self._fail_current(reason)
+        self.follower = _StoppedFollower()
+        if self.queue:
+            self._start_next()
+        else:
+            self._idle()
+
     def _advance(self) -> bool:
         """One phase transition if its condition holds; True if the phase changed."""
         ph, t, cur = self.phase, self.t, self.current
@@ -289,11 +436,32 @@ class Executor:
         if ph == Phase.TO_PICKUP and f is not None and f.done:
             self.phase = Phase.LOADING
             self._phase_until = t + cur.load_time
+            if self._leg:
+                self._leg["arrived"] = t
             return True
         if ph == Phase.LOADING and t >= self._phase_until - 1e-9:
-            self.phase = Phase.TO_DELIVERY
-            self._emit("picked", cur.id, f"loaded at {t:.2f}")
-            self._move(cur.delivery, cur.delivery_time, "delivery point unreachable")
+            leg = self._leg
+            detail = f"loaded at {t:.2f}"
+            data = {}
+            if "arrived" in leg:
+                dt = leg["arrived"] - leg["t"]
+                detail += (f"; leg to the pick-up {leg['plan']:.2f} m (path {leg['path']:.2f} m) "
+                           f"in {dt:.2f} s")
+                data = {"leg_plan_m": round(leg["plan"], 3), "leg_path_m": round(leg["path"], 3),
+                        "leg_s": round(dt, 3)}
+            self._leg = {}
+            self._emit("picked", cur.id, detail, **data)
+            self._to_delivery()
+            return True
+        if ph == Phase.TO_SPOT and (t >= self._leave_at or (f is not None and f.done)):
+            if t >= self._leave_at:
+                self._approach()
+            else:
+                self.phase = Phase.HOLDING
+                self.follower = _StoppedFollower()
+            return True
+        if ph == Phase.HOLDING and t >= self._leave_at - 1e-9:
+            self._approach()
             return True
         if ph == Phase.TO_DELIVERY and f is not None and f.done:
             self.phase = Phase.WAITING

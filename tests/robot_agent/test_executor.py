@@ -49,9 +49,10 @@ class Body:
         return (self.x, self.y)
 
 
-def make(omap, pose=(3.0, 2.0), margin=2.0, rest=False):
+def make(omap, pose=(3.0, 2.0), margin=2.0, rest=False, **kw):
     ex = Executor("r1", oracle_for(omap, RADIUS), CHARGER,
-                  default_follower_factory(SPEED, ACCEL, RADIUS, omap, dt=DT), margin=margin, pose=pose, rest=rest)
+                  default_follower_factory(SPEED, ACCEL, RADIUS, omap, dt=DT), margin=margin, pose=pose, rest=rest,
+                  speed=SPEED, accel=ACCEL, **kw)
     return ex, Body(pose)
 
 
@@ -185,7 +186,7 @@ def test_map_change_replans_the_current_move(omap):
     ex, body = make(omap, pose=(3.0, 6.0))
     T = task("a", (4.0, 6.0), (20.0, 6.0), 100.0)
     ex.apply(1, [T])
-    run(ex, body, 0.0, 50.0, until=lambda ex, ev: ex.phase == Phase.TO_DELIVERY)
+    run(ex, body, 0.0, 50.0, until=lambda ex, ev: ex.phase in (Phase.TO_SPOT, Phase.TO_DELIVERY))
     before = list(ex.follower.path)
     assert max(p[1] for p in before) > 8.0  # over the top gap
     closed = omap.with_closures([Rect(0.5, 7.5, 11.5, 9.5)])  # the route to the gap from the left
@@ -201,7 +202,7 @@ def test_map_change_with_a_detour_keeps_the_task(omap):
     ex, body = make(omap, pose=(3.0, 6.0))
     T = task("a", (4.0, 6.0), (20.0, 6.0), 100.0)
     ex.apply(1, [T])
-    run(ex, body, 0.0, 50.0, until=lambda ex, ev: ex.phase == Phase.TO_DELIVERY)
+    run(ex, body, 0.0, 50.0, until=lambda ex, ev: ex.phase in (Phase.TO_SPOT, Phase.TO_DELIVERY))
     before = list(ex.follower.path)
     closed = omap.with_closures([Rect(6.0, 4.0, 8.0, 7.5)])  # a box on the way to the gap
     assert not all(oracle_for(closed, RADIUS).segment_free(a, b) for a, b in zip(before, before[1:]))
@@ -224,10 +225,47 @@ def test_unreachable_pickup_fails_and_next_task_starts(omap):
     assert "pick-up unreachable" in evs[1].detail and not evs[1].data["loaded"]
 
 
-def test_late_arrival_is_delivered_and_reported_late(omap):
+def test_task_that_can_no_longer_be_delivered_in_time_is_given_up_and_the_next_starts(omap):
     ex, body = make(omap)
-    T = task("a", (4.0, 3.0), (20.0, 6.0), 5.0)  # impossible in time
-    ex.apply(1, [T])
+    T = task("a", (4.0, 3.0), (20.0, 6.0), 5.0)  # ~20 m to go, due at 5 s: impossible in time
+    nxt = task("b", (4.0, 4.0), (6.0, 4.0), 60.0)
+    ex.apply(1, [T, nxt])
     _, events = run(ex, body, 0.0, 80.0, until=lambda ex, ev: any(e.kind == "delivered" for e in ev))
-    d = [e for e in events if e.kind == "delivered"][0]
-    assert d.data["late"] > 5.0 and "late by" in d.detail
+    fail = [e for e in events if e.kind == "failed"]
+    assert [e.task for e in fail] == ["a"] and fail[0].t <= 6.0
+    assert "would arrive" in fail[0].detail and "after the delivery time" in fail[0].detail
+    assert [e.task for e in events if e.kind == "delivered"] == ["b"]
+    assert "a" not in [e.task for e in events if e.kind == "picked"] or fail[0].data["loaded"]
+
+
+class BlockedBody(Body):
+    """A body that cannot pass x = 8 (an obstacle the map does not know: a failed robot's body)."""
+
+    def apply(self, v, dt):
+        super().apply(v, dt)
+        if self.x > 8.0:
+            self.x, self.vx, self.vy = 8.0, 0.0, 0.0
+
+
+def test_blocked_path_to_the_pickup_is_given_up_before_the_delivery_time_with_a_plain_reason(omap):
+    ex, _ = make(omap)
+    body = BlockedBody((3.0, 2.0))
+    T = task("a", (10.0, 2.0), (12.0, 3.0), 40.0)  # 7 m: easy in time, but the way is blocked at x = 8
+    nxt = task("b", (4.0, 4.0), (6.0, 4.0), 80.0)
+    ex.apply(1, [T, nxt])
+    _, events = run(ex, body, 0.0, 100.0, until=lambda ex, ev: any(e.kind == "delivered" for e in ev))
+    fail = [e for e in events if e.kind == "failed"]
+    assert [e.task for e in fail] == ["a"]
+    assert fail[0].detail.startswith("could not reach the pick-up: path blocked"), fail[0].detail
+    # given up once even full speed from where it is stuck cannot make it: before the delivery time
+    assert 30.0 < fail[0].t < 40.0 and not fail[0].data["loaded"]
+    assert [e.task for e in events if e.kind == "delivered"] == ["b"]
+
+
+def test_blocked_robot_with_nothing_else_to_do_goes_to_rest(omap):
+    ex, _ = make(omap)
+    body = BlockedBody((3.0, 2.0))
+    ex.apply(1, [task("a", (10.0, 2.0), (12.0, 3.0), 20.0)])
+    _, events = run(ex, body, 0.0, 60.0, until=lambda ex, ev: any(e.kind == "resting" for e in ev))
+    assert [e.kind for e in events if e.task == "a"] == ["started", "failed"]
+    assert ex.phase == Phase.RESTING and ex.committed is None
