@@ -201,8 +201,10 @@ class Agent:
         self.oracle = oracle_for(self.map, cfg.radius)
         self.make_follower = lambda omap: default_follower_factory(cfg.speed, cfg.accel, cfg.radius, omap,
                                                                    dt=cfg.control_dt)
+        self.stations = [p for kind in self.base_map.stations.values() for p in kind.values()]
         self.executor = Executor(cfg.id, self.oracle, cfg.charger, self.make_follower(self.map),
-                                 margin=cfg.margin, pose=cfg.pose, rest=cfg.mode == "rest")
+                                 margin=cfg.margin, pose=cfg.pose, rest=cfg.mode == "rest", speed=cfg.speed,
+                                 accel=cfg.accel, stations=self.stations)
         self.clock = WorldClock() if cfg.world else WallClock(start=time.time())  # Unix seconds, as the coordinator
         self.q: "queue.Queue[tuple]" = queue.Queue()
         self._poses_lock = threading.Lock()
@@ -217,6 +219,27 @@ class Agent:
         self.plans_seen = 0
         self.rows_sent = 0
         self.decl = []  # every declared entity, kept alive for the process's life
+
+    def warm_up(self) -> tuple[int, float]:
+        """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
+
+        The first plan round then only needs the fields of its own pose and of off-station task points:
+        without this, several agents computing cold fields at once on a small machine miss the row
+        deadline. Returns (fields, wall seconds).
+        """
+        t0 = time.perf_counter()
+        pts = [tuple(self.cfg.pose)]
+        for kind in ("pickup", "packing", "charging"):
+            pts += list(self.base_map.station_points(kind).values())
+        n = 0
+        field = getattr(self.oracle, "field", None)
+        if field is not None:
+            for p in pts:
+                if self.stop.is_set():
+                    break
+                if field(p) is not None:
+                    n += 1
+        return n, time.perf_counter() - t0
 
     # --- callbacks: decode and enqueue only -------------------------------------------------------
     def _cb(self, tag, *types):
@@ -565,6 +588,8 @@ def run(cfg: AgentConfig) -> int:
             if not agent.clock.wait_until_synced(cfg.spawn_timeout):
                 print(f"jitfleet agent {cfg.id}: no world clock on {agent.keys.world_clock}", file=sys.stderr)
                 return 1
+        n, dt = agent.warm_up()
+        log.info("warmed %d distance field(s) in %.2f s", n, dt)
         if cfg.mode == "rest":
             agent.executor.go_rest()
         agent.register()

@@ -171,3 +171,21 @@ def test_agent_process_rows_chain_status_and_clean_stop(fleet_bus):
     assert agent.proc.wait(10) == 0
     _recv(alive, lambda a: a[0].endswith("/alive/r1") and "DELETE" in a[1].upper(), 5)
     del subs
+
+
+def test_warm_up_computes_every_station_field_before_the_first_round():
+    import threading
+
+    from robot_agent.agent import Agent
+    from shared.paths import FieldCache, GridPaths
+
+    cfg = AgentConfig(id="w1", pose=(1.2, 3.0), radius=0.3, world=False)
+    agent = Agent(cfg, None, threading.Event())
+    agent.oracle = GridPaths(agent.map, cfg.radius, cache=FieldCache())  # a private, cold cache
+    omap = agent.map
+    pts = [cfg.pose] + [p for k in ("pickup", "packing", "charging") for p in omap.station_points(k).values()]
+    key = (omap.name, omap.version, round(cfg.radius, 6))
+    assert not any(agent.oracle.cache.get(key + (agent.oracle.node_of(p),)) is not None for p in pts)
+    n, secs = agent.warm_up()
+    assert n == len(pts) and secs >= 0.0
+    assert all(agent.oracle.cache.get(key + (agent.oracle.node_of(p),)) is not None for p in pts)
