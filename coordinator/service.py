@@ -28,7 +28,7 @@ from typing import Any
 
 from coordinator.ledger import DEFAULT_PATH, Ledger, LedgerError
 from coordinator.solver import METHODS
-from coordinator.state import CoordinatorState, RoundResult
+from coordinator.state import DEFAULT_SPEED_FACTOR, CoordinatorState, RoundResult
 from deploy.process import StopFlag, ready
 from deploy.zsession import DEFAULT_ENDPOINT, client_config
 from shared.clock import WallClock, WorldClock
@@ -48,7 +48,7 @@ class Config:
     ns: str = DEFAULT_NS
     map: str | None = None
     method: str = "lexicographic"
-    speed_factor: float = 0.8
+    speed_factor: float = DEFAULT_SPEED_FACTOR
     row_deadline: float = 0.5
     ledger: str = str(DEFAULT_PATH)
     world: bool = True
@@ -68,8 +68,10 @@ def parse_args(argv) -> Config:
     ap.add_argument("--ns", default=DEFAULT_NS, help=f"fleet namespace (default {DEFAULT_NS})")
     ap.add_argument("--map", default=None, help="map YAML (default: the bundled warehouse map)")
     ap.add_argument("--method", choices=METHODS, default="lexicographic", help="solver method")
-    ap.add_argument("--speed-factor", type=float, default=0.8,
-                    help="plan with this fraction of each robot's maximum speed (default 0.8)")
+    ap.add_argument("--speed-factor", type=float, default=DEFAULT_SPEED_FACTOR,
+                    help="plan with this fraction of each robot's maximum speed (default "
+                         f"{DEFAULT_SPEED_FACTOR:g}, measured on real runs: the slowest driven leg to a pick-up "
+                         "reached 0.69 of top speed)")
     ap.add_argument("--row-deadline", type=float, default=0.5,
                     help="wall seconds to wait for the agents' cost rows (default 0.5)")
     ap.add_argument("--ledger", default=str(DEFAULT_PATH),

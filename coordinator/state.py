@@ -37,6 +37,13 @@ from shared.verify import PlanRejected, verify
 
 log = logging.getLogger("jitfleet.coordinator")
 
+# Plan with this fraction of each robot's top speed. Measured on real local fleets (agent processes
+# driving sim2d bodies; `picked` reports carry each leg to the pick-up, driven at full speed): over 21
+# legs of stream.toml at world speeds 5 and 10 (1.2 and 0.9 m/s robots, shelves, avoidance) and paper.toml
+# at 10 (0.22 m/s), grid distance / (leg time x top speed) was min 0.687, p10 0.76, median 0.91; at 0.8
+# the slowest leg took 1.16x its planned time, at 0.7 1.02x (acceleration from rest is not in the plan).
+DEFAULT_SPEED_FACTOR = 0.7
+
 
 class TaskState(str, Enum):
     ACCEPTED = "accepted"  # accepted, waiting for a plan that gives it a robot
@@ -201,7 +208,7 @@ class Utilisation:
 
 class CoordinatorState:
     def __init__(self, omap: OccupancyMap | None = None, *, method: str = "lexicographic",
-                 speed_factor: float = 0.8, row_deadline: float = 0.5, tolerance: float = 1.0,
+                 speed_factor: float = DEFAULT_SPEED_FACTOR, row_deadline: float = 0.5, tolerance: float = 1.0,
                  first_plan_id: int = 1, initial_delay: float | None = None, ewma_alpha: float = 0.3,
                  submit_timeout: float = 4.0, retry_limit: int = 3, overdue_grace: float = 10.0) -> None:
         self.map = omap

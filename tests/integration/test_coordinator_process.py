@@ -254,3 +254,12 @@ def test_clients_say_plainly_when_no_coordinator_answers(tmp_path):
     finally:
         router.stop()
     assert not router.alive()
+
+
+def test_default_speed_factor_is_the_measured_one():
+    from coordinator.service import parse_args
+    from coordinator.state import DEFAULT_SPEED_FACTOR, CoordinatorState
+
+    assert parse_args([]).speed_factor == DEFAULT_SPEED_FACTOR == 0.7
+    assert CoordinatorState(None).speed_factor == DEFAULT_SPEED_FACTOR
+    assert parse_args([]).overdue_grace == 10.0
