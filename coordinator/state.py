@@ -948,7 +948,11 @@ class CoordinatorState:
         counts: dict[str, int] = {}
         for rec in self.tasks.values():
             counts[rec.state.value] = counts.get(rec.state.value, 0) + 1
-        return {"t": now, "robots": {rid: r.status() for rid, r in sorted(self.robots.items())},
+        robots = {}
+        for rid, r in sorted(self.robots.items()):
+            robots[rid] = r.status()
+            robots[rid]["working"] = r.active_at(now)  # counted active in the utilisation (RUF) now
+        return {"t": now, "robots": robots,
                 "tasks": {tid: rec.status() for tid, rec in self.tasks.items()},
                 "last_plan": dict(self.last_plan, discarded_rounds=self.discarded_rounds,
                                   stale_rows=self.stale_rows, pending=len(self.pending),

@@ -323,6 +323,7 @@ def test_utilisation_counts_a_robot_from_its_first_start_to_its_last_unloading_e
     assert st.on_report(_rep("A", "delivered", 10.0, "t1", (3, 0)), 10.0) is None
     # A drives to its charger and reports resting much later: still inactive since 12 (10 + unload 2)
     assert st.on_report(_rep("A", "state", 11.0), 11.0) is None
+    assert st.status(11.0)["robots"]["A"]["working"] and not st.status(12.5)["robots"]["A"]["working"]
     st.on_alive("B", False, 20.0)  # B fails at 20 (t2 on board): inactive from then on
     assert st.on_report(_rep("A", "resting", 25.0), 25.0) is None
     s = st.status(30.0)["utilisation"]
