@@ -559,9 +559,12 @@ def explain(problem: Problem, j: int, robot_ok: np.ndarray | None = None) -> Rej
                          f"with the skills ({len(able)} tried, footprints inflated by their radius)")
     late = {r.id: float(problem.first_late[idx[r.id], j]) for r in reach}
     best = min(late, key=late.get)
+    robot = problem.robots[idx[best]]
+    busy = (f" (it is busy until t = {robot.available_at:.1f} s)"
+            if robot.available_at is not None and robot.available_at > problem.now + 1e-6 else "")
     return Rejection(task.id, RejectCode.TOO_LATE,
-                     f"{best}, the best placed robot with the skills, would arrive {late[best]:.1f} s after the "
-                     f"delivery time {task.delivery_time:g} s", robot=best, short_by=late[best])
+                     f"{best}, the best placed robot with the skills{busy}, would arrive {late[best]:.1f} s after "
+                     f"the delivery time {task.delivery_time:g} s", robot=best, short_by=late[best])
 
 
 def _busy(problem: Problem, j: int, robot_ok: np.ndarray) -> Rejection:

@@ -14,7 +14,7 @@ Config (every field but `robots` optional; unknown fields are errors):
     router = "tcp/127.0.0.1:7447"
     ns = "demo"
     world_speed = 10                     # simulated seconds per wall second, or "max"
-    speed_factor = 0.8                   # planning speed factor (DESIGN §1)
+    speed_factor = 0.7                   # planning speed factor (DESIGN §1); default: the coordinator's
     [world]        args = ["--rate", "20"]      # extra arguments, passed through
     [coordinator]  args = []
     [agents]       args = []                    # extra arguments for every agent
@@ -28,6 +28,8 @@ Config (every field but `robots` optional; unknown fields are errors):
 """
 
 from __future__ import annotations
+
+from coordinator.state import DEFAULT_SPEED_FACTOR
 
 import argparse
 import json
@@ -89,7 +91,7 @@ class FleetConfig:
     router: str = "tcp/127.0.0.1:7447"
     ns: str = "default"
     world_speed: str = "10"
-    speed_factor: float = 0.8
+    speed_factor: float = DEFAULT_SPEED_FACTOR
     duration: float | None = None
     world_args: list[str] = field(default_factory=list)
     coordinator_args: list[str] = field(default_factory=list)

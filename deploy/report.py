@@ -97,15 +97,24 @@ def ruf_from_intervals(intervals: dict[str, list[tuple[float, float]]], t_start:
     return {str(k): round(100.0 * by_n.get(k, 0.0) / total, 3) for k in range(0, top + 1)}
 
 
+def _working(s: dict, rid: str) -> bool:
+    """Whether a robot counts as active in one status sample: the coordinator's `working` flag (from its
+    first start to its last unloading end; resting or driving to the charger is not work), else, for
+    runs recorded before that flag existed, mode 'active' and live."""
+    if "working" in s:
+        return bool(s["working"].get(rid))
+    return s["modes"].get(rid) == "active" and s.get("live", {}).get(rid, True)
+
+
 def intervals_from_samples(samples: list[dict], t_end: float) -> dict[str, list[tuple[float, float]]]:
-    """Each robot's active intervals from the runner's status samples (mode 'active' and live), taken
-    piecewise constant from one sample to the next."""
+    """Each robot's active intervals from the runner's status samples, taken piecewise constant from
+    one sample to the next."""
     out: dict[str, list] = {}
     open_at: dict[str, float] = {}
     for s in samples:
         t = s["t"]
-        for rid, mode in s["modes"].items():
-            act = mode == "active" and s.get("live", {}).get(rid, True)
+        for rid in s["modes"]:
+            act = _working(s, rid)
             if act and rid not in open_at:
                 open_at[rid] = t
             elif not act and rid in open_at:
@@ -203,8 +212,9 @@ def build_report(run_dir: str | Path) -> dict:
     # robots over time
     timeline = []
     for s in samples:
-        modes = [m for rid, m in s["modes"].items()]
-        timeline.append({"t": round(s["t"], 3), "active": modes.count("active"), "rest": modes.count("rest"),
+        modes = list(s["modes"].values())
+        working = sum(_working(s, rid) for rid in s["modes"])
+        timeline.append({"t": round(s["t"], 3), "active": working, "rest": modes.count("rest"),
                          "failed": modes.count("failed")})
     plans = [e for e in events if e["kind"] == "plan" and not (e.get("data") or {}).get("error")]
     ruf = ruf_from_intervals(ivs, 0.0, t_end, len(robots)) if t_end > 0 else {}
@@ -282,7 +292,7 @@ def build_report(run_dir: str | Path) -> dict:
                      "rounds_missing_agents": sum(1 for e in plans if (e.get("data") or {}).get("missing"))},
         "events": handled,
         "event_counts": (status.get("events") or {}),
-        "ruf": {"n_percent": ruf, "from": "robot modes (active and live) polled from the coordinator every "
+        "ruf": {"n_percent": ruf, "from": "the coordinator's per-robot working flag (first start to last unloading end) polled every "
                                          f"~0.2 s wall ({_resolution(samples)} world s median between samples)",
                 "coordinator_fraction_by_active": (status.get("utilisation") or {}).get("fraction_by_active")},
     }

@@ -685,6 +685,7 @@ class Runner:
                     if st is not None:
                         self.samples.append({"t": st.t - self.t0, "wall": round(time.monotonic() - wall0, 3),
                                              "modes": {rid: r.get("mode") for rid, r in st.robots.items()},
+                                             "working": {rid: bool(r.get("working")) for rid, r in st.robots.items()},
                                              "live": {rid: r.get("live") for rid, r in st.robots.items()}})
                     states = self.task_states(st)
                     self.progress.show(self.line(st, states))
