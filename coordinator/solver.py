@@ -35,6 +35,7 @@ from shared.verify import PlanRejected, verify
 METHODS = ("lexicographic", "dream", "milp")
 SPARSE_ABOVE = 1000  # tasks in one class solve above which candidate edges are pruned
 LAGRANGE_ITERS = 12  # subgradient iterations of the Lagrangian labelling
+LAGRANGE_MAX_TASKS = 1500  # above this, labels start from the packings only (the relaxation is dense)
 SEARCH_BUDGET = 400  # class solves the heterogeneous label search may spend
 HORIZON_ABOVE = 1500  # sparse class solves above this many tasks use the rolling horizon
 HORIZON_BLOCK = 1000  # tasks per window of the rolling horizon (sparse, time-sorted problems)
@@ -63,6 +64,16 @@ class ClassSolution:
 
 def _valid(a: np.ndarray, kappa: float) -> np.ndarray:
     return np.isfinite(a) & (a < kappa)
+
+
+def _dense(sub) -> np.ndarray:
+    """A dense copy; a sparse matrix's absent entries (infeasible or pruned) become inf."""
+    if not sp.issparse(sub):
+        return np.array(sub, dtype=float)
+    coo = sp.coo_array(sub)
+    out = np.full(coo.shape, np.inf)
+    out[coo.row, coo.col] = coo.data
+    return out
 
 
 def _take(sub, idx: np.ndarray):
@@ -256,9 +267,11 @@ class _Classes:
         self.candidates = candidates
         self.due = np.array([t.delivery_time for t in problem.tasks], dtype=float)
         self.memo: dict[tuple[int, frozenset], ClassSolution] = {}
-        self.solves = 0
+        self.solves = 0  # LSA solves done
+        self.evals = 0  # class solutions asked for (solves + memo hits)
 
     def solve(self, c: int, tasks: frozenset) -> ClassSolution:
+        self.evals += 1  # memo hits too: the search budget counts evaluations, so it always ends
         key = (c, tasks)
         s = self.memo.get(key)
         if s is None:
@@ -276,6 +289,9 @@ class _Classes:
                                  self.due[cols] if len(cols) else None)
         self.solves += 1
         return _class_solution(pred, rows, cols, dist)
+
+    def score_sets(self, sets) -> tuple:
+        return self.score([self.solve(c, frozenset(ts)) for c, ts in enumerate(sets)])
 
     def score(self, sols: list[ClassSolution]) -> tuple:
         rest = self.p.is_rest()
@@ -334,7 +350,7 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
     fv = _valid(first, problem.kappa)
     blocks = []
     for c in range(L):
-        b = problem.subsequent[c][np.ix_(tasks, tasks)].copy()
+        b = _dense(_take(problem.subsequent[c], tasks))
         bv = _valid(b, problem.kappa)
         np.fill_diagonal(bv, False)
         b[~bv] = np.inf
@@ -397,7 +413,13 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
 
 def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, tasks: np.ndarray,
                       candidates: int | None, budget: int) -> tuple[list[ClassSolution], int]:
-    """Class-consistent chains for `tasks` (problem indices) with the robots in `robot_ok`."""
+    """Class-consistent chains for `tasks` (problem indices) with the robots in `robot_ok`.
+
+    Labels (which class does each task) start from the best of a few packings and the Lagrangian
+    labels; a local search improves them (`_LabelSearch.descend`), then iterated local search spends
+    the rest of the budget: perturb a few flexible tasks (seeded, so the plan is reproducible),
+    descend again, keep the result if it is better.
+    """
     L = len(problem.classes)
     K = _Classes(problem, robot_ok, weights, candidates)
     if L == 1 or len(tasks) == 0:
@@ -405,93 +427,119 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
             ClassSolution({}, {}, [], 0.0) for _ in range(L - 1)], K.solves
     elig = _eligible(problem, robot_ok)
     starts = _packings(problem, elig, tasks, robot_ok)
-    if not any(sp.issparse(m) for m in problem.subsequent):
+    if len(tasks) <= LAGRANGE_MAX_TASKS:
         lag, _ = _lagrangian_sets(problem, robot_ok, weights, elig, tasks, K)
         starts.append(lag)
-    sets, sols, best = None, None, None
-    for st in starts:
-        trial = [K.solve(c, frozenset(st[c])) for c in range(L)]
-        score = K.score(trial)
-        if best is None or score < best:
-            sets, sols, best = [set(x) for x in st], trial, score
+    search = _LabelSearch(problem, K, elig, tasks, robot_ok, min(starts, key=K.score_sets))
+    search.descend(budget)
+    rng = np.random.default_rng(0)
+    evals_cap = K.evals + 4 * budget  # memo hits cost no solve: cap the evaluations too, so this ends
+    while K.solves < budget and K.evals < evals_cap and search.flexible:
+        saved = search.snapshot()
+        search.perturb(rng, min(len(search.flexible), 2 + int(rng.integers(3))))
+        search.descend(budget)
+        if not search.score < saved[3]:
+            search.restore(saved)
+    return search.sols, K.solves
 
-    cls_of = {j: c for c in range(L) for j in sets[c]}
 
-    def try_assign(changes: dict[int, int]) -> bool:
-        """Give each task in `changes` its new class; keep the change if the objective improves."""
-        nonlocal sols, best
-        changes = {j: d for j, d in changes.items() if cls_of[j] != d}
+class _LabelSearch:
+    """Task-to-class labels and their exact per-class solutions, improved by moves that keep only
+    changes that improve the lexicographic score (rejections, robots, woken robots, distance)."""
+
+    def __init__(self, problem: Problem, K: "_Classes", elig: np.ndarray, tasks: np.ndarray,
+                 robot_ok: np.ndarray, sets: list) -> None:
+        self.p, self.K, self.elig, self.robot_ok = problem, K, elig, robot_ok
+        self.L = len(problem.classes)
+        self.sets = [set(x) for x in sets]
+        self.cls_of = {j: c for c in range(self.L) for j in self.sets[c]}
+        self.sols = [K.solve(c, frozenset(self.sets[c])) for c in range(self.L)]
+        self.score = K.score(self.sols)
+        self.flexible = [int(j) for j in tasks if elig[:, j].sum() > 1]
+        self.by_time = sorted(self.flexible, key=lambda j: problem.tasks[j].delivery_time)
+
+    def snapshot(self):
+        return ([set(x) for x in self.sets], dict(self.cls_of), list(self.sols), self.score)
+
+    def restore(self, saved) -> None:
+        self.sets, self.cls_of, self.sols, self.score = saved[0], saved[1], saved[2], saved[3]
+
+    def others(self, j: int, c: int) -> list[int]:
+        return [int(d) for d in np.nonzero(self.elig[:, j])[0] if d != c]
+
+    def assign(self, changes: dict[int, int], keep_if_better: bool = True) -> bool:
+        """Give each task in `changes` its new class; keep the change if the score improves (always,
+        with keep_if_better=False)."""
+        changes = {j: d for j, d in changes.items() if self.cls_of[j] != d}
         if not changes:
             return False
-        new_sets = {}
+        new_sets: dict[int, set] = {}
         for j, d in changes.items():
-            for c in (cls_of[j], d):
-                new_sets.setdefault(c, set(sets[c]))
-            new_sets[cls_of[j]].discard(j)
+            for c in (self.cls_of[j], d):
+                new_sets.setdefault(c, set(self.sets[c]))
+            new_sets[self.cls_of[j]].discard(j)
             new_sets[d].add(j)
-        trial = list(sols)
+        trial = list(self.sols)
         for c, ts in new_sets.items():
-            trial[c] = K.solve(c, frozenset(ts))
-        score = K.score(trial)
-        if score < best:
-            for c, ts in new_sets.items():
-                sets[c] = ts
-            cls_of.update(changes)
-            sols, best = trial, score
-            return True
-        return False
+            trial[c] = self.K.solve(c, frozenset(ts))
+        score = self.K.score(trial)
+        if keep_if_better and not score < self.score:
+            return False
+        for c, ts in new_sets.items():
+            self.sets[c] = ts
+        self.cls_of.update(changes)
+        self.sols, self.score = trial, score
+        return True
 
-    flexible = [int(j) for j in tasks if elig[:, j].sum() > 1]
-    by_time = sorted(flexible, key=lambda j: problem.tasks[j].delivery_time)
+    def perturb(self, rng: np.random.Generator, n: int) -> None:
+        picks = rng.choice(len(self.flexible), size=n, replace=False)
+        changes = {}
+        for i in picks:
+            j = self.flexible[int(i)]
+            opts = self.others(j, self.cls_of[j])
+            changes[j] = opts[int(rng.integers(len(opts)))]
+        self.assign(changes, keep_if_better=False)
 
-    def others(j: int, c: int) -> list[int]:
-        return [int(d) for d in np.nonzero(elig[:, j])[0] if d != c]
-
-    improved = True
-    while improved and K.solves < budget:
-        improved = False
-        # 1. Dissolve chains, shortest first: each movable task goes to the other class whose
-        #    cheapest feasible predecessor for it is nearest (saves a robot when it works).
-        for c in range(L):
-            for head in sorted(sols[c].first_of.values(), key=lambda h: _chain_len(sols[c], h)):
+    def descend(self, budget: int) -> None:
+        K, p, L = self.K, self.p, self.L
+        improved = True
+        while improved and K.solves < budget:  # ends: every kept move strictly improves the score
+            improved = False
+            # 1. Dissolve chains, shortest first: each movable task goes to the other class whose
+            #    cheapest feasible predecessor for it is nearest (saves a robot when it works).
+            for c in range(L):
+                for head in sorted(self.sols[c].first_of.values(), key=lambda h: _chain_len(self.sols[c], h)):
+                    if K.solves >= budget:
+                        break
+                    if self.cls_of.get(head) != c:
+                        continue
+                    chain = [j for j in _chain(self.sols[c], head) if self.others(j, c)]
+                    improved |= self.assign({j: min(self.others(j, c), key=lambda d: _entry_cost(
+                        p, d, j, self.sets[d], self.robot_ok, K.cls)) for j in chain})
+            # 2. Single tasks (rejected ones first), to every other class that can do them.
+            rejected = _rejected_set(self.sols)
+            for j in sorted(self.flexible, key=lambda j: (j not in rejected, j)):
                 if K.solves >= budget:
                     break
-                if cls_of.get(head) != c:
-                    continue
-                chain = [j for j in _chain(sols[c], head) if others(j, c)]
-                changes = {j: min(others(j, c), key=lambda d: _entry_cost(problem, d, j, sets[d], robot_ok, K.cls))
-                           for j in chain}
-                improved |= try_assign(changes)
-        # 2. Single tasks (rejected ones first), to every other class that can do them.
-        for j in sorted(flexible, key=lambda j: (j not in _rejected_set(sols), j)):
-            if K.solves >= budget:
-                break
-            for d in others(j, cls_of[j]):
-                if try_assign({j: d}):
+                if any(self.assign({j: d}) for d in self.others(j, self.cls_of[j])):
                     improved = True
+            if improved:
+                continue
+            # 3. Pairs due close together in time: swap their classes, or move both into a class where
+            #    one can follow the other (a new two-task chain, or two tasks joining one chain).
+            for a_i, j in enumerate(self.by_time):
+                if K.solves >= budget:
                     break
-        if improved:
-            continue
-        # 3. Pairs due close together in time: swap their classes, or move both into a class where
-        #    one can follow the other (a new two-task chain, or two tasks joining one chain).
-        for a_i, j in enumerate(by_time):
-            if K.solves >= budget:
-                break
-            for m in by_time[a_i + 1:a_i + 1 + SWAP_WINDOW]:
-                c, d = cls_of[j], cls_of[m]
-                if c != d and elig[d, j] and elig[c, m] and try_assign({j: d, m: c}):
-                    improved = True
-                    break
-                moved = False
-                for e in range(L):
-                    if (e != c or e != d) and elig[e, j] and elig[e, m] and _valid(
-                            np.array([_entry(problem.subsequent[e], j, m)]), problem.kappa)[0]:
-                        if try_assign({j: e, m: e}):
-                            improved = moved = True
-                            break
-                if moved:
-                    break
-    return sols, K.solves
+                for m in self.by_time[a_i + 1:a_i + 1 + SWAP_WINDOW]:
+                    c, d = self.cls_of[j], self.cls_of[m]
+                    if c != d and self.elig[d, j] and self.elig[c, m] and self.assign({j: d, m: c}):
+                        improved = True
+                        break
+                    if any(self.elig[e, j] and self.elig[e, m]
+                           and _entry(p.subsequent[e], j, m) < p.kappa and self.assign({j: e, m: e})
+                           for e in range(L)):
+                        improved = True
+                        break
 
 
 def _entry(sub, k: int, j: int) -> float:

@@ -132,6 +132,8 @@ class Problem:
 
 
 DENSE_LIMIT = 300  # above this many tasks, subsequent costs are sparse candidates (rolling horizon)
+DENSE_LIMIT_CLASSES = 1000  # the same with several robot classes: the label search re-solves per-class
+#                             subsets many times, exact on dense matrices and small enough to stay cheap
 
 
 def build_problem(robots: list[Robot], tasks: list[Task], now: float = 0.0,
@@ -143,10 +145,11 @@ def build_problem(robots: list[Robot], tasks: list[Task], now: float = 0.0,
     candidate edges (`sparse_subsequent`), with the tasks sorted by delivery time.
     """
     robots = [r for r in robots if r.mode != Mode.FAILED]
-    sparse = len(tasks) > DENSE_LIMIT if sparse is None else sparse
+    fleet = Fleet(robots)
+    limit = DENSE_LIMIT if len(fleet.classes) <= 1 else DENSE_LIMIT_CLASSES
+    sparse = len(tasks) > limit if sparse is None else sparse
     if sparse:
         tasks = sorted(tasks, key=lambda t: t.delivery_time)
-    fleet = Fleet(robots)
     oracles = [oracle_for(omap, c.radius) for c in fleet.classes]
     legs = [task_legs(tasks, o) for o in oracles]
     N, M = len(robots), len(tasks)
