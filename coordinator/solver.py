@@ -712,7 +712,7 @@ def literal_orphans(problem: Problem) -> int:
     the chain claims, i.e. a class-c row follows a task done by another class, or a cycle.
     """
     cls = problem.robot_class_index()
-    L, M, N = len(problem.classes), len(problem.tasks), len(problem.robots)
+    M, N = len(problem.tasks), len(problem.robots)
     if M == 0:
         return 0
     due = np.array([t.delivery_time for t in problem.tasks])

@@ -20,6 +20,7 @@ from deploy.zsession import DEFAULT_ENDPOINT, client_config
 from shared.keys import DEFAULT_NS, Keys
 from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply, SubmitReply, SubmitTask
 from shared.wire import ErrorReply, WireError, decode, encode
+from deploy.cliargs import point
 
 REJECTED = 3
 
@@ -66,16 +67,6 @@ def _ask(session, key: str, payload: bytes, args, *types):
     raise NoAnswer(_no_answer(args))
 
 
-def _point(text: str) -> tuple[float, float]:
-    try:
-        x, y = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a point is X,Y (e.g. 10,4.5), got {text!r}") from None
-    if not (math.isfinite(x) and math.isfinite(y)):
-        raise argparse.ArgumentTypeError(f"a point must be finite, got {text!r}")
-    return (x, y)
-
-
 def _when(text: str) -> tuple[float, bool]:
     rel = text.startswith("+")
     try:
@@ -103,8 +94,8 @@ def parse_submit(argv):
                                  description="Submit a task: pick up at PICKUP, deliver at DELIVERY exactly at TIME. "
                                              "Prints the acceptance (robot, planned times) or the reason it was "
                                              "rejected.")
-    ap.add_argument("pickup", type=_point, help="pick-up point X,Y (metres)")
-    ap.add_argument("delivery", type=_point, help="delivery point X,Y (metres)")
+    ap.add_argument("pickup", type=point, help="pick-up point X,Y (metres)")
+    ap.add_argument("delivery", type=point, help="delivery point X,Y (metres)")
     ap.add_argument("time", type=_when, help="delivery time: absolute fleet seconds, or +SECONDS from now")
     ap.add_argument("--load", type=float, default=0.0, help="loading time, s")
     ap.add_argument("--unload", type=float, default=0.0, help="unloading time, s")

@@ -102,6 +102,8 @@ class FleetConfig:
 
 # --- config --------------------------------------------------------------------------------------
 def _num(v, what, errors, positive=False, minimum=None):
+    """A finite number (> 0 with positive, >= minimum), or None with the reason appended to errors.
+    Shared with deploy/scenario.py, whose files extend the fleet config."""
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         errors.append(f"{what} must be a finite number, got {v!r}")
         return None

@@ -66,7 +66,7 @@ import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from deploy.launcher import ConfigError, FleetConfig, Launcher, load_config
+from deploy.launcher import ConfigError, FleetConfig, Launcher, _num, _unknown, load_config
 from shared.maps import OccupancyMap
 
 SCENARIO_FIELDS = {"name", "description", "time_limit", "transform", "tasks", "generator", "events"}
@@ -152,26 +152,6 @@ def _dump_toml(d: dict) -> str:
             out.append(f"\n[{k}]")
             out += [f"{ik} = {_toml_value(iv)}" for ik, iv in v.items()]
     return "\n".join(out) + "\n"
-
-
-def _unknown(d, allowed, what, errors) -> bool:
-    if not isinstance(d, dict):
-        errors.append(f"{what} must be a table")
-        return False
-    extra = sorted(set(d) - allowed)
-    if extra:
-        errors.append(f"{what}: unknown field(s) {extra}; allowed: {sorted(allowed)}")
-    return True
-
-
-def _num(v, what, errors, minimum=None) -> float | None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        errors.append(f"{what} must be a finite number, got {v!r}")
-        return None
-    if minimum is not None and v < minimum:
-        errors.append(f"{what} must be >= {minimum:g}, got {v!r}")
-        return None
-    return float(v)
 
 
 def _range(v, what, errors, default) -> tuple[float, float]:

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from shared.maps import OccupancyMap, Rect, default_map_path
 from shared.model import Mode, Robot, RobotClass, Task, ValidationError
 from shared.keys import DEFAULT_NS, Keys
+from deploy.cliargs import point, positive
 
 log = logging.getLogger("jitfleet.agent")
 
@@ -57,40 +58,20 @@ class AgentConfig:
     spawn_timeout: float = 20.0  # wall seconds to wait for the world to spawn the body / send a clock
 
 
-def _pair(text: str) -> tuple[float, float]:
-    try:
-        x, y = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected x,y (two numbers), got {text!r}") from None
-    if not (math.isfinite(x) and math.isfinite(y)):
-        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
-    return (x, y)
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
-
-
 def parse_args(argv) -> AgentConfig:
     ap = argparse.ArgumentParser(prog="jitfleet agent", description="Run one robot agent.")
     ap.add_argument("--id", required=True, help="robot id (unique in the fleet)")
     ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="router endpoint")
     ap.add_argument("--ns", default=DEFAULT_NS, help="fleet namespace (keys under jitfleet/<ns>/)")
     ap.add_argument("--map", default=str(default_map_path()), help="occupancy map YAML (default: bundled warehouse)")
-    ap.add_argument("--pose", type=_pair, default=None, help="spawn pose x,y (default: its charger)")
-    ap.add_argument("--speed", type=_positive, default=1.0, help="maximum speed, m/s")
-    ap.add_argument("--accel", type=_positive, default=1.0, help="maximum acceleration, m/s^2")
-    ap.add_argument("--radius", type=_positive, default=0.3, help="footprint radius, m")
+    ap.add_argument("--pose", type=point, default=None, help="spawn pose x,y (default: its charger)")
+    ap.add_argument("--speed", type=positive("--speed"), default=1.0, help="maximum speed, m/s")
+    ap.add_argument("--accel", type=positive("--accel"), default=1.0, help="maximum acceleration, m/s^2")
+    ap.add_argument("--radius", type=positive("--radius"), default=0.3, help="footprint radius, m")
     ap.add_argument("--skills", default="", help="comma-separated skills, e.g. heavy,cold")
     ap.add_argument("--mode", choices=("active", "rest"), default="active",
                     help="start active, or at rest (a restarted robot rejoins as rest)")
-    ap.add_argument("--charger", type=_pair, default=None,
+    ap.add_argument("--charger", type=point, default=None,
                     help="where it rests, x,y (default: the map's nearest charging station)")
     ap.add_argument("--lease-ms", type=int, default=1000, help="Zenoh lease announced by this agent")
     ap.add_argument("--world", dest="world", action="store_true", default=True,
@@ -98,7 +79,7 @@ def parse_args(argv) -> AgentConfig:
     ap.add_argument("--no-world", dest="world", action="store_false",
                     help="no world: integrate a kinematic body and use the wall clock")
     ap.add_argument("--margin", type=float, default=2.0, help="arrive this many world seconds before delivery")
-    ap.add_argument("--control-dt", type=_positive, default=0.1, help="world seconds between velocity commands")
+    ap.add_argument("--control-dt", type=positive("--control-dt"), default=0.1, help="world seconds between velocity commands")
     a = ap.parse_args(argv)
     skills = sorted({s.strip() for s in a.skills.split(",") if s.strip()})
     return AgentConfig(id=a.id, connect=a.connect, ns=a.ns, map=a.map, pose=a.pose, speed=a.speed, accel=a.accel,
@@ -465,7 +446,6 @@ class Agent:
 
     def control(self, t: float) -> None:
         """One control step at world time t: executor -> velocity -> body."""
-        from robot_agent.avoidance import Neighbour
         from shared.msgs_world import VelocityCmd
         from shared.wire import encode
 

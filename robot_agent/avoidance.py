@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.maps import merge_rects
+
 EPS = 1e-9
 
 
@@ -105,32 +107,6 @@ class WallField:
         if d < EPS:
             return None
         return d, dx / d, dy / d
-
-
-def merge_rects(occ) -> list[tuple[int, int, int, int]]:
-    """Greedy merge of True cells into rectangles (c0, r0, c1, r1), half-open, covering occ exactly."""
-    todo = np.array(occ, dtype=bool)
-    H, W = todo.shape
-    out = []
-    for r in range(H):
-        row = todo[r]
-        if not row.any():
-            continue
-        c = 0
-        while c < W:
-            if not row[c]:
-                c += 1
-                continue
-            c1 = c
-            while c1 < W and row[c1]:
-                c1 += 1
-            r1 = r + 1
-            while r1 < H and todo[r1, c:c1].all():
-                r1 += 1
-            todo[r:r1, c:c1] = False
-            out.append((c, r, c1, r1))
-            c = c1
-    return out
 
 
 def _det(ax, ay, bx, by):

@@ -247,5 +247,32 @@ class OccupancyMap:
         return dict(self.stations.get(kind, {}))
 
 
+def merge_rects(occ: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Greedy merge of True cells into rectangles (c0, r0, c1, r1), half-open, covering occ exactly."""
+    occ = np.asarray(occ, dtype=bool)
+    todo = occ.copy()
+    H, W = todo.shape
+    out = []
+    for r in range(H):
+        row = todo[r]
+        if not row.any():
+            continue
+        c = 0
+        while c < W:
+            if not row[c]:
+                c += 1
+                continue
+            c1 = c
+            while c1 < W and row[c1]:
+                c1 += 1
+            r1 = r + 1
+            while r1 < H and todo[r1, c:c1].all():
+                r1 += 1
+            todo[r:r1, c:c1] = False
+            out.append((c, r, c1, r1))
+            c = c1
+    return out
+
+
 def default_map_path() -> Path:
     return Path(__file__).resolve().parent.parent / "deploy" / "maps" / "warehouse.yaml"

@@ -22,11 +22,11 @@ from shared.keys import DEFAULT_NS, Keys, robot_from_key
 from shared.maps import OccupancyMap, Rect, default_map_path
 from shared.model import ValidationError
 from shared.msgs_world import (
-    CONTROL_TYPES, CloseRoad, ContactEvent, ControlReply, FailRobot, MapChange, OpenRoad, RemoveRobot,
-    RobotState, SpawnRobot, StatusRequest, VelocityCmd, WorldClock, WorldPoses, WorldStatus,
+    CONTROL_TYPES, CloseRoad, ContactEvent, ControlReply, FailRobot, MapChange, OpenRoad, RemoveRobot, RobotState, SpawnRobot, VelocityCmd, WorldClock, WorldPoses, WorldStatus,
 )
 from shared.wire import WireError, decode, encode
 from sim2d.world import RobotSpec, World, WorldError
+from deploy.cliargs import positive
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -65,18 +65,6 @@ def _speed(text: str) -> float:
     return v
 
 
-def _positive(name):
-    def conv(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} takes a number > 0, got {text!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{name} takes a number > 0, got {text!r}")
-        return v
-    return conv
-
-
 def _closure(text: str) -> ClosureSpec:
     parts = text.split(",")
     if len(parts) != 6:
@@ -98,14 +86,14 @@ def parse_args(argv) -> Config:
     ap.add_argument("--ns", default=DEFAULT_NS, help="fleet namespace: keys live under jitfleet/<ns>/")
     ap.add_argument("--map", dest="map_path", type=Path, default=default_map_path(), help="map.yaml (ROS map_server format)")
     ap.add_argument("--speed", type=_speed, default=1.0, help="simulated seconds per wall second, or 'max'")
-    ap.add_argument("--rate", type=_positive("--rate"), default=20.0, help="poses/clock per simulated second")
+    ap.add_argument("--rate", type=positive("--rate"), default=20.0, help="poses/clock per simulated second")
     ap.add_argument("--record", type=Path, default=None, help="write poses as JSON lines to this file")
-    ap.add_argument("--record-rate", type=_positive("--record-rate"), default=10.0, help="samples per simulated second")
+    ap.add_argument("--record-rate", type=positive("--record-rate"), default=10.0, help="samples per simulated second")
     ap.add_argument("--closure", type=_closure, action="append", default=[], metavar="x0,y0,x1,y1,t_close,t_open",
                     help="close a rectangle from t_close to t_open (simulated s); repeatable")
-    ap.add_argument("--dt", type=_positive("--dt"), default=0.05, help="control period in simulated s")
+    ap.add_argument("--dt", type=positive("--dt"), default=0.05, help="control period in simulated s")
     ap.add_argument("--substeps", type=int, default=4, help="physics sub-steps per control period")
-    ap.add_argument("--cmd-timeout", type=_positive("--cmd-timeout"), default=1.0,
+    ap.add_argument("--cmd-timeout", type=positive("--cmd-timeout"), default=1.0,
                     help="wall seconds without a command before a robot is stopped")
     a = ap.parse_args(argv)
     if a.substeps < 1:

@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import IO
 
-import numpy as np
 import pymunk
 
-from shared.maps import OccupancyMap, Rect
+from shared.maps import OccupancyMap, Rect, merge_rects
 
 ROBOT, WALL, FAILED = 1, 2, 3  # collision types; 0 is Pymunk's default and is not used for robots
 
@@ -85,33 +84,6 @@ class _Closure:
 
 class WorldError(ValueError):
     """A request the world refuses (unknown robot, duplicate id, spawn inside an obstacle, ...)."""
-
-
-def merge_rects(occ: np.ndarray) -> list[tuple[int, int, int, int]]:
-    """Greedy merge of True cells into rectangles (c0, r0, c1, r1), half-open, covering occ exactly."""
-    occ = np.asarray(occ, dtype=bool)
-    todo = occ.copy()
-    H, W = todo.shape
-    out = []
-    for r in range(H):
-        row = todo[r]
-        if not row.any():
-            continue
-        c = 0
-        while c < W:
-            if not row[c]:
-                c += 1
-                continue
-            c1 = c
-            while c1 < W and row[c1]:
-                c1 += 1
-            r1 = r + 1
-            while r1 < H and todo[r1, c:c1].all():
-                r1 += 1
-            todo[r:r1, c:c1] = False
-            out.append((c, r, c1, r1))
-            c = c1
-    return out
 
 
 class World:

@@ -9,7 +9,8 @@ import math
 import pytest
 
 from shared.maps import OccupancyMap, Rect, default_map_path
-from sim2d.world import RobotSpec, World, WorldError, merge_rects
+from shared.maps import merge_rects
+from sim2d.world import RobotSpec, World, WorldError
 
 import numpy as np
 
