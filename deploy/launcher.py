@@ -34,9 +34,7 @@ from coordinator.state import DEFAULT_SPEED_FACTOR
 import argparse
 import json
 import math
-import os
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -401,8 +399,6 @@ class Launcher:
         print(line, file=self.out, flush=True)
 
     def start_all(self, stop) -> bool:
-        from deploy.process import Child
-
         cmds = commands(self.cfg)
         # router, world and coordinator one after the other (each needs the previous), agents together
         head, agents = cmds[:3], cmds[3:]
@@ -478,7 +474,6 @@ class Launcher:
         if st is None:
             lines = ["(no status from the coordinator)"]
         else:
-            counts = st.__dict__.get("task_counts") if hasattr(st, "__dict__") else None
             tasks = st.tasks or {}
             by_state: dict[str, int] = {}
             for rec in tasks.values():

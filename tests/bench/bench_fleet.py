@@ -21,7 +21,6 @@ import argparse
 import os
 import random
 import signal
-import statistics
 import sys
 import threading
 import time
@@ -136,7 +135,6 @@ def open_count(st) -> int:
 
 def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, out: list, det: list,
                echo: bool = False) -> None:
-    from deploy.process import Child
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     ns = f"bench{n_agents}"

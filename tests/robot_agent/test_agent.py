@@ -4,7 +4,6 @@ liveliness and a clean SIGTERM."""
 
 from __future__ import annotations
 
-import math
 import queue
 import signal
 import time

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from robot_agent.executor import Executor, Phase, default_follower_factory
+from robot_agent.executor import Executor, default_follower_factory
 from robot_agent.waiting import waiting_spot
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Task
