@@ -30,7 +30,7 @@ def render(run_dir, out=None, fps: int = 10, speedup: float = 10.0, max_frames: 
     from matplotlib import animation
     from matplotlib.patches import Circle, Rectangle
 
-    from deploy.report import _colors, _zoom, draw_map, load_poses, tracks
+    from deploy.report import load_poses, map_axes, tracks
     from shared.maps import OccupancyMap
 
     run_dir = Path(run_dir)
@@ -55,15 +55,8 @@ def render(run_dir, out=None, fps: int = 10, speedup: float = 10.0, max_frames: 
         say(f"replay: {max_frames} frames at most: {step:.2f} world s per frame")
     times = np.linspace(0.0, t_end, n)
     omap = OccupancyMap.load(rep["map"])
-    fig, ax = plt.subplots(figsize=(9, 6))
-    draw_map(ax, omap)
-    z = _zoom(rep, tr)
-    if z:
-        x0, y0, x1, y1 = omap.bounds()
-        ax.set_xlim(max(x0, z[0]), min(x1, z[2]))
-        ax.set_ylim(max(y0, z[1]), min(y1, z[3]))
-    rids = [r["id"] for r in rep["robots"]]
-    col = dict(zip(rids, _colors(len(rids))))
+    fig, ax, col = map_axes(omap, rep, tr, (9, 6))
+    rids = list(col)
     radius = {r["id"]: r["radius"] for r in rep["robots"]}
     failed_at = {r["id"]: r.get("failed_at") for r in rep["robots"]}
     discs, trails, labels = {}, {}, {}

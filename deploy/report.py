@@ -315,6 +315,19 @@ def _plt():
     return plt
 
 
+def map_axes(omap, report: dict, tr: dict, figsize):
+    """A figure with the map drawn, zoomed to where the run happened, and one colour per robot."""
+    fig, ax = _plt().subplots(figsize=figsize)
+    draw_map(ax, omap)
+    z = _zoom(report, tr)
+    if z:
+        x0, y0, x1, y1 = omap.bounds()
+        ax.set_xlim(max(x0, z[0]), min(x1, z[2]))
+        ax.set_ylim(max(y0, z[1]), min(y1, z[3]))
+    rids = [r["id"] for r in report["robots"]]
+    return fig, ax, dict(zip(rids, _colors(len(rids))))
+
+
 def draw_map(ax, omap, alpha: float = 1.0) -> None:
     x0, y0, x1, y1 = omap.bounds()
     ax.imshow(omap.occupied, origin="lower", extent=(x0, x1, y0, y1), cmap="Greys", vmin=0, vmax=1.6,
@@ -354,15 +367,7 @@ def plot_map(report: dict, run_dir: Path, out: Path) -> None:
     run = json.loads((run_dir / "run.json").read_text())
     tr = tracks(load_poses(run_dir / "poses.jsonl"), run.get("t0", 0.0))
     t_end = report["world_duration_s"]
-    fig, ax = plt.subplots(figsize=(11, 7.5))
-    draw_map(ax, omap)
-    z = _zoom(report, tr)
-    if z:
-        x0, y0, x1, y1 = omap.bounds()
-        ax.set_xlim(max(x0, z[0]), min(x1, z[2]))
-        ax.set_ylim(max(y0, z[1]), min(y1, z[3]))
-    rids = [r["id"] for r in report["robots"]]
-    col = dict(zip(rids, _colors(len(rids))))
+    fig, ax, col = map_axes(omap, report, tr, (11, 7.5))
     handles = []
     for r in report["robots"]:
         v = tr.get(r["id"])
