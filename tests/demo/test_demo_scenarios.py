@@ -77,15 +77,16 @@ def test_paper_every_feasible_task_on_time_with_at_most_4_robots(paper):
     for tid in sorted(feasible):
         t = by_id[tid]
         assert t["outcome"] == "delivered", f"{tid}: {t['outcome']} ({t.get('reason')})\n{text[-2000:]}"
-        assert abs(t["lateness"]) <= rep["lateness"]["tolerance_s"], t
-    assert rep["counts"]["delivered"] == 7 and rep["on_time_share"] == 1.0
-    assert 1 <= rep["robots_active_max"] <= 4 and rep["robots_used_max"] <= 4
+        assert abs(t["lateness"]) <= rep["lateness"]["tolerance_s"], (t, text[-2000:])
+    assert rep["counts"]["delivered"] == 7 and rep["on_time_share"] == 1.0, (rep["counts"], text[-2000:])
+    assert 1 <= rep["robots_active_max"] <= 4 and rep["robots_used_max"] <= 4, (
+        rep["robots_active_max"], rep["robots_used_max"], text[-2000:])
     # the transform was applied, said and checked
     assert rep["transform"] == {"scale": 1.0, "offset": [5.0, 18.5], "source": rep["transform"]["source"]}
     assert "p_map = 1 * p_file + (5, 18.5)" in text
     assert by_id["T0"]["pickup"] == [9.0, 19.5] and by_id["T0"]["source"]["pickup"] == [4.0, 1.0]
     # metrics come from the run: distances driven from the pose record, RUF shares sum to 100
-    assert rep["distance"]["driven_m"] > 0.5 * rep["distance"]["planned_m"] > 0
+    assert rep["distance"]["driven_m"] > 0.5 * rep["distance"]["planned_m"] > 0, rep["distance"]
     assert abs(sum(rep["ruf"]["n_percent"].values()) - 100.0) < 0.1
     assert rep["planning"]["plans"] >= 1 and rep["planning"]["solve_ms"]["n"] >= 1
     _plots_ok(rep, run_dir)
