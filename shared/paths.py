@@ -94,6 +94,10 @@ class FieldCache:
             for k in [k for k in self._d if k[0] == name and k[1] != keep_version]:
                 self._bytes -= self._d.pop(k).nbytes
 
+    def __contains__(self, key) -> bool:  # a probe: not counted as a hit or a miss
+        with self._lock:
+            return key in self._d
+
     def __len__(self) -> int:
         return len(self._d)
 
@@ -199,7 +203,7 @@ class GridPaths:
         if sa < 0 or sb < 0:
             return math.inf
         key = (self.map.name, self.map.version, round(self.radius, 6))
-        if self.cache.get(key + (sb,)) is not None and self.cache.get(key + (sa,)) is None:
+        if key + (sb,) in self.cache and key + (sa,) not in self.cache:
             return float(self.field_of_node(sb)[sa])
         return float(self.field_of_node(sa)[sb])
 

@@ -65,11 +65,6 @@ def encode(msg) -> bytes:
 _PRIMS = {int: (int,), float: (int, float), str: (str,), bool: (bool,), bytes: (bytes,)}
 
 
-def _check(value: Any, tp: Any, where: str) -> Any:
-    """Check `value` against the annotation `tp`; coerce ints to floats and lists to tuples."""
-    return _checker(tp)(value, where)
-
-
 @functools.lru_cache(maxsize=None)
 def _checker(tp: Any):
     """A validating converter for one annotation, built once per type (decoding is on hot paths)."""

@@ -54,15 +54,8 @@ class Config:
 
 
 def _speed(text: str) -> float:
-    if text.strip().lower() == "max":
-        return 0.0
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--speed takes a factor > 0 or 'max', got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"--speed takes a factor > 0 or 'max', got {text!r}")
-    return v
+    """A world speed factor > 0, or 'max' (0.0: as fast as the CPU allows)."""
+    return 0.0 if text.strip().lower() == "max" else positive("--speed (a factor, or 'max')")(text)
 
 
 def _closure(text: str) -> ClosureSpec:
