@@ -29,8 +29,10 @@ def _task_arrays(tasks: list[Task]):
 
 
 def task_legs(tasks: list[Task], oracle: DistanceOracle) -> np.ndarray:
-    """d(P_j, D_j) for every task."""
-    return np.array([oracle.distance(t.pickup, t.delivery) for t in tasks], dtype=float)
+    """d(P_j, D_j) for every task, read from D_j's field when neither end's is cached (the graph is
+    undirected): the subsequent rows need D_j's field anyway, so a task with two new points costs one
+    field, not two."""
+    return np.array([oracle.distance(t.delivery, t.pickup) for t in tasks], dtype=float)
 
 
 def skills_mask(skills, tasks: list[Task]) -> np.ndarray:

@@ -140,7 +140,12 @@ class GridPaths:
             dst.append(self.node[rr + r0 + dr, cc + c0 + dc])
             w.append(np.full(rr.size, cost))
         src, dst, w = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
-        return coo_matrix((w, (src, dst)), shape=(self.n_nodes, self.n_nodes)).tocsr()
+        # Stored symmetric (both directions), so that each field is a directed search: scipy's
+        # undirected mode would symmetrise the graph again on every call (about 1.5 ms on 100k nodes).
+        g = coo_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
+                       shape=(self.n_nodes, self.n_nodes)).tocsr()
+        g.sort_indices()
+        return g
 
     # --- snapping points to graph nodes --------------------------------------------------------
     def node_of(self, p: Point) -> int:
@@ -182,7 +187,7 @@ class GridPaths:
         key = (self.map.name, self.map.version, round(self.radius, 6), s)
         f = self.cache.get(key)
         if f is None:
-            f = dijkstra(self.graph, directed=False, indices=s).astype(np.float32)
+            f = dijkstra(self.graph, directed=True, indices=s, min_only=True).astype(np.float32)
             f.flags.writeable = False
             self.cache.put(key, f)
         return f
@@ -247,10 +252,7 @@ class GridPaths:
 
     def _descend(self, f: np.ndarray, start: int, goal: int) -> list[int]:
         """Walk from start to goal along decreasing distance (the field is from goal)."""
-        G = self.graph
-        Gt = self.__dict__.get("_gt")
-        if Gt is None:
-            Gt = self._gt = (G + G.T).tocsr()
+        Gt = self.graph  # symmetric: row n lists n's neighbours
         out = [start]
         n = start
         for _ in range(self.n_nodes):

@@ -20,10 +20,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from coordinator.solver import HORIZON_ABOVE, HORIZON_BLOCK, literal_orphans, solve
-from shared.costs import DENSE_LIMIT, build_problem
+from shared.costs import DENSE_LIMIT, build_problem, task_legs
 from shared.generate import heterogeneous, random_tasks
 from shared.maps import OccupancyMap
-from shared.model import Robot
+from shared.model import Robot, Task
 from shared.paths import FieldCache, GridPaths
 
 MILP_LIMIT_S = 120.0  # per MILP stage; a row says so when the limit was hit
@@ -176,8 +176,8 @@ def table_incremental(log) -> list[str]:
         t = time.perf_counter()
         g.matrix(D, [p_new])  # column: every existing task's delivery -> the new pick-up (cached fields)
         g.matrix(robots, [p_new])  # first-task entries of the class's robots (cached fields)
-        g.distance(p_new, d_new)  # its own leg (field from d_new)
-        g.distances(d_new, P)  # its row: its delivery -> every pick-up
+        task_legs([Task("new", p_new, d_new, 0.0)], g)  # its own leg, as the cost builder reads it (D's field)
+        g.distances(d_new, P)  # its row: its delivery -> every pick-up (the same field)
         return (time.perf_counter() - t) * 1e3
 
     station_ms = statistics.median(add(p, stations[k % len(stations)]) for k, p in enumerate(pick(20)))
