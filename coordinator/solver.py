@@ -76,8 +76,23 @@ def _dense(sub) -> np.ndarray:
     return out
 
 
+def _entries(G: sp.csr_array, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """G[rows, cols] for a CSR array without duplicates, by binary search in its sorted row keys."""
+    if not G.has_sorted_indices:
+        G.sort_indices()
+    n = G.shape[1]
+    keys = np.repeat(np.arange(G.shape[0], dtype=np.int64), np.diff(G.indptr)) * n + G.indices
+    want = rows.astype(np.int64) * n + cols
+    pos = np.searchsorted(keys, want)
+    if np.any(pos >= len(keys)) or np.any(keys[np.minimum(pos, len(keys) - 1)] != want):
+        raise ValueError("matched an edge that is not in the graph")
+    return G.data[pos]
+
+
 def _take(sub, idx: np.ndarray):
     """sub[idx][:, idx] for a dense matrix or a sparse one (whose stored entries are the feasible ones)."""
+    if len(idx) == sub.shape[0] and np.array_equal(idx, np.arange(len(idx))):
+        return sub  # every task: nothing to take
     if sp.issparse(sub):
         return sp.csr_array(sub)[idx][:, idx]
     return sub[np.ix_(idx, idx)]
@@ -131,19 +146,22 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     bound = float(col_max.sum()) + 1.0
     w = np.asarray(robot_weight, dtype=float) * bound
     reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
+    sparse_solve = sparse_in or M > SPARSE_ABOVE
     diag = np.arange(M)
     r = np.concatenate([fr, R + sr, R + diag])
     c = np.concatenate([fc, sc, diag])
     d = np.concatenate([fd + w[fr], sd, np.full(M, reject)])
-    if M <= SPARSE_ABOVE and not sparse_in:
+    if not sparse_solve:
         C = np.full((R + K, M), np.inf)
         C[r, c] = d
         rows, cols = linear_sum_assignment(C)
         used = C[rows, cols]
     else:
-        G = sp.csr_matrix((d + 1.0, (r, c)), shape=(R + K, M))  # +1: no zero weights in a sparse graph
-        rows, cols = min_weight_full_bipartite_matching(G)
-        used = np.asarray(G[rows, cols]).ravel() - 1.0
+        # Tasks as the rows (the smaller side, all matched): a little faster than the transpose.
+        # +1: a sparse graph has no zero weights.
+        G = sp.csr_array((d + 1.0, (c, r)), shape=(M, R + K))
+        cols, rows = min_weight_full_bipartite_matching(G)
+        used = _entries(G, cols, rows) - 1.0
     pred = np.full(M, -1, dtype=np.int64)
     pred[cols] = rows
     own = rows == R + cols
