@@ -30,7 +30,7 @@ from shared.costs import KAPPA, Problem, build_problem, subsequent_rows
 from shared.maps import OccupancyMap, Rect
 from shared.model import Fleet, Mode, Robot, RobotClass, Task, ValidationError
 from shared.msgs_fleet import (AgentReport, Assignment, Availability, CostRows, FleetEvent, PlanRequest,
-                               Register, SubmitReply, SubmitTask, TaskMsg)
+                               Register, SubmitReply, SubmitTask, TaskTable)
 from shared.paths import oracle_for
 from shared.plan import Plan, RejectCode, Rejection
 from shared.verify import PlanRejected, verify
@@ -238,6 +238,7 @@ class CoordinatorState:
         self._retries = 0
         self.stale_rows = 0
         self.discarded_rounds = 0
+        self._verdict: tuple | None = None  # (plan, problem, verdict) of the last _solve
 
     # --- outputs -----------------------------------------------------------------------------
     def event(self, t: float, kind: str, robot: str | None = None, task: str | None = None, detail: str = "",
@@ -661,7 +662,7 @@ class CoordinatorState:
         pid = self.next_plan_id
         self.next_plan_id += 1
         req = PlanRequest(pid, t_ref, self.row_deadline, self.map_version, self.speed_factor,
-                          [TaskMsg.of(t) for t in tasks], avail, shards)
+                          TaskTable.of(tasks), avail, shards)
         self.round = Round(pid, req, tasks, robots, set(robots), {}, pending, wall, wall + self.row_deadline,
                            set(self.triggers))
         self.triggers.clear()
@@ -739,12 +740,25 @@ class CoordinatorState:
         return build_problem(robots, rnd.tasks, rnd.request.t_ref, self.map, self.speed_factor)
 
     def _solve(self, problem: Problem, rnd: Round) -> Plan:
+        """Solve and verify once; the verdict (its times) is kept for _apply, which needs the same walk."""
         try:
-            return solve(problem, self.method)
+            plan = solve(problem, self.method, check=False)
+            verdict = verify(plan, problem)
+            if not verdict.ok:
+                raise PlanRejected(verdict)
+            self._verdict = (plan, problem, verdict)
+            return plan
         except PlanRejected as e:
             log.warning("plan %d from agents' rows failed verification (%s); recomputing every row locally",
                         rnd.plan_id, e)
             return solve(self._local_problem(rnd, problem.robots), self.method)
+
+    def _verified(self, plan: Plan, problem: Problem):
+        """The verifier's verdict on (plan, problem): the one _solve kept if it is for these, else a new walk."""
+        kept, self._verdict = self._verdict, None
+        if kept is not None and kept[0] is plan and kept[1] is problem:
+            return kept[2]
+        return verify(plan, problem)
 
     def _stale(self, rnd: Round, plan: Plan) -> str:
         """Why the plan no longer fits the state (tasks committed or closed meanwhile), or ''."""
@@ -851,7 +865,7 @@ class CoordinatorState:
 
     def _apply(self, plan: Plan, problem: Problem, rnd: Round, missing: list[str], now: float,
                result: RoundResult, wall: float | None = None) -> Assignment:
-        times = verify(plan, problem).times
+        times = self._verified(plan, problem).times
         self._mark_util(now)
         pending = {p.task.id: p for p in rnd.pending}
         rej = {r.task: r for r in plan.rejected}
@@ -935,7 +949,7 @@ class CoordinatorState:
         named = set(first.values()) | set(nxt) | set(nxt.values())
         n_rej = len([r for r in plan.rejected if r.task not in deferred])
         more = f", {len(deferred)} deferred to the next round" if deferred else ""
-        msgs = [TaskMsg.of(t) for t in rnd.tasks if t.id in named]
+        msgs = TaskTable.of([t for t in rnd.tasks if t.id in named])
         self.event(now, "plan", detail=f"plan {rnd.plan_id}: {len(rnd.tasks)} open task(s), "
                    f"{plan.robots_used} robot(s), {n_rej} rejected{more}, missing {missing or 'none'}",
                    plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing, deferred=deferred,

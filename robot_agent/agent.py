@@ -95,19 +95,58 @@ def nearest_charger(omap: OccupancyMap, pose) -> tuple[float, float] | None:
 
 
 # --- costing (pure: unit-testable without Zenoh) -------------------------------------------------
-def cost_rows(cfg: AgentConfig, req, oracle, map_version: int):
-    """This robot's CostRows for a PlanRequest, or None if it is not a candidate of that plan."""
-    import numpy as np
+class TaskCache:
+    """The tasks this agent has costed, as Task objects with their pick-up -> delivery leg d(P_j, D_j).
 
-    from shared.costs import KAPPA, first_row, subsequent_rows, task_legs
+    Every plan request carries the whole open set (so nothing can be missed); most of it is the same from one
+    round to the next, and the legs are one Python path lookup per task. An entry is reused only for the same
+    task id with the same points, times and skills, on the same oracle and map version; only the tasks of the
+    latest request are kept."""
+
+    def __init__(self) -> None:
+        self.oracle = None
+        self.map_version: int | None = None
+        self.items: dict[tuple, tuple[Task, float]] = {}
+        self.hits = self.misses = 0
+
+    def tasks(self, table, oracle, map_version: int):
+        import numpy as np
+
+        if oracle is not self.oracle or map_version != self.map_version:
+            self.oracle, self.map_version, self.items = oracle, map_version, {}
+        items, new = self.items, {}
+        skills = table.skills
+        legs = np.empty(len(table))
+        tasks: list[Task] = []
+        for j, (tid, r) in enumerate(zip(table.ids, table.values.tolist())):
+            key = (tid, *r, tuple(skills[j]) if j in skills else ())
+            hit = items.get(key)
+            if hit is None:
+                self.misses += 1
+                t = Task(tid, (r[0], r[1]), (r[2], r[3]), r[4], r[5], r[6],
+                         frozenset(skills[j]) if j in skills else frozenset())
+                hit = (t, oracle.distance(t.pickup, t.delivery))
+            else:
+                self.hits += 1
+            new[key] = hit
+            tasks.append(hit[0])
+            legs[j] = hit[1]
+        self.items = new
+        return tasks, legs
+
+
+def cost_rows(cfg: AgentConfig, req, oracle, map_version: int, cache: TaskCache | None = None):
+    """This robot's CostRows for a PlanRequest, or None if it is not a candidate of that plan.
+
+    `cache` (the agent's TaskCache) saves rebuilding the tasks and their legs on every round."""
+    from shared.costs import KAPPA, first_row, subsequent_rows
     from shared.msgs_fleet import CostRows
 
     t0 = time.perf_counter()
     av = req.robots.get(cfg.id)
     if av is None:
         return None
-    tasks = [m.task() for m in req.tasks]
-    legs = task_legs(tasks, oracle) if tasks else np.zeros(0)
+    tasks, legs = (cache or TaskCache()).tasks(req.tasks, oracle, map_version)
     robot = Robot(cfg.id, tuple(av.pose), cfg.speed, cfg.radius, frozenset(cfg.skills),
                   Mode(av.mode) if av.mode in ("active", "rest") else Mode.ACTIVE, av.time)
     fr = first_row(robot, tasks, oracle, req.t_ref, req.speed_factor, KAPPA, legs)
@@ -116,9 +155,9 @@ def cost_rows(cfg: AgentConfig, req, oracle, map_version: int):
     if shard:
         cls = RobotClass(cfg.speed, cfg.radius, tuple(cfg.skills))
         mat = subsequent_rows(cls, tasks, shard, oracle, req.speed_factor, KAPPA, legs)
-        rows = {int(k): mat[i].tolist() for i, k in enumerate(shard)}
-    return CostRows(plan_id=req.plan_id, robot=cfg.id, map_version=map_version, first=fr.cost.tolist(),
-                    first_distance=fr.distance.tolist(), first_late=fr.late.tolist(), rows=rows, kappa=KAPPA,
+        rows = {int(k): mat[i] for i, k in enumerate(shard)}
+    return CostRows(plan_id=req.plan_id, robot=cfg.id, map_version=map_version, first=fr.cost,
+                    first_distance=fr.distance, first_late=fr.late, rows=rows, kappa=KAPPA,
                     compute_ms=(time.perf_counter() - t0) * 1e3)
 
 
@@ -126,9 +165,9 @@ def chain_for(robot: str, asg) -> tuple[list[Task], set[str]]:
     """This robot's chain (paper Algorithm 2) and the task ids the assignment gives to other robots."""
     from shared.msgs_fleet import chain_from_links
 
-    by_id = {m.id: m for m in asg.tasks}
+    index = {tid: j for j, tid in enumerate(asg.tasks.ids)}
     ids = chain_from_links(robot, asg.first, asg.next)
-    chain = [by_id[i].task() for i in ids if i in by_id]
+    chain = [asg.tasks.task(index[i]) for i in ids if i in index]
     elsewhere: set[str] = set()
     for other in asg.first:
         if other != robot:
@@ -199,6 +238,7 @@ class Agent:
         self.last_state_wall = 0.0
         self.plans_seen = 0
         self.rows_sent = 0
+        self.task_cache = TaskCache()  # tasks and legs costed in earlier rounds
         self.decl = []  # every declared entity, kept alive for the process's life
 
     def warm_up(self) -> tuple[int, float]:
@@ -395,7 +435,7 @@ class Agent:
             self.register()
             return
         self.plans_seen += 1
-        rows = cost_rows(self.cfg, msg, self.oracle, self.map.version)
+        rows = cost_rows(self.cfg, msg, self.oracle, self.map.version, self.task_cache)
         if rows is not None:
             self.pub_rows.put(encode(rows))
             self.rows_sent += 1

@@ -1,7 +1,8 @@
 """The fleet protocol between coordinator, agents and clients (keys in shared/keys.py).
 
 Planning round (coordinator -> agents -> coordinator -> agents):
-  1. `PlanRequest` on keys.plan_request: plan id, reference time, the open tasks, every candidate
+  1. `PlanRequest` on keys.plan_request: plan id, reference time, the open tasks (a packed
+     `TaskTable`: the whole open set every time, so an agent that missed a round is never behind), every candidate
      robot's availability, and for each agent the shard of its class's subsequent rows to compute.
   2. Each live agent answers `CostRows` on keys.plan_rows(robot) before `deadline_s` (wall seconds
      after the request): its own first-task row on its own inflated map plus its shard of rows.
@@ -20,10 +21,12 @@ whose links contradict the agent's commitment is answered with a `conflict` repo
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterable
+
+import numpy as np
 
 from shared.model import Robot, Task
-from shared.wire import message
+from shared.wire import Floats, message
 
 
 @message("task")
@@ -44,6 +47,74 @@ class TaskMsg:
     def task(self) -> Task:
         return Task(self.id, tuple(self.pickup), tuple(self.delivery), self.delivery_time, self.load_time,
                     self.unload_time, frozenset(self.skills))
+
+
+TASK_COLUMNS = ("pickup_x", "pickup_y", "delivery_x", "delivery_y", "delivery_time", "load_time", "unload_time")
+
+
+@dataclass(slots=True)
+class TaskTable:
+    """Tasks as one packed float table (one row per task, TASK_COLUMNS) plus ids and the skills of the
+    tasks that need some: a plan request or an assignment carries hundreds of tasks to every agent, and
+    one frombuffer decodes them (a list of TaskMsg costs a validated Python object per field).
+
+    Checked on construction (so on decode too): values are [len(ids), 7], finite, load and unload times
+    >= 0, ids non-empty and distinct, skills keyed by a row index in range."""
+
+    ids: list[str]
+    values: Floats
+    skills: dict[int, list[str]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        v = np.asarray(self.values, dtype=np.float64)
+        if v.size == 0:
+            v = v.reshape(0, len(TASK_COLUMNS))
+        self.values = v
+        m = len(self.ids)
+        if v.shape != (m, len(TASK_COLUMNS)):
+            raise ValueError(f"task values must be {m}x{len(TASK_COLUMNS)} (one row per id), got {list(v.shape)}")
+        if not np.isfinite(v).all():
+            raise ValueError("task values must be finite")
+        if m and (v[:, 5:] < 0).any():
+            raise ValueError("load and unload times must be >= 0")
+        if len(set(self.ids)) != m or not all(isinstance(i, str) and i for i in self.ids):
+            raise ValueError("task ids must be distinct non-empty strings")
+        for k, sk in self.skills.items():
+            if not 0 <= k < m:
+                raise ValueError(f"skills for row {k}, but there are {m} task(s)")
+
+    @classmethod
+    def of(cls, tasks: Iterable) -> "TaskTable":
+        """From Tasks or TaskMsgs (both have the same field names)."""
+        tasks = list(tasks)
+        vals = np.array([(t.pickup[0], t.pickup[1], t.delivery[0], t.delivery[1], t.delivery_time, t.load_time,
+                          t.unload_time) for t in tasks], dtype=np.float64).reshape(len(tasks), len(TASK_COLUMNS))
+        return cls([t.id for t in tasks], vals, {j: sorted(t.skills) for j, t in enumerate(tasks) if t.skills})
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __eq__(self, other) -> bool:
+        return (isinstance(other, TaskTable) and self.ids == other.ids and self.skills == other.skills
+                and np.array_equal(self.values, other.values))
+
+    def task(self, j: int) -> Task:
+        px, py, dx, dy, td, tl, tu = self.values[j].tolist()
+        return Task(self.ids[j], (px, py), (dx, dy), td, tl, tu, frozenset(self.skills.get(j, ())))
+
+    def tasks(self) -> list[Task]:
+        rows = self.values.tolist()
+        sk = self.skills
+        return [Task(i, (r[0], r[1]), (r[2], r[3]), r[4], r[5], r[6], frozenset(sk[j]) if j in sk else frozenset())
+                for j, (i, r) in enumerate(zip(self.ids, rows))]
+
+    def key(self, j: int) -> tuple:
+        """What makes task j the same task for costing: its row and its skills."""
+        return (self.ids[j], *self.values[j].tolist(), tuple(self.skills.get(j, ())))
+
+
+def _table(tasks) -> TaskTable:
+    return tasks if isinstance(tasks, TaskTable) else TaskTable.of(tasks)
 
 
 @message("register")
@@ -94,23 +165,58 @@ class PlanRequest:
     deadline_s: float  # wall seconds from sending within which rows must arrive
     map_version: int
     speed_factor: float
-    tasks: list[TaskMsg]  # the open (uncommitted) tasks, column order of every row
+    tasks: TaskTable  # the open (uncommitted) tasks, column order of every row (a list of TaskMsg is packed)
     robots: dict[str, Availability]  # candidate robots (active and rest)
     shards: dict[str, list[int]]  # robot -> indices k of its class's subsequent rows it computes
+
+    def __post_init__(self) -> None:
+        self.tasks = _table(self.tasks)
+        m = len(self.tasks)
+        for rid, ks in self.shards.items():
+            if any(not 0 <= k < m for k in ks):
+                raise ValueError(f"shard of {rid} names a row outside 0..{m - 1}")
 
 
 @message("cost_rows")
 @dataclass(slots=True)
 class CostRows:
+    """One agent's rows, packed float arrays (lists are converted). Checked on construction, so a decoded
+    message is consistent in itself: first, first_distance and first_late are 1-D of one length M, every
+    row is 1-D of length M, nothing is NaN, costs and distances are >= 0 (inf allowed: unreachable / not
+    after). The coordinator checks M, the shard, the plan id and the map version against its round."""
+
     plan_id: int
     robot: str
     map_version: int
-    first: list[float]  # cost of each task as this robot's first task (d1, or kappa)
-    first_distance: list[float]  # raw d1 (inf = unreachable), for rejection reasons
-    first_late: list[float]  # seconds late if done first (<= 0: on time)
-    rows: dict[int, list[float]]  # k -> this class's subsequent row C^s[k, :] (d2, kappa or inf)
+    first: Floats  # [M] cost of each task as this robot's first task (d1, or kappa)
+    first_distance: Floats  # [M] raw d1 (inf = unreachable), for rejection reasons
+    first_late: Floats  # [M] seconds late if done first (<= 0: on time)
+    rows: dict[int, Floats]  # k -> this class's subsequent row C^s[k, :] (d2, kappa or inf), [M] each
     kappa: float
     compute_ms: float
+
+    def __post_init__(self) -> None:
+        f = self.first = np.asarray(self.first, dtype=np.float64)
+        d = self.first_distance = np.asarray(self.first_distance, dtype=np.float64)
+        late = self.first_late = np.asarray(self.first_late, dtype=np.float64)
+        if f.ndim != 1 or d.shape != f.shape or late.shape != f.shape:
+            raise ValueError(f"first, first_distance and first_late must be 1-D of one length, got "
+                             f"{list(f.shape)}, {list(d.shape)}, {list(late.shape)}")
+        rows = {}
+        for k, r in self.rows.items():
+            r = np.asarray(r, dtype=np.float64)
+            if r.shape != f.shape:
+                raise ValueError(f"row {k} has shape {list(r.shape)}, the first row {list(f.shape)}")
+            rows[k] = r
+        self.rows = rows
+        for name, a in (("first", f), ("first_distance", d), ("first_late", late)) + tuple(
+                (f"row {k}", r) for k, r in rows.items()):
+            if np.isnan(a).any():
+                raise ValueError(f"{name} holds NaN")
+            if name != "first_late" and (a < 0).any():
+                raise ValueError(f"{name} holds a negative cost")
+        if not (self.kappa > 0 and np.isfinite(self.kappa)):
+            raise ValueError(f"kappa must be finite and > 0, got {self.kappa}")
 
 
 @message("assignment")
@@ -120,10 +226,13 @@ class Assignment:
     t_ref: float
     first: dict[str, str]  # robot -> its first (uncommitted) task
     next: dict[str, str]  # task -> the task the same robot does next
-    tasks: list[TaskMsg]  # every task named in first/next
+    tasks: TaskTable  # every task named in first/next (a list of TaskMsg is packed)
     activated: list[str]
     rest: list[str]  # robots with no work: go to (or stay at) the charger
     missing: list[str] = field(default_factory=list)  # agents left out (missed the row deadline)
+
+    def __post_init__(self) -> None:
+        self.tasks = _table(self.tasks)
 
 
 def chain_from_links(robot: str, first: dict[str, str], nxt: dict[str, str]) -> list[str]:

@@ -1,7 +1,10 @@
 """Typed messages on the wire: msgpack maps with a schema version and a kind, validated on decode.
 
 A message type is a dataclass decorated with `@message("kind")`. Its fields may be str, int, float,
-bool, None, lists/tuples, dicts and nested msgpack-able values. `encode(msg)` gives bytes;
+bool, None, lists/tuples, dicts, nested dataclasses and `Floats`: a numpy float array packed as
+little-endian bytes (`{"dtype": "<f8" | "<f4", "shape": [...], "data": bytes}`), decoded with one
+`numpy.frombuffer` instead of one Python float per element (cost rows and task tables are the bulk of a
+planning round). `encode(msg)` gives bytes;
 `decode(data, *types)` gives a message of one of the expected types or raises WireError with a reason
 that can be logged and sent back as an error reply. Decoding never trusts the payload: missing fields,
 unknown kinds, wrong versions and wrong primitive types are all reported.
@@ -16,6 +19,7 @@ import typing
 from typing import Any, TypeVar
 
 import msgpack
+import numpy as np
 
 SCHEMA_VERSION = 1
 
@@ -40,7 +44,50 @@ def message(kind: str):
     return wrap
 
 
+class Floats:
+    """Annotation of a packed float array field; the decoded value is a float64 numpy array.
+
+    On the wire: {"dtype": "<f8" or "<f4", "shape": [n, ...], "data": n*... little-endian items}. Decoding
+    checks the dtype, that the shape is a list of non-negative ints (at most MAX_DIMS) and that the byte count
+    matches it exactly; float32 is widened to float64. NaN and inf pass: each message checks what it allows.
+    """
+
+    MAX_DIMS = 2
+    DTYPES = {"<f8": np.dtype("<f8"), "<f4": np.dtype("<f4")}
+
+
+def pack(a) -> dict:
+    """The wire form of a float array (float64, or float32 kept as float32)."""
+    a = np.asarray(a)
+    if a.dtype.kind != "f":
+        raise TypeError(f"only float arrays are packed, got dtype {a.dtype}")
+    dt = "<f4" if a.dtype.itemsize == 4 else "<f8"
+    return {"dtype": dt, "shape": list(a.shape), "data": np.ascontiguousarray(a, dtype=dt).tobytes()}
+
+
+def _unpack(v: Any, where: str) -> np.ndarray:
+    if not isinstance(v, dict):
+        raise WireError(f"{where}: expected a packed float array, got {type(v).__name__}")
+    dt, shape, data = v.get("dtype"), v.get("shape"), v.get("data")
+    if dt not in Floats.DTYPES:
+        raise WireError(f"{where}: dtype {dt!r} is not one of {', '.join(Floats.DTYPES)}")
+    if (not isinstance(shape, list) or len(shape) > Floats.MAX_DIMS
+            or not all(type(n) is int and n >= 0 for n in shape)):
+        raise WireError(f"{where}: shape must be a list of at most {Floats.MAX_DIMS} non-negative ints, got {shape!r}")
+    if not isinstance(data, bytes):
+        raise WireError(f"{where}: data must be bytes, got {type(data).__name__}")
+    dtype = Floats.DTYPES[dt]
+    n = 1
+    for d in shape:
+        n *= d
+    if len(data) != n * dtype.itemsize:
+        raise WireError(f"{where}: {len(data)} bytes do not hold shape {shape} of {dt} ({n * dtype.itemsize} needed)")
+    return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)  # a writable native copy
+
+
 def _plain(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return pack(v)
     if dataclasses.is_dataclass(v) and not isinstance(v, type):
         return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
     if isinstance(v, (list, tuple)):
@@ -69,6 +116,8 @@ _PRIMS = {int: (int,), float: (int, float), str: (str,), bool: (bool,), bytes: (
 def _checker(tp: Any):
     """A validating converter for one annotation, built once per type (decoding is on hot paths)."""
     origin = typing.get_origin(tp)
+    if tp is Floats:
+        return _unpack
     if tp is Any or tp is object:
         return lambda v, where: v
     if origin in (typing.Union, types.UnionType):

@@ -18,7 +18,7 @@ def agent_rows(req: PlanRequest, reg: Register, omap=None) -> CostRows:
     """What an agent answers: its own first row at its availability, and its shard of class rows."""
     a = req.robots[reg.robot]
     robot = Robot(reg.robot, tuple(a.pose), reg.speed, reg.radius, frozenset(reg.skills), Mode(a.mode), a.time)
-    tasks = [t.task() for t in req.tasks]
+    tasks = req.tasks.tasks()
     oracle = oracle_for(omap, reg.radius)
     fr = first_row(robot, tasks, oracle, req.t_ref, req.speed_factor)
     shard = req.shards.get(reg.robot, [])

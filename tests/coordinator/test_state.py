@@ -142,7 +142,7 @@ def test_t_ref_projects_the_planning_delay_in_world_time():
     rnd = st.begin_round(12.0, 1.0, speed=10.0)
     av = rnd.request.robots["A"]
     assert av.committed == "t1" and tuple(av.pose) == (3.0, 0.0) and av.time == pytest.approx(50.0)
-    assert [t.id for t in rnd.request.tasks] == ["t2"]  # committed tasks are not planned again
+    assert rnd.request.tasks.ids == ["t2"]  # committed tasks are not planned again
 
 
 def chain_of(res, rid):

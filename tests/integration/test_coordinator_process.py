@@ -58,7 +58,7 @@ with zenoh.open(client_config(cfg["endpoint"], lease_ms=1000)) as s:
         a = msg.robots.get(rid)
         if a is None:
             continue
-        tasks = [t.task() for t in msg.tasks]
+        tasks = msg.tasks.tasks()
         me = Robot(rid, tuple(a.pose), reg.speed, reg.radius, frozenset(reg.skills), Mode(a.mode), a.time)
         fr = first_row(me, tasks, oracle, msg.t_ref, msg.speed_factor)
         shard = msg.shards.get(rid, [])
@@ -211,6 +211,7 @@ def test_bad_input_never_crashes_and_duplicates_are_refused(fleet):
         assert errs and "expected submit" in errs[0]
         s.put(keys.plan_rows("A"), b"not msgpack at all")
         s.put(keys.agent_report("Z"), b"\x80")
+        bad_rows_are_refused_with_their_reason(s, keys)
     first = fleet.cli("submit", "4,4", "8,4", "+30", "--id", "dup", "--json")
     assert json.loads(first.stdout)["accepted"]
     again = fleet.cli("submit", "10,10", "12,12", "+40", "--id", "dup", "--json")
@@ -221,8 +222,49 @@ def test_bad_input_never_crashes_and_duplicates_are_refused(fleet):
     wall = fleet.cli("submit", "10,9", "8,4", "+30", "--json")  # pick-up inside the wall
     rep = json.loads(wall.stdout)
     assert rep["code"] == "unreachable" and "obstacle" in rep["reason"]
-    d = fleet.wait_status(lambda d: d["events"].get("bad_message", 0) >= 4, 3, "bad messages counted")
+    d = fleet.wait_status(lambda d: d["events"].get("bad_message", 0) >= 8, 3, "bad messages counted")
     assert fleet.coordinator.alive() and d["tasks"]["dup"]["state"] == "planned"
+    assert d["last_plan"]["stale_rows"] >= 1
+
+
+def bad_rows_are_refused_with_their_reason(s, keys) -> None:
+    """Packed rows that are malformed (wrong length, wrong dtype, NaN) or for a stale plan: each is a
+    bad_message event naming the reason; the coordinator keeps running (checked by the caller)."""
+    import queue
+
+    import msgpack
+
+    from shared.costs import KAPPA
+    from shared.msgs_fleet import CostRows, FleetEvent
+    from shared.wire import decode, encode, pack
+
+    got: "queue.Queue[bytes]" = queue.Queue()
+    sub = s.declare_subscriber(keys.events, lambda smp: got.put(smp.payload.to_bytes()))
+    stale = CostRows(1, "A", 0, [1.0], [1.0], [0.0], {}, KAPPA, 0.1)  # plan 1: long before this coordinator
+
+    def with_first(first) -> bytes:
+        raw = msgpack.unpackb(encode(stale), raw=False, strict_map_key=False)
+        raw["body"]["first"] = first
+        return msgpack.packb(raw, use_bin_type=True)
+
+    want = {"stale plan 1": encode(stale),
+            "bytes do not hold shape": with_first({"dtype": "<f8", "shape": [2], "data": b"\0" * 8}),
+            "dtype '<i8' is not one of": with_first({"dtype": "<i8", "shape": [1], "data": b"\0" * 8}),
+            "first holds NaN": with_first(pack(np.array([np.nan])))}
+    for payload in want.values():
+        s.put(keys.plan_rows("A"), payload)
+    seen: list[str] = []
+    deadline = time.monotonic() + 5.0
+    while any(not any(w in d for d in seen) for w in want) and time.monotonic() < deadline:
+        try:
+            ev = decode(got.get(timeout=max(0.01, deadline - time.monotonic())), FleetEvent)
+        except queue.Empty:
+            break
+        if ev.kind == "bad_message":
+            seen.append(ev.detail)
+    sub.undeclare()
+    missing = [w for w in want if not any(w in d for d in seen)]
+    assert not missing, f"no bad_message event for {missing}; got {seen}"
 
 
 def test_restart_keeps_accepted_tasks(fleet):
