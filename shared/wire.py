@@ -171,19 +171,25 @@ def _checker(tp: Any):
                 return make(float(x) for x in v)
             return floats
         sub = _checker(inner)
+        exact = inner if inner in (str, int) else None  # ids, indices: one type test per item, no call
 
         def seq(v, where):
             if not isinstance(v, (list, tuple)):
                 raise WireError(f"{where}: expected a list, got {type(v).__name__}")
+            if exact is not None and all(type(x) is exact for x in v):
+                return make(v)
             return make(sub(x, where) for x in v)
         return seq
     if origin is dict:
         kt, vt = (typing.get_args(tp) + (Any, Any))[:2]
         kc, vc = _checker(kt), _checker(vt)
+        exact = (kt, vt) if kt in (str, int) and vt in (str, int, float) else None  # e.g. an assignment's links
 
         def mapping(v, where):
             if not isinstance(v, dict):
                 raise WireError(f"{where}: expected a map, got {type(v).__name__}")
+            if exact is not None and all(type(k) is exact[0] and type(x) is exact[1] for k, x in v.items()):
+                return dict(v)
             return {kc(k, where): vc(x, where) for k, x in v.items()}
         return mapping
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
