@@ -109,6 +109,7 @@ class RobotRec:
     chain: list[str] = field(default_factory=list)  # planned, uncommitted tasks in order
     failed_reason: str = ""
     busy_until: float = -float("inf")  # fleet time the unloading of its last delivered task ends
+    refused: str | None = None  # the task this robot last claimed that is committed to another robot
 
     def active_at(self, t: float) -> bool:
         """Counted active (RUF): from its first task's start until its last task's unloading ends."""
@@ -464,7 +465,11 @@ class CoordinatorState:
                 if crec.state in TERMINAL:
                     return None  # already ended here (e.g. overdue): the agent gives it up by itself
                 err = self._commit(r, crec, TaskState.STARTED if crec.state != TaskState.PICKED else crec.state, now)
-                self._trigger(Trigger.CONFLICT)
+                # A refused claim replans once: the agent repeats it in every state report, and a round per
+                # report kept the fleet replanning back to back (20 agents on 2 cores then missed deadlines).
+                if err is None or r.refused != claimed:
+                    self._trigger(Trigger.CONFLICT)
+                r.refused = claimed if err else None
                 return err
             if rep.kind in ("idle", "resting") and r.committed:
                 old = self.tasks.get(r.committed)
@@ -910,10 +915,15 @@ class CoordinatorState:
                 reason = r.reason if r else "no plan could include it"
                 if not problem.robots:  # no robot at all (e.g. just after a restart): wait for one
                     self._set(rec, TaskState.ACCEPTED, robot=None, planned={}, reason="waiting for a robot")
-                elif missing and self._retries < self.retry_limit:
+                elif missing and (self._retries < self.retry_limit or
+                                  any(self._may_serve(rid, t) for rid in missing)):
+                    # Maybe only because agents were missing: keep it accepted. Retried at once a few
+                    # times; after that the next trigger replans it, and check_overdue ends it if no plan
+                    # ever can. An accepted task is never failed just because its robots answered late.
                     self._set(rec, TaskState.ACCEPTED, robot=None, planned={})
-                    self._retries += 1
-                    self._trigger(Trigger.RETRY)  # maybe only because agents were missing: try again
+                    if self._retries < self.retry_limit:
+                        self._retries += 1
+                        self._trigger(Trigger.RETRY)
                 else:
                     self._set(rec, TaskState.FAILED, robot=None, planned={}, code=r.code.value if r else "infeasible",
                               reason=f"no longer feasible: {reason}")

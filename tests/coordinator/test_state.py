@@ -418,3 +418,45 @@ def test_planned_task_nobody_started_also_fails_when_overdue():
     run_round(st, [A])
     assert st.tasks["t1"].state == TaskState.PLANNED
     assert st.check_overdue(23.5) == ["t1"] and st.tasks["t1"].state == TaskState.FAILED
+
+
+def test_a_refused_claim_replans_once_not_on_every_state_report():
+    # B claims t1 (started under an older plan) while t1 is committed to A: refused, with an event, and
+    # one replan; the same claim in each of B's next state reports must not replan again (that kept 20
+    # agents replanning back to back), a new claim does.
+    st = make(A, B)
+    st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok")
+    st.submit(submit((9, 0), (8, 0), 30.0, tid="t2"), 0.0, 0.0, "tok")
+    run_round(st, [A, B])
+    assert st.on_report(AgentReport("A", "started", 1.0, (0, 0), "t1"), 1.0) is None
+    st.triggers.clear()
+    claim = AgentReport("B", "state", 1.5, (10, 0), None, 0, Availability((10, 0), 1.5, "active", "t1"))
+    err = st.on_report(claim, 1.5)
+    assert err and "committed to A" in err and st.wants_round()
+    assert any(e.kind == "conflict" and e.task == "t1" for e in st.drain_events())
+    run_round(st, [A, B], wall=0.1)
+    assert not st.wants_round()
+    for k in range(3):
+        assert "committed to A" in st.on_report(claim, 2.0 + k)
+        assert not st.wants_round()
+    assert st.tasks["t1"].robot == "A" and st.tasks["t1"].state == TaskState.STARTED
+    other = AgentReport("B", "state", 6.0, (10, 0), None, 0, Availability((9, 0), 6.0, "active", "t2"))
+    assert st.on_report(other, 6.0) is None and st.wants_round()
+    assert st.tasks["t2"].robot == "B" and st.tasks["t2"].state == TaskState.STARTED
+
+
+def test_an_accepted_task_only_missing_agents_can_serve_stays_accepted_past_the_retries():
+    # Only B (next to it) can make t1; B misses the deadline round after round: t1 must not be failed as
+    # "no longer feasible" once the retries are used up, and B plans it when it answers again.
+    st = make(A, B, retry_limit=1)
+    st.submit(submit((11, 0), (12, 0), 4.0, tid="t1"), 0.0, 0.0, "tok")
+    _, res = run_round(st, [A, B])
+    assert replies(res)["t1"].robot == "B"
+    for k in range(3):
+        st._trigger(Trigger.CONFLICT)
+        _, res = run_round(st, [A, B], wall=0.1 * (k + 1), answer={"A"})
+        assert res.missing == ["B"] and st.tasks["t1"].state == TaskState.ACCEPTED, st.tasks["t1"]
+    assert not any(e.kind == "task_failed" for e in st.drain_events())
+    st._trigger(Trigger.CONFLICT)
+    run_round(st, [A, B], wall=1.0)
+    assert st.tasks["t1"].state == TaskState.PLANNED and st.tasks["t1"].robot == "B"
