@@ -16,6 +16,7 @@ in shared/msgs_fleet.py.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import queue
@@ -452,6 +453,10 @@ def run(cfg: Config) -> int:
     try:
         svc.declare()
         svc.hello()
+        # What exists now lives as long as the process: out of the collector, so that a full collection
+        # in a planning round is not a pause of tens of ms (measured 40-80 ms on this machine, loaded).
+        gc.collect()
+        gc.freeze()
         ready("coordinator", connect=cfg.connect, ns=cfg.ns, pid=os.getpid(), ledger=ledger.path,
               reloaded=len(recs), clock="world" if cfg.world else "wall")
         svc.loop(stop)

@@ -12,13 +12,15 @@
   (its neighbours' too, for local avoidance) and the world clock; reports on keys.agent_report(id);
   answers status queries on keys.agent_status(id).
 
-Zenoh callbacks only decode and enqueue; one loop does all the work. SIGTERM/SIGINT stop it cleanly and
-the session is always closed.
+Zenoh callbacks only decode and enqueue; one loop does all the work but the costing: plan requests go
+to a costing thread, so that rows are not held up by a control step (starting a move plans a path: tens of
+ms). SIGTERM/SIGINT stop it cleanly and the session is always closed.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import math
 import os
@@ -238,7 +240,9 @@ class Agent:
         self.last_state_wall = 0.0
         self.plans_seen = 0
         self.rows_sent = 0
-        self.task_cache = TaskCache()  # tasks and legs costed in earlier rounds
+        self.task_cache = TaskCache()  # tasks and legs costed in earlier rounds (costing thread only)
+        self.plan_q: "queue.Queue" = queue.Queue()  # PlanRequests for the costing thread
+        self._costing: threading.Thread | None = None
         self.decl = []  # every declared entity, kept alive for the process's life
 
     def warm_up(self) -> tuple[int, float]:
@@ -301,6 +305,44 @@ class Agent:
             return
         self.clock.update(m.t, m.speed)
 
+    def _on_plan_request(self, sample):
+        """A plan request goes to the costing thread (rows do not wait for a control step of the loop);
+        a Hello to the loop, as every other message."""
+        from shared.msgs_fleet import Hello, PlanRequest
+        from shared.wire import WireError, decode
+
+        try:
+            msg = decode(sample.payload.to_bytes(), PlanRequest, Hello)
+        except WireError as e:
+            self.q.put(("bad", f"{sample.key_expr}: {e}"))
+            return
+        except Exception as e:  # never let a callback die silently
+            self.q.put(("bad", f"{sample.key_expr}: {type(e).__name__}: {e}"))
+            return
+        if isinstance(msg, PlanRequest):
+            self.plan_q.put(msg)
+        else:
+            self.q.put(("plan", msg))
+
+    def costing(self) -> None:
+        """The costing thread: answer plan requests, the newest first (an older queued one is already
+        superseded: the coordinator ignores rows for a stale plan). Reads only the request, the config and
+        one oracle reference; the executor stays the loop's."""
+        while not self.stop.is_set():
+            try:
+                req = self.plan_q.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            while True:
+                try:
+                    req = self.plan_q.get_nowait()
+                except queue.Empty:
+                    break
+            try:
+                self.on_plan(req)
+            except Exception:  # one bad request must not stop the costing
+                log.exception("error costing plan %s", getattr(req, "plan_id", "?"))
+
     # --- setup ---------------------------------------------------------------------------------
     def declare(self) -> None:
         from shared.msgs_fleet import Assignment, Hello, PlanRequest
@@ -314,10 +356,13 @@ class Agent:
         self.pub_cmd = s.declare_publisher(k.world_cmd(cfg.id)) if cfg.world else None
         self.decl += [
             self.token, self.pub_report, self.pub_rows, self.pub_register,
-            s.declare_subscriber(k.plan_request, self._cb("plan", PlanRequest, Hello)),
+            s.declare_subscriber(k.plan_request, self._on_plan_request),
             s.declare_subscriber(k.assignment, self._cb("assignment", Assignment)),
             s.declare_queryable(k.agent_status(cfg.id), lambda q: self.q.put(("status", q))),
         ]
+        if self._costing is None:
+            self._costing = threading.Thread(target=self.costing, name=f"costing-{cfg.id}", daemon=True)
+            self._costing.start()
         if cfg.world:
             self.decl += [
                 s.declare_subscriber(k.world_poses, self._on_poses),
@@ -435,7 +480,9 @@ class Agent:
             self.register()
             return
         self.plans_seen += 1
-        rows = cost_rows(self.cfg, msg, self.oracle, self.map.version, self.task_cache)
+        oracle = self.oracle  # one reference for the whole request: a map change replaces it, not this one
+        version = oracle.map.version if hasattr(oracle, "map") else self.map.version
+        rows = cost_rows(self.cfg, msg, oracle, version, self.task_cache)
         if rows is not None:
             self.pub_rows.put(encode(rows))
             self.rows_sent += 1
@@ -610,6 +657,10 @@ def run(cfg: AgentConfig) -> int:
                 return 1
         n, dt = agent.warm_up()
         log.info("warmed %d distance field(s) in %.2f s", n, dt)
+        # Everything alive now (modules, map, fields) lives as long as the process: keep it out of the
+        # collector, so that a full collection during a plan round is not a 20-80 ms pause (measured).
+        gc.collect()
+        gc.freeze()
         if cfg.mode == "rest":
             agent.executor.go_rest()
         agent.register()
