@@ -10,7 +10,10 @@ agent publishes a `state` report when it applies an assignment). Split:
   rows    = the coordinator's row collection for that plan (its `plan` event: rows_ms)
   solve   = the coordinator's solve time (solve_ms)
   publish = assignment received on the bus -> the last agent holds its chain
+  request = trigger sent -> the plan request seen on the bus (the submission's queue and round start)
   total   = trigger sent -> the last agent holds its chain
+A sample whose plan request or chains do not all arrive within 10 s is not dropped silently: it is
+counted in the `lost` column (and would be a latency of more than 10 s).
 Failure detection: `kill -9` of one agent -> the coordinator's `robot_failed` event (and SIGSTOP -> the
 same event once the agent's 1 s lease runs out). Prints a markdown table.
 """
@@ -42,7 +45,7 @@ class Bus:
     def __init__(self, endpoint: str, ns: str) -> None:
         from deploy.zsession import open_client
         from shared.keys import Keys
-        from shared.msgs_fleet import AgentReport, Assignment, FleetEvent, PlanRequest
+        from shared.msgs_fleet import AgentReport, Assignment, CostRows, FleetEvent, PlanRequest
         from shared.wire import WireError, decode
 
         self.keys = Keys(ns)
@@ -53,6 +56,7 @@ class Bus:
         self.assignments: dict[int, float] = {}
         self.held: dict[int, dict[str, float]] = {}  # plan id -> robot -> when it reported holding it
         self.plan_events: dict[int, dict] = {}
+        self.rows: dict[int, dict[str, tuple[float, float]]] = {}  # plan id -> robot -> (arrived, compute_ms)
         self.failed: dict[str, float] = {}
 
         def on(kind, types):
@@ -65,12 +69,14 @@ class Bus:
                 with self.cv:
                     if kind == "req" and isinstance(m, PlanRequest):
                         self.requests.setdefault(m.plan_id, now)
+                    elif kind == "rows":
+                        self.rows.setdefault(m.plan_id, {}).setdefault(m.robot, (now, m.compute_ms))
                     elif kind == "asg":
                         self.assignments.setdefault(m.plan_id, now)
                     elif kind == "rep" and m.kind == "state" and m.detail.startswith("plan "):
                         self.held.setdefault(m.plan_id, {}).setdefault(m.robot, now)
                     elif kind == "ev":
-                        if m.kind == "plan" and "plan_id" in m.data:
+                        if m.kind == "plan" and "plan_id" in m.data and not m.data.get("error"):
                             self.plan_events[int(m.data["plan_id"])] = dict(m.data)
                         elif m.kind == "robot_failed" and m.robot:
                             self.failed.setdefault(m.robot, now)
@@ -82,6 +88,7 @@ class Bus:
         self.decl = [
             self.s.declare_subscriber(self.keys.plan_request, on("req", (PlanRequest, Hello))),
             self.s.declare_subscriber(self.keys.assignment, on("asg", (Assignment,))),
+            self.s.declare_subscriber(self.keys.plan_rows_all, on("rows", (CostRows,))),
             self.s.declare_subscriber(self.keys.agent_report_all, on("rep", (AgentReport,))),
             self.s.declare_subscriber(self.keys.events, on("ev", (FleetEvent,))),
         ]
@@ -187,7 +194,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                     th.join(35)
             st = bus.status()
             m_open = open_count(st)
-            totals, rows, solves, pubs = [], [], [], []
+            totals, rows, solves, pubs, reqs, lost, worst = [], [], [], [], [], 0, None
             for _ in range(samples):
                 seq += 1
                 horizon += rng.uniform(8.0, 14.0)
@@ -201,24 +208,46 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                                              if p > before and t >= t_trig), None), 10)
                 if pid is None:
                     th.join(30)
+                    lost += 1
                     continue
                 live = n_agents
-                done = bus.wait(lambda: len(bus.held.get(pid, {})) >= live and pid in bus.plan_events, 10)
+
+                def held_by_all():  # the first plan from this request on that every agent holds (a round
+                    # discarded because a task started meanwhile is followed by another: that one counts)
+                    return next((p for p in sorted(bus.plan_events) if p >= pid and
+                                 len(bus.held.get(p, {})) >= live), None)
+
+                got = bus.wait(held_by_all, 10)
                 th.join(30)
-                if not done:
+                if not got:
+                    lost += 1
                     continue
                 with bus.lock:
-                    last = max(bus.held[pid].values())
-                    asg_t = bus.assignments.get(pid, last)
-                    ev = bus.plan_events[pid]
+                    last = max(bus.held[got].values())
+                    asg_t = bus.assignments.get(got, last)
+                    ev = bus.plan_events[got]
+                    reqs.append((bus.requests[pid] - t_trig) * 1e3)
+                    rws = bus.rows.get(got, {})
+                    slow = max(rws.items(), key=lambda kv: kv[1][0], default=None)
+                    slow = (slow[0], (slow[1][0] - bus.requests[got]) * 1e3, slow[1][1]) if slow else None
                 totals.append((last - t_trig) * 1e3)
+                if worst is None or totals[-1] > worst[0]:
+                    worst = (totals[-1], reqs[-1], float(ev.get("rows_ms", float("nan"))), (last - asg_t) * 1e3,
+                             ev.get("missing"), len(totals) - 1, got - pid, slow)
                 rows.append(float(ev.get("rows_ms", float("nan"))))
                 solves.append(float(ev.get("solve_ms", float("nan"))))
                 pubs.append((last - asg_t) * 1e3)
             out.append({"agents": n_agents, "open": m_open, "n": len(totals), "total": totals, "rows": rows,
-                        "solve": solves, "publish": pubs})
+                        "solve": solves, "publish": pubs,
+                        "request": reqs, "lost": lost})
             print(f"  N={n_agents} open={m_open}: {len(totals)} samples, p50 {pct(totals, 50):.0f} ms, "
-                  f"p99 {pct(totals, 99):.0f} ms", file=sys.stderr, flush=True)
+                  f"p99 {pct(totals, 99):.0f} ms, {lost} lost", file=sys.stderr, flush=True)
+            if worst is not None:
+                print("    slowest: sample %d, total %.0f ms = request %.0f + rows %.0f + ... + publish->held %.0f; "
+                      "missing %s; rounds discarded before it %d; last rows (robot, request->rows ms, its compute ms) %s"
+                      % (worst[5], worst[0], worst[1], worst[2], worst[3], worst[4], worst[6], worst[7]),
+                      file=sys.stderr,
+                      flush=True)
         # failure detection: kill -9 one agent, SIGSTOP another
         victim = agents[0]
         t_kill = time.monotonic()
@@ -255,11 +284,12 @@ def main(argv=None) -> int:
     for n in [int(x) for x in a.agents.split(",")]:
         run_config(n, [int(x) for x in a.tasks.split(",")], a.samples, rng, omap, out, det, a.echo)
     print(f"\n### Fleet replan latency (trigger -> every agent holds its new chain), {os.cpu_count()} CPUs\n")
-    print("| agents | open tasks | samples | total p50 ms | total p99 ms | rows p50 ms | solve p50 ms | "
-          "publish->held p50 ms |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| agents | open tasks | samples | lost | total p50 ms | total p90 ms | total p99 ms | request p50 ms | "
+          "rows p50 ms | solve p50 ms | publish->held p50 ms |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in out:
-        print(f"| {r['agents']} | {r['open']} | {r['n']} | {pct(r['total'], 50):.1f} | {pct(r['total'], 99):.1f} | "
+        print(f"| {r['agents']} | {r['open']} | {r['n']} | {r['lost']} | {pct(r['total'], 50):.1f} | "
+              f"{pct(r['total'], 90):.1f} | {pct(r['total'], 99):.1f} | {pct(r['request'], 50):.1f} | "
               f"{pct(r['rows'], 50):.1f} | {pct(r['solve'], 50):.1f} | {pct(r['publish'], 50):.1f} |")
     print("\n### Failure detection (signal -> coordinator's robot_failed event)\n")
     print("| signal | agents | detection ms |")
