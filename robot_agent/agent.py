@@ -345,7 +345,7 @@ class Agent:
 
     # --- setup ---------------------------------------------------------------------------------
     def declare(self) -> None:
-        from shared.msgs_fleet import Assignment, Hello, PlanRequest
+        from shared.msgs_fleet import Assignment
         from shared.msgs_world import MapChange
 
         s, k, cfg = self.session, self.keys, self.cfg
