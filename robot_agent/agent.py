@@ -12,13 +12,15 @@
   (its neighbours' too, for local avoidance) and the world clock; reports on keys.agent_report(id);
   answers status queries on keys.agent_status(id).
 
-Zenoh callbacks only decode and enqueue; one loop does all the work. SIGTERM/SIGINT stop it cleanly and
-the session is always closed.
+Zenoh callbacks only decode and enqueue; one loop does all the work but the costing: plan requests go
+to a costing thread, so that rows are not held up by a control step (starting a move plans a path: tens of
+ms). SIGTERM/SIGINT stop it cleanly and the session is always closed.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import math
 import os
@@ -95,19 +97,58 @@ def nearest_charger(omap: OccupancyMap, pose) -> tuple[float, float] | None:
 
 
 # --- costing (pure: unit-testable without Zenoh) -------------------------------------------------
-def cost_rows(cfg: AgentConfig, req, oracle, map_version: int):
-    """This robot's CostRows for a PlanRequest, or None if it is not a candidate of that plan."""
-    import numpy as np
+class TaskCache:
+    """The tasks this agent has costed, as Task objects with their pick-up -> delivery leg d(P_j, D_j).
 
-    from shared.costs import KAPPA, first_row, subsequent_rows, task_legs
+    Every plan request carries the whole open set (so nothing can be missed); most of it is the same from one
+    round to the next, and the legs are one Python path lookup per task. An entry is reused only for the same
+    task id with the same points, times and skills, on the same oracle and map version; only the tasks of the
+    latest request are kept."""
+
+    def __init__(self) -> None:
+        self.oracle = None
+        self.map_version: int | None = None
+        self.items: dict[tuple, tuple[Task, float]] = {}
+        self.hits = self.misses = 0
+
+    def tasks(self, table, oracle, map_version: int):
+        import numpy as np
+
+        if oracle is not self.oracle or map_version != self.map_version:
+            self.oracle, self.map_version, self.items = oracle, map_version, {}
+        items, new = self.items, {}
+        skills = table.skills
+        legs = np.empty(len(table))
+        tasks: list[Task] = []
+        for j, (tid, r) in enumerate(zip(table.ids, table.values.tolist())):
+            key = (tid, *r, tuple(skills[j]) if j in skills else ())
+            hit = items.get(key)
+            if hit is None:
+                self.misses += 1
+                t = Task(tid, (r[0], r[1]), (r[2], r[3]), r[4], r[5], r[6],
+                         frozenset(skills[j]) if j in skills else frozenset())
+                hit = (t, oracle.distance(t.pickup, t.delivery))
+            else:
+                self.hits += 1
+            new[key] = hit
+            tasks.append(hit[0])
+            legs[j] = hit[1]
+        self.items = new
+        return tasks, legs
+
+
+def cost_rows(cfg: AgentConfig, req, oracle, map_version: int, cache: TaskCache | None = None):
+    """This robot's CostRows for a PlanRequest, or None if it is not a candidate of that plan.
+
+    `cache` (the agent's TaskCache) saves rebuilding the tasks and their legs on every round."""
+    from shared.costs import KAPPA, first_row, subsequent_rows
     from shared.msgs_fleet import CostRows
 
     t0 = time.perf_counter()
     av = req.robots.get(cfg.id)
     if av is None:
         return None
-    tasks = [m.task() for m in req.tasks]
-    legs = task_legs(tasks, oracle) if tasks else np.zeros(0)
+    tasks, legs = (cache or TaskCache()).tasks(req.tasks, oracle, map_version)
     robot = Robot(cfg.id, tuple(av.pose), cfg.speed, cfg.radius, frozenset(cfg.skills),
                   Mode(av.mode) if av.mode in ("active", "rest") else Mode.ACTIVE, av.time)
     fr = first_row(robot, tasks, oracle, req.t_ref, req.speed_factor, KAPPA, legs)
@@ -116,9 +157,9 @@ def cost_rows(cfg: AgentConfig, req, oracle, map_version: int):
     if shard:
         cls = RobotClass(cfg.speed, cfg.radius, tuple(cfg.skills))
         mat = subsequent_rows(cls, tasks, shard, oracle, req.speed_factor, KAPPA, legs)
-        rows = {int(k): mat[i].tolist() for i, k in enumerate(shard)}
-    return CostRows(plan_id=req.plan_id, robot=cfg.id, map_version=map_version, first=fr.cost.tolist(),
-                    first_distance=fr.distance.tolist(), first_late=fr.late.tolist(), rows=rows, kappa=KAPPA,
+        rows = {int(k): mat[i] for i, k in enumerate(shard)}
+    return CostRows(plan_id=req.plan_id, robot=cfg.id, map_version=map_version, first=fr.cost,
+                    first_distance=fr.distance, first_late=fr.late, rows=rows, kappa=KAPPA,
                     compute_ms=(time.perf_counter() - t0) * 1e3)
 
 
@@ -126,9 +167,9 @@ def chain_for(robot: str, asg) -> tuple[list[Task], set[str]]:
     """This robot's chain (paper Algorithm 2) and the task ids the assignment gives to other robots."""
     from shared.msgs_fleet import chain_from_links
 
-    by_id = {m.id: m for m in asg.tasks}
+    index = {tid: j for j, tid in enumerate(asg.tasks.ids)}
     ids = chain_from_links(robot, asg.first, asg.next)
-    chain = [by_id[i].task() for i in ids if i in by_id]
+    chain = [asg.tasks.task(index[i]) for i in ids if i in index]
     elsewhere: set[str] = set()
     for other in asg.first:
         if other != robot:
@@ -199,6 +240,9 @@ class Agent:
         self.last_state_wall = 0.0
         self.plans_seen = 0
         self.rows_sent = 0
+        self.task_cache = TaskCache()  # tasks and legs costed in earlier rounds (costing thread only)
+        self.plan_q: "queue.Queue" = queue.Queue()  # PlanRequests for the costing thread
+        self._costing: threading.Thread | None = None
         self.decl = []  # every declared entity, kept alive for the process's life
 
     def warm_up(self) -> tuple[int, float]:
@@ -261,9 +305,47 @@ class Agent:
             return
         self.clock.update(m.t, m.speed)
 
+    def _on_plan_request(self, sample):
+        """A plan request goes to the costing thread (rows do not wait for a control step of the loop);
+        a Hello to the loop, as every other message."""
+        from shared.msgs_fleet import Hello, PlanRequest
+        from shared.wire import WireError, decode
+
+        try:
+            msg = decode(sample.payload.to_bytes(), PlanRequest, Hello)
+        except WireError as e:
+            self.q.put(("bad", f"{sample.key_expr}: {e}"))
+            return
+        except Exception as e:  # never let a callback die silently
+            self.q.put(("bad", f"{sample.key_expr}: {type(e).__name__}: {e}"))
+            return
+        if isinstance(msg, PlanRequest):
+            self.plan_q.put(msg)
+        else:
+            self.q.put(("plan", msg))
+
+    def costing(self) -> None:
+        """The costing thread: answer plan requests, the newest first (an older queued one is already
+        superseded: the coordinator ignores rows for a stale plan). Reads only the request, the config and
+        one oracle reference; the executor stays the loop's."""
+        while not self.stop.is_set():
+            try:
+                req = self.plan_q.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            while True:
+                try:
+                    req = self.plan_q.get_nowait()
+                except queue.Empty:
+                    break
+            try:
+                self.on_plan(req)
+            except Exception:  # one bad request must not stop the costing
+                log.exception("error costing plan %s", getattr(req, "plan_id", "?"))
+
     # --- setup ---------------------------------------------------------------------------------
     def declare(self) -> None:
-        from shared.msgs_fleet import Assignment, Hello, PlanRequest
+        from shared.msgs_fleet import Assignment
         from shared.msgs_world import MapChange
 
         s, k, cfg = self.session, self.keys, self.cfg
@@ -274,10 +356,13 @@ class Agent:
         self.pub_cmd = s.declare_publisher(k.world_cmd(cfg.id)) if cfg.world else None
         self.decl += [
             self.token, self.pub_report, self.pub_rows, self.pub_register,
-            s.declare_subscriber(k.plan_request, self._cb("plan", PlanRequest, Hello)),
+            s.declare_subscriber(k.plan_request, self._on_plan_request),
             s.declare_subscriber(k.assignment, self._cb("assignment", Assignment)),
             s.declare_queryable(k.agent_status(cfg.id), lambda q: self.q.put(("status", q))),
         ]
+        if self._costing is None:
+            self._costing = threading.Thread(target=self.costing, name=f"costing-{cfg.id}", daemon=True)
+            self._costing.start()
         if cfg.world:
             self.decl += [
                 s.declare_subscriber(k.world_poses, self._on_poses),
@@ -395,7 +480,9 @@ class Agent:
             self.register()
             return
         self.plans_seen += 1
-        rows = cost_rows(self.cfg, msg, self.oracle, self.map.version)
+        oracle = self.oracle  # one reference for the whole request: a map change replaces it, not this one
+        version = oracle.map.version if hasattr(oracle, "map") else self.map.version
+        rows = cost_rows(self.cfg, msg, oracle, version, self.task_cache)
         if rows is not None:
             self.pub_rows.put(encode(rows))
             self.rows_sent += 1
@@ -570,6 +657,10 @@ def run(cfg: AgentConfig) -> int:
                 return 1
         n, dt = agent.warm_up()
         log.info("warmed %d distance field(s) in %.2f s", n, dt)
+        # Everything alive now (modules, map, fields) lives as long as the process: keep it out of the
+        # collector, so that a full collection during a plan round is not a 20-80 ms pause (measured).
+        gc.collect()
+        gc.freeze()
         if cfg.mode == "rest":
             agent.executor.go_rest()
         agent.register()
