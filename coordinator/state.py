@@ -453,6 +453,13 @@ class CoordinatorState:
             r.chain = [x for x in r.chain if x != rec.task.id]
             self._trigger(Trigger.CONFLICT)
             return None
+        if rep.kind == "released":
+            # The agent gave up a task it had started because the plan holds it committed to another
+            # robot (both started it in a race; the other claim came first). Nothing changes here.
+            self.event(now, "released", r.id, rep.task, rep.detail)
+            if r.refused == rep.task:
+                r.refused = None
+            return None
         if rep.kind in ("conflict", "state", "idle", "resting"):
             claimed = rep.availability.committed if rep.availability is not None else None
             if rep.kind == "conflict":
@@ -964,8 +971,9 @@ class CoordinatorState:
                    f"{plan.robots_used} robot(s), {n_rej} rejected{more}, missing {missing or 'none'}",
                    plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing, deferred=deferred,
                    solve_ms=round(plan.solve_ms, 3), rows_ms=round(result.rows_ms, 3))
+        committed = {rid: rr.committed for rid, rr in self.robots.items() if rr.committed}
         return Assignment(rnd.plan_id, rnd.request.t_ref, first, nxt, msgs,
-                          [r for r in plan.activated if r in first], sorted(rest), missing)
+                          [r for r in plan.activated if r in first], sorted(rest), missing, committed)
 
     # --- status ------------------------------------------------------------------------------------
     def status(self, now: float) -> dict[str, Any]:

@@ -489,7 +489,8 @@ class Agent:
 
     def on_assignment(self, asg) -> None:
         chain, elsewhere = chain_for(self.cfg.id, asg)
-        if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.cfg.id in asg.rest):
+        if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.cfg.id in asg.rest,
+                               committed=asg.committed):
             if self.cfg.id in asg.rest and not chain:
                 self.executor.go_rest()
             self.flush_events()

@@ -22,7 +22,9 @@ late), and the robot moves on to its next task.
 Commitment (DESIGN §1, shared.msgs_fleet): the current task is committed from the moment the robot starts
 moving to its pick-up until it has unloaded. An assignment never takes it away: if the assignment gives
 the committed task to another robot, the robot keeps it and emits a `conflict`; otherwise the committed
-task stays first and the assignment's chain follows. Plan ids only grow: a repeated or older assignment
+task stays first and the assignment's chain follows. The one exception is a race: two robots started the
+same task, each under the plan it held, and the coordinator took the other's claim (the assignment's
+`committed` map names the other robot): a robot that has not loaded the item gives it up (`released`). Plan ids only grow: a repeated or older assignment
 is ignored, so applying the same one twice changes nothing.
 
 Motion is delegated to a follower made by `follower_factory(path, deadline, margin)`: any object with
@@ -146,8 +148,10 @@ class Executor:
     def loaded(self) -> bool:
         return self.phase in LOADED_PHASES
 
-    def apply(self, plan_id: int, chain: list[Task], elsewhere: Iterable[str] = (), rest: bool = False) -> bool:
-        """Apply an assignment's chain for this robot; `elsewhere`: task ids other robots were given.
+    def apply(self, plan_id: int, chain: list[Task], elsewhere: Iterable[str] = (), rest: bool = False,
+              committed: dict[str, str] | None = None) -> bool:
+        """Apply an assignment's chain for this robot; `elsewhere`: task ids other robots were given;
+        `committed`: robot -> task the coordinator held committed to it when it made the plan.
 
         Returns False (and changes nothing) for a repeated or older plan id.
         """
@@ -156,6 +160,16 @@ class Executor:
         self.plan_id = plan_id
         elsewhere = set(elsewhere)
         cur = self.committed
+        owner = next((r for r, t in (committed or {}).items() if cur is not None and t == cur.id and r != self.robot), None)
+        if owner is not None and not self.loaded:
+            # Two robots started this task in a race (each under the plan it held) and the coordinator
+            # took the other one's claim: give it up, so that one robot, not two, goes for the item.
+            self._emit("released", cur.id, f"task {cur.id} is committed to {owner} (plan {plan_id}); "
+                                           f"{self.robot} gives it up before loading", owner=owner)
+            self.current = None
+            self.phase = Phase.IDLE
+            self.follower = _StoppedFollower()
+            cur = None
         new = [t for t in chain if t.id not in self.done_ids and (cur is None or t.id != cur.id)]
         if cur is not None:
             if cur.id in elsewhere:

@@ -230,6 +230,10 @@ class Assignment:
     activated: list[str]
     rest: list[str]  # robots with no work: go to (or stay at) the charger
     missing: list[str] = field(default_factory=list)  # agents left out (missed the row deadline)
+    # robot -> the task the coordinator holds committed to it when it made this plan. An agent that has
+    # started a task this map gives to another robot gives it up (two robots started it in a race, and
+    # the coordinator took the other claim); a task merely planned for another robot it keeps.
+    committed: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.tasks = _table(self.tasks)
@@ -250,7 +254,7 @@ def chain_from_links(robot: str, first: dict[str, str], nxt: dict[str, str]) -> 
 @message("agent_report")
 @dataclass(slots=True)
 class AgentReport:
-    """kind: started | picked | delivered | failed | conflict | idle | resting | state."""
+    """kind: started | picked | delivered | failed | conflict | released | idle | resting | state."""
 
     robot: str
     kind: str
@@ -308,7 +312,7 @@ class StatusReply:
 class FleetEvent:
     t: float
     kind: str  # task_accepted, task_rejected, picked, delivered, late, task_failed, robot_failed,
-    #            robot_joined, woken, rested, map_changed, plan, bad_message, conflict
+    #            robot_joined, woken, rested, map_changed, plan, bad_message, conflict, released
     robot: str | None = None
     task: str | None = None
     detail: str = ""

@@ -308,6 +308,23 @@ def test_conflict_report_commits_the_agents_task_and_replans():
     assert Trigger.CONFLICT in st.triggers and st.robots["A"].chain == []
 
 
+def test_a_raced_start_names_the_winner_in_the_next_assignment_and_the_release_is_accepted():
+    st = make(A, B)
+    st.submit(submit((1, 0), (2, 0), 30.0, tid="t1"), 0.0, 0.0, 1)
+    run_round(st, [A, B])
+    assert st.tasks["t1"].robot == "A"
+    # A started t1 under the first plan; B (under a plan made before A's report) started it too
+    assert st.on_report(AgentReport("A", "started", 1.0, (0, 0), "t1"), 1.0) is None
+    err = st.on_report(AgentReport("B", "state", 1.1, (10, 0), None,
+                                   availability=Availability((2, 0), 30.0, "active", "t1")), 1.1)
+    assert err is not None and "committed to A" in err and st.tasks["t1"].robot == "A"
+    _, res = run_round(st, [A, B], now=1.2, wall=1.2)
+    assert res.assignment.committed == {"A": "t1"}  # B learns that A holds it, and gives it up
+    assert st.on_report(AgentReport("B", "released", 1.3, (10, 0), "t1", "committed to A"), 1.3) is None
+    assert st.tasks["t1"].robot == "A" and st.tasks["t1"].state == TaskState.STARTED
+    assert "released" in [ev.kind for ev in st.drain_events()]
+
+
 def _rep(rid, kind, t, task=None, pose=(0, 0)):
     return AgentReport(rid, kind, t, pose, task)
 

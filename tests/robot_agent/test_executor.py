@@ -150,6 +150,38 @@ def test_commitment_kept_and_new_chain_follows(omap):
     assert ex.chain_ids() == ["a", "c"] and not ex.drain()
 
 
+def test_a_raced_task_committed_to_another_robot_is_released_before_loading(omap):
+    ex, body = make(omap)
+    A = task("a", (10.0, 3.0), (4.0, 8.0), 40.0)
+    B = task("b", (9.0, 4.0), (4.0, 8.0), 80.0)
+    ex.apply(1, [A])
+    run(ex, body, 0.0, 1.0)
+    assert ex.committed == A
+    # A merely planned for r2 (the coordinator has not heard of r1's claim yet): kept
+    assert ex.apply(2, [], elsewhere={"a"}, committed={})
+    assert ex.committed == A and [e.kind for e in ex.drain()] == ["conflict"]
+    # the coordinator took r2's claim to A: r1 gives A up and goes on with its new chain
+    assert ex.apply(3, [B], elsewhere={"a"}, committed={"r2": "a"})
+    evs = ex.drain()
+    assert [(e.kind, e.task) for e in evs][:2] == [("released", "a"), ("started", "b")]
+    assert "r2" in evs[0].detail
+    assert ex.committed == B and ex.chain_ids() == ["b"]
+    # its own commitment named in the map changes nothing
+    assert ex.apply(4, [], committed={"r1": "b"}) and ex.committed == B and not ex.drain()
+    # A was released, not failed or delivered: a later plan may give it back
+    assert "a" not in ex.done_ids
+
+
+def test_a_raced_task_already_loaded_is_kept(omap):
+    ex, body = make(omap)
+    A = task("a", (10.0, 3.0), (4.0, 8.0), 40.0)
+    ex.apply(1, [A])
+    run(ex, body, 0.0, 40.0, until=lambda ex, ev: ex.loaded)
+    assert ex.loaded
+    assert ex.apply(2, [], elsewhere={"a"}, committed={"r2": "a"})
+    assert ex.committed == A and [e.kind for e in ex.drain()] == ["conflict"]
+
+
 def test_old_and_repeated_plans_are_ignored(omap):
     ex, body = make(omap)
     A = task("a", (10.0, 3.0), (4.0, 8.0), 40.0)
