@@ -44,6 +44,11 @@ class Keys:
         return f"{self.root}/world/map"
 
     @property
+    def world_hold(self) -> str:
+        """Lockstep holds: WorldHold (anyone -> world)."""
+        return f"{self.root}/world/hold"
+
+    @property
     def world_status(self) -> str:
         """Queryable: time, speed factor, robots, contacts so far."""
         return f"{self.root}/world/status"

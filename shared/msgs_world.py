@@ -1,15 +1,22 @@
 """Messages between the world (sim2d) and everyone who drives or watches it. Pure: no Zenoh, no Pymunk.
 
 Keys (shared.keys.Keys):
-  world_cmd(robot)   agent -> world   VelocityCmd
-  world_poses        world -> all     WorldPoses (fixed rate, simulated time)
-  world_clock        world -> all     WorldClock
+  world_cmd(robot)   agent -> world   VelocityCmd (in lockstep: `step` = the WorldPoses.seq it answers)
+  world_poses        world -> all     WorldPoses (fixed rate, simulated time; `seq` numbers them)
+  world_clock        world -> all     WorldClock (speed 0.0 in lockstep: do not extrapolate)
+  world_hold         anyone -> world  WorldHold (lockstep only: do not advance past a world time)
   world_contacts     world -> all     ContactEvent
   world_map          world -> all     MapChange
   world_status       queryable        payload: StatusRequest (or empty) -> WorldStatus
   world_control      queryable        payload: SpawnRobot | FailRobot | RemoveRobot | CloseRoad | OpenRoad
                                       -> ControlReply (ok False + reason on a refused request)
 Speeds are m/s, times simulated seconds. A configured time-scale factor is 0.0 for "as fast as possible".
+
+Lockstep (the world's `--lockstep`, implied by `--speed max`): the world publishes WorldPoses(seq=k,
+lockstep=True) and advances to seq k+1 only when every robot that has answered a poses message before
+has sent a VelocityCmd with step >= k, or after the world's wall-clock timeout (that robot is stepped with
+a zero command and counted in WorldStatus.missed); robots whose liveliness token goes, that are failed or
+removed are no longer waited for. While any WorldHold is in force the world does not advance at all.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ class VelocityCmd:
     vx: float
     vy: float
     t: float = 0.0  # the world time the command was computed for (informational)
+    step: int = -1  # the WorldPoses.seq this command answers; -1: none (not a lockstep participant)
 
 
 @message("world.robot_state")
@@ -45,13 +53,16 @@ class RobotState:
 class WorldPoses:
     t: float
     robots: list[RobotState] = field(default_factory=list)
+    seq: int = 0  # numbers the poses messages; in lockstep each robot answers with VelocityCmd(step=seq)
+    lockstep: bool = False  # the world waits for an answer to this message before it advances
 
 
 @message("world.clock")
 @dataclass(slots=True)
 class WorldClock:
     t: float
-    speed: float  # measured world seconds per wall second (what shared.clock.WorldClock extrapolates with)
+    speed: float  # measured world seconds per wall second (what shared.clock.WorldClock extrapolates with);
+    #               0.0 in lockstep: world time moves only from one sample to the next, never in between
     target: float = 1.0  # the configured time-scale factor; 0.0 = as fast as possible
 
 
@@ -92,6 +103,31 @@ class WorldStatus:
     map_version: int
     closures: list[list[float]] = field(default_factory=list)
     measured_speed: float = 0.0  # world seconds per wall second, recent
+    lockstep: bool = False
+    seq: int = 0  # the last poses message published
+    waited: list[str] = field(default_factory=list)  # lockstep participants the world waits for
+    stale: list[str] = field(default_factory=list)  # participants that missed a step and are not waited for
+    #                                                  until they answer again
+    missed: dict[str, int] = field(default_factory=dict)  # steps each robot did not answer in time
+    dropped: dict[str, str] = field(default_factory=dict)  # robot -> why it is no longer waited for
+    held_by: list[str] = field(default_factory=list)  # holders of a WorldHold in force
+    lockstep_wait_s: float = 0.0  # wall seconds spent waiting past the timeout for robots that did not answer
+
+
+@message("world.hold")
+@dataclass(slots=True)
+class WorldHold:
+    """Lockstep only: the world starts no step at or after world time `until` while this holds.
+
+    One hold per `holder`; a new message replaces the holder's previous one; `until` = inf releases it.
+    A hold lapses `lease` wall seconds after its last message, so a holder that dies cannot stop the
+    world for good. The coordinator holds the world (until = now) while a plan is in flight; the scenario
+    runner holds it at the time of its next submission or event; the world starts held by "start" when
+    run with --paused.
+    """
+    holder: str
+    until: float
+    lease: float = 5.0
 
 
 @message("world.spawn")

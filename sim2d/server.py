@@ -6,6 +6,15 @@ configured time scale and publishes poses and the clock at `--rate` Hz of simula
 and map-change events as they happen. Prints one readiness line (`READY sim2d ns=... `) once every
 declaration is live; SIGTERM or SIGINT stops the loop and the session is closed in `finally`.
 Messages: shared/msgs_world.py; keys: shared/keys.py (Keys.world_*).
+
+Lockstep (`--lockstep`, the default with `--speed max`): instead of a time scale, the world waits after
+every poses message until each participating agent has answered it (sim2d/lockstep.py: Barrier), or
+`--lockstep-timeout` wall seconds; a silent agent is stepped with a zero command and counted; an agent
+whose liveliness token goes (keys.alive_all), that is failed or removed is no longer waited for. A
+WorldHold (keys.world_hold) stops the world at a world time while it is in force (the coordinator holds
+it while a plan is in flight, a scenario at its next submission); `--paused` starts it held until someone
+releases the holder "start". While held, the last poses and clock are re-published every 0.5 wall s so
+that late subscribers synchronise.
 """
 
 from __future__ import annotations
@@ -22,9 +31,10 @@ from shared.keys import DEFAULT_NS, Keys, robot_from_key
 from shared.maps import OccupancyMap, Rect, default_map_path
 from shared.model import ValidationError
 from shared.msgs_world import (
-    CONTROL_TYPES, CloseRoad, ContactEvent, ControlReply, FailRobot, MapChange, OpenRoad, RemoveRobot, RobotState, SpawnRobot, VelocityCmd, WorldClock, WorldPoses, WorldStatus,
+    CONTROL_TYPES, CloseRoad, ContactEvent, ControlReply, FailRobot, MapChange, OpenRoad, RemoveRobot, RobotState, SpawnRobot, VelocityCmd, WorldClock, WorldHold, WorldPoses, WorldStatus,
 )
 from shared.wire import WireError, decode, encode
+from sim2d.lockstep import Barrier, Holds
 from sim2d.world import RobotSpec, World, WorldError
 from deploy.cliargs import positive
 
@@ -51,6 +61,13 @@ class Config:
     dt: float = 0.05
     substeps: int = 4
     cmd_timeout: float = 1.0  # wall seconds without a command -> the robot is told to stop
+    lockstep: bool | None = None  # None: on exactly when speed is max
+    lockstep_timeout: float = 2.0  # wall seconds the world waits for one agent's answer to one step
+    paused: bool = False  # lockstep: start held by "start" until a WorldHold("start", inf) releases it
+
+    @property
+    def is_lockstep(self) -> bool:
+        return self.speed == 0 if self.lockstep is None else self.lockstep
 
 
 def _speed(text: str) -> float:
@@ -87,12 +104,23 @@ def parse_args(argv) -> Config:
     ap.add_argument("--dt", type=positive("--dt"), default=0.05, help="control period in simulated s")
     ap.add_argument("--substeps", type=int, default=4, help="physics sub-steps per control period")
     ap.add_argument("--cmd-timeout", type=positive("--cmd-timeout"), default=1.0,
-                    help="wall seconds without a command before a robot is stopped")
+                    help="wall seconds without a command before a robot is stopped (not in lockstep)")
+    ap.add_argument("--lockstep", dest="lockstep", action="store_true", default=None,
+                    help="advance only when every agent has answered the last poses (default with --speed max)")
+    ap.add_argument("--no-lockstep", dest="lockstep", action="store_false",
+                    help="--speed max runs free, without waiting for agents")
+    ap.add_argument("--lockstep-timeout", type=positive("--lockstep-timeout"), default=2.0,
+                    help="lockstep: wall seconds to wait for one agent's answer before stepping without it")
+    ap.add_argument("--paused", action="store_true",
+                    help="lockstep: start held (holder 'start') until a WorldHold releases it")
     a = ap.parse_args(argv)
     if a.substeps < 1:
         ap.error("--substeps must be >= 1")
-    return Config(a.connect, a.ns, a.map_path, a.speed, a.rate, a.record, a.record_rate, a.closure,
-                  a.dt, a.substeps, a.cmd_timeout)
+    cfg = Config(a.connect, a.ns, a.map_path, a.speed, a.rate, a.record, a.record_rate, a.closure,
+                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused)
+    if cfg.paused and not cfg.is_lockstep:
+        ap.error("--paused needs lockstep (--speed max or --lockstep)")
+    return cfg
 
 
 def robot_states(world: World) -> list[RobotState]:
@@ -106,17 +134,25 @@ def robot_states(world: World) -> list[RobotState]:
 class Service:
     """Everything the loop does with one World, transport-agnostic: apply a request, build replies."""
 
-    def __init__(self, world: World, speed: float) -> None:
+    def __init__(self, world: World, speed: float, barrier: Barrier | None = None) -> None:
         self.world = world
         self.speed = speed
         self.measured = 0.0
         self.last_cmd: dict[str, float] = {}
+        self.barrier = barrier  # lockstep, or None
+        self.holds = Holds()
+        self.seq = 0
+        self.held: list[str] = []
 
     def status(self) -> WorldStatus:
-        w = self.world
-        return WorldStatus(w.time, self.speed, robot_states(w), w.counts["robot-robot"], w.counts["robot-wall"],
-                           w.counts["robot-failed"], w.map_version, [r.to_list() for r in w.closures],
-                           self.measured)
+        w, b = self.world, self.barrier
+        st = WorldStatus(w.time, self.speed, robot_states(w), w.counts["robot-robot"], w.counts["robot-wall"],
+                         w.counts["robot-failed"], w.map_version, [r.to_list() for r in w.closures],
+                         self.measured, lockstep=b is not None, seq=self.seq)
+        if b is not None:
+            st.waited, st.stale, st.missed, st.dropped = b.waited(), b.stale(), dict(b.missed), dict(b.dropped)
+            st.held_by, st.lockstep_wait_s = list(self.held), round(b.timed_out_s, 3)
+        return st
 
     def control(self, msg) -> ControlReply:
         w = self.world
@@ -124,11 +160,17 @@ class Service:
             if isinstance(msg, SpawnRobot):
                 w.add_robot(RobotSpec(msg.id, msg.radius, msg.max_speed, msg.max_accel, msg.mass), (msg.x, msg.y))
                 self.last_cmd[msg.id] = time.monotonic()
+                if self.barrier is not None:
+                    self.barrier.admit(msg.id)
             elif isinstance(msg, FailRobot):
                 w.fail_robot(msg.id)
+                if self.barrier is not None:
+                    self.barrier.drop(msg.id, "failed")
             elif isinstance(msg, RemoveRobot):
                 w.remove_robot(msg.id)
                 self.last_cmd.pop(msg.id, None)
+                if self.barrier is not None:
+                    self.barrier.drop(msg.id, "removed")
             elif isinstance(msg, CloseRoad):
                 cid = w.close_road(Rect(msg.x0, msg.y0, msg.x1, msg.y1), msg.id)
                 return ControlReply(True, "", w.time, cid, w.map_version)
@@ -141,9 +183,32 @@ class Service:
         return ControlReply(True, "", w.time, map_version=w.map_version)
 
     def command(self, rid: str, msg: VelocityCmd) -> None:
-        if rid in self.world.robots:
-            self.world.set_velocity(rid, msg.vx, msg.vy)
+        r = self.world.robots.get(rid)
+        if r is not None:
+            if not r.failed:
+                self.world.set_velocity(rid, msg.vx, msg.vy)
             self.last_cmd[rid] = time.monotonic()
+            if self.barrier is not None and not r.failed:
+                self.barrier.answer(rid, msg.step)
+
+    def alive(self, rid: str, alive: bool) -> None:
+        """A liveliness token appeared or went (lockstep: a dead agent is no longer waited for)."""
+        if self.barrier is None:
+            return
+        if alive:
+            self.barrier.admit(rid)
+        else:
+            self.barrier.drop(rid, "liveliness token gone")
+
+    def hold(self, msg: WorldHold, now: float) -> None:
+        self.holds.set(msg.holder, msg.until, msg.lease, now)
+
+    def stop_late(self, late: list[str]) -> None:
+        """Lockstep: robots that did not answer in time are stepped with a zero command."""
+        for rid in late:
+            r = self.world.robots.get(rid)
+            if r is not None and not r.failed:
+                self.world.set_velocity(rid, 0.0, 0.0)
 
     def stop_silent(self, timeout: float) -> None:
         now = time.monotonic()
@@ -170,7 +235,10 @@ def run(cfg: Config, stop=None) -> int:
     for c in cfg.closures:
         world.schedule_closure(c.rect, c.t_close, c.t_open)
     world.drain_map_events()
-    service = Service(world, cfg.speed)
+    lockstep = cfg.is_lockstep
+    service = Service(world, cfg.speed, Barrier(cfg.lockstep_timeout) if lockstep else None)
+    if lockstep and cfg.paused:
+        service.holds.set("start", -math.inf, math.inf, time.monotonic())
     keys = Keys(cfg.ns)
     inbox: "queue.Queue[tuple]" = queue.Queue()
 
@@ -182,6 +250,18 @@ def run(cfg: Config, stop=None) -> int:
             inbox.put(("bad", str(e)))
             return
         inbox.put(("cmd", rid, msg))
+
+    def on_hold(sample) -> None:
+        try:
+            inbox.put(("hold", decode(sample.payload.to_bytes(), WorldHold)))
+        except WireError as e:
+            inbox.put(("bad", f"hold: {e}"))
+
+    def on_alive(sample) -> None:
+        try:
+            inbox.put(("alive", robot_from_key(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT))
+        except ValueError:
+            pass
 
     record_fp = None
     try:
@@ -202,12 +282,22 @@ def run(cfg: Config, stop=None) -> int:
             session.declare_queryable(keys.world_status, lambda q: inbox.put(("status", q))),
             session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))),
         ]
+        if lockstep:
+            subs += [session.declare_subscriber(keys.world_hold, on_hold),
+                     session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)]
         ready("sim2d", ns=cfg.ns, map=omap.name, speed=("max" if cfg.speed == 0 else f"{cfg.speed:g}"),
-              dt=f"{cfg.dt:g}", rate=f"{cfg.rate:g}")
+              dt=f"{cfg.dt:g}", rate=f"{cfg.rate:g}", lockstep=int(lockstep))
 
         def publish_state() -> None:
-            pub_poses.put(encode(WorldPoses(world.time, robot_states(world))))
-            pub_clock.put(encode(WorldClock(world.time, service.measured or cfg.speed, cfg.speed)))
+            pub_poses.put(encode(WorldPoses(world.time, robot_states(world), service.seq, lockstep)))
+            speed = 0.0 if lockstep else (service.measured or cfg.speed)
+            pub_clock.put(encode(WorldClock(world.time, speed, cfg.speed)))
+
+        def publish_events() -> None:
+            for c in world.drain_contacts():
+                pub_contacts.put(encode(ContactEvent(c.t, c.kind, c.a, c.b, c.x, c.y)))
+            for ev in world.drain_map_events():
+                pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures])))
 
         def handle(item) -> None:
             kind = item[0]
@@ -227,41 +317,18 @@ def run(cfg: Config, stop=None) -> int:
                     q.reply(keys.world_control, encode(reply))
                     for ev in world.drain_map_events():
                         pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures])))
+            elif kind == "hold":
+                service.hold(item[1], time.monotonic())
+            elif kind == "alive":
+                service.alive(item[1], item[2])
             elif kind == "bad":
                 print(f"sim2d: ignored a bad command: {item[1]}", file=sys.stderr, flush=True)
 
         publish_state()
-        pub_period = 1.0 / cfg.rate
-        next_pub = world.time + pub_period
-        wall0, sim0 = time.monotonic(), world.time
-        win_wall, win_sim = wall0, sim0
-        while not stop.is_set():
-            # drain what is queued; at a finite speed wait (for work) until the next tick is due
-            due = wall0 + (world.time + world.dt - sim0) / cfg.speed if cfg.speed > 0 else 0.0
-            while True:
-                left = due - time.monotonic()
-                try:
-                    item = inbox.get(timeout=left) if left > 0 else inbox.get_nowait()
-                except queue.Empty:
-                    break
-                handle(item)
-                if stop.is_set():
-                    break
-            if cfg.speed > 0 and time.monotonic() - due > 1.0:
-                wall0, sim0 = time.monotonic(), world.time  # fell behind: do not try to catch up in a burst
-            service.stop_silent(cfg.cmd_timeout)
-            world.step()
-            for c in world.drain_contacts():
-                pub_contacts.put(encode(ContactEvent(c.t, c.kind, c.a, c.b, c.x, c.y)))
-            for ev in world.drain_map_events():
-                pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures])))
-            if world.time + 1e-9 >= next_pub:
-                now = time.monotonic()
-                if now - win_wall >= 0.5:
-                    service.measured = (world.time - win_sim) / (now - win_wall)
-                    win_wall, win_sim = now, world.time
-                publish_state()
-                next_pub += pub_period
+        if lockstep:
+            run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_events, stop)
+        else:
+            run_scaled(cfg, world, service, inbox, handle, publish_state, publish_events, stop)
         del subs
     finally:
         try:
@@ -270,6 +337,97 @@ def run(cfg: Config, stop=None) -> int:
             if record_fp is not None:
                 record_fp.close()
     return 0
+
+
+def run_scaled(cfg, world, service, inbox, handle, publish_state, publish_events, stop) -> None:
+    """At a time scale (or free-running max): step when the next tick is due, whatever the agents do."""
+    pub_period = 1.0 / cfg.rate
+    next_pub = world.time + pub_period
+    wall0, sim0 = time.monotonic(), world.time
+    win_wall, win_sim = wall0, sim0
+    while not stop.is_set():
+        # drain what is queued; at a finite speed wait (for work) until the next tick is due
+        due = wall0 + (world.time + world.dt - sim0) / cfg.speed if cfg.speed > 0 else 0.0
+        while True:
+            left = due - time.monotonic()
+            try:
+                item = inbox.get(timeout=left) if left > 0 else inbox.get_nowait()
+            except queue.Empty:
+                break
+            handle(item)
+            if stop.is_set():
+                break
+        if cfg.speed > 0 and time.monotonic() - due > 1.0:
+            wall0, sim0 = time.monotonic(), world.time  # fell behind: do not try to catch up in a burst
+        service.stop_silent(cfg.cmd_timeout)
+        world.step()
+        publish_events()
+        if world.time + 1e-9 >= next_pub:
+            now = time.monotonic()
+            if now - win_wall >= 0.5:
+                service.measured = (world.time - win_sim) / (now - win_wall)
+                win_wall, win_sim = now, world.time
+            publish_state()
+            next_pub += pub_period
+
+
+HEARTBEAT = 0.5  # wall s: while held or waiting, re-publish the last poses and clock this often
+
+
+def run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_events, stop) -> None:
+    """Lockstep: one tick (the physics steps up to the next poses message) per answered poses message."""
+    barrier = service.barrier
+    pub_period = 1.0 / cfg.rate
+    next_pub = world.time + pub_period
+    now = time.monotonic()
+    barrier.open(service.seq, now)
+    last_pub = now
+    win_wall, win_sim = now, world.time
+    while not stop.is_set():
+        now = time.monotonic()
+        service.held = service.holds.held_by(world.time, now)
+        if service.held:
+            barrier.hold(now)
+        elif barrier.ready(now):
+            late = barrier.close(now)
+            if late:
+                service.stop_late(late)
+                print(f"sim2d: lockstep: {', '.join(late)} did not answer poses {barrier.seq} within "
+                      f"{barrier.timeout:g} s: stepped with a zero command, not waited for until it answers "
+                      f"(missed so far: {', '.join(f'{r}={barrier.missed[r]}' for r in late)})",
+                      file=sys.stderr, flush=True)
+            while world.time + 1e-9 < next_pub:
+                world.step()
+            next_pub += pub_period
+            publish_events()
+            service.seq += 1
+            now = time.monotonic()
+            if now - win_wall >= 0.5:
+                service.measured = (world.time - win_sim) / (now - win_wall)
+                win_wall, win_sim = now, world.time
+            publish_state()
+            last_pub = now
+            barrier.open(service.seq, now)
+            # take whatever is queued (the answers usually are not yet) without blocking
+            while not stop.is_set():
+                try:
+                    handle(inbox.get_nowait())
+                except queue.Empty:
+                    break
+            continue
+        # wait for an answer, a hold to change or the timeout
+        wait = min(HEARTBEAT - (now - last_pub), service.holds.next_change(now))
+        if not service.held:
+            wait = min(wait, barrier.wait_left(now))
+        try:
+            item = inbox.get(timeout=max(0.0, min(wait, HEARTBEAT)))
+        except queue.Empty:
+            item = None
+        if item is not None:
+            handle(item)
+        if time.monotonic() - last_pub >= HEARTBEAT:
+            publish_state()  # late subscribers (agents starting while the world is held) synchronise
+            last_pub = time.monotonic()
 
 
 def main(argv=None) -> int:
