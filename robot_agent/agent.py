@@ -196,6 +196,8 @@ class Agent:
         self.neighbours: list = []
         self.body = None if cfg.world else KinematicBody(cfg.pose, cfg.speed, cfg.accel)
         self.last_cmd_t = -math.inf
+        self.last_cmd = (0.0, 0.0)
+        self.poses_seq = -1  # the last world poses message seen (lockstep: every command answers it)
         self.last_state_wall = 0.0
         self.plans_seen = 0
         self.rows_sent = 0
@@ -451,8 +453,9 @@ class Agent:
 
         cmd = self.executor.step(self.pose, self.velocity, self.neighbours, t)
         self.last_cmd_t = t
+        self.last_cmd = (float(cmd[0]), float(cmd[1]))
         if self.pub_cmd is not None:
-            self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, float(cmd[0]), float(cmd[1]), t)))
+            self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, *self.last_cmd, t, self.poses_seq)))
         else:
             self.body.apply(cmd, self.cfg.control_dt)
             self.pose = (self.body.x, self.body.y)
@@ -478,8 +481,16 @@ class Agent:
         self.pose = (me.x, me.y)
         self.velocity = (me.vx, me.vy)
         self.neighbours = nbrs
+        self.poses_seq = msg.seq
         if msg.t - self.last_cmd_t >= self.cfg.control_dt * 0.999 or msg.t < self.last_cmd_t:
             self.control(msg.t)
+        elif msg.lockstep and self.pub_cmd is not None:
+            # the world waits for an answer to every poses message: between two control periods, the last
+            # command again (the body keeps it anyway), now answering this message
+            from shared.msgs_world import VelocityCmd
+            from shared.wire import encode
+
+            self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, *self.last_cmd, self.last_cmd_t, msg.seq)))
 
     def wall_timeout(self) -> float:
         """Wall seconds until the next thing to do without new input (a timed step or a state report)."""
@@ -529,7 +540,7 @@ class Agent:
 
         if self.pub_cmd is not None:
             try:
-                self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, 0.0, 0.0, self.clock.now())))
+                self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, 0.0, 0.0, self.clock.now())))  # step -1: not an answer
             except Exception:
                 pass
 

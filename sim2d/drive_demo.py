@@ -127,9 +127,9 @@ def run(cfg) -> int:
                 continue
             nbrs = [Neighbour(r.x, r.y, r.vx, r.vy, r.radius, r.id) for r in msg.robots if r.id != cfg.id]
             vx, vy = follower.command((me.x, me.y), (me.vx, me.vy), nbrs, msg.t)
-            pub.put(encode(VelocityCmd(cfg.id, vx, vy, msg.t)))
+            pub.put(encode(VelocityCmd(cfg.id, vx, vy, msg.t, msg.seq)))  # answers this poses message
             if follower.done:
-                pub.put(encode(VelocityCmd(cfg.id, 0.0, 0.0, msg.t)))
+                pub.put(encode(VelocityCmd(cfg.id, 0.0, 0.0, msg.t, msg.seq)))
                 print(f"ARRIVED id={cfg.id} t={follower.arrived_at:.2f} x={me.x:.3f} y={me.y:.3f}", flush=True)
                 return 0
         return 0
