@@ -180,6 +180,7 @@ class Service:
         self.pub_request = s.declare_publisher(k.plan_request)
         self.pub_assign = s.declare_publisher(k.assignment)
         self.pub_events = s.declare_publisher(k.events)
+        self.pub_hold = s.declare_publisher(k.world_hold)
         self._decl += [
             s.liveliness().declare_subscriber(k.alive_all, self._on_alive, history=True),
             s.declare_subscriber(k.agent_register_all, self._sub(Topic.REGISTER)),
@@ -325,6 +326,7 @@ class Service:
             t0 = time.perf_counter()
             res = st.finish_round(self.now(), wall)
             self.publish(res, t0)
+            self.hold_world(False)
         for token, rep in st.expire_pending(wall):
             self.reply(token, rep)
         if not self.reconciled and wall - self.started_wall > self.cfg.grace:
@@ -335,6 +337,7 @@ class Service:
             st.check_overdue(self.now())
         if st.wants_round() and self.clock.synced():
             rnd = st.begin_round(self.now(), wall, self.clock.speed)
+            self.hold_world(True)
             self.pub_request.put(encode(rnd.request))
             log.info("plan %d requested: %d open task(s), %d candidate robot(s), t_ref %.2f (now %.2f)",
                      rnd.plan_id, len(rnd.tasks), len(rnd.robots), rnd.request.t_ref, self.now())
@@ -355,6 +358,15 @@ class Service:
                      "rejected: ", "" if rep.accepted else rep.reason)
             self.reply(token, rep)
         self.st.last_plan["finish_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
+
+    def hold_world(self, on: bool) -> None:
+        """A lockstep world starts no step while a plan is in flight (a free-running world ignores this)."""
+        from shared.msgs_world import WorldHold
+
+        if self.cfg.world:
+            until = self.now() if on else float("inf")
+            lease = 2.0 * self.cfg.row_deadline + 10.0  # outlives a slow solve; lapses if we die mid-round
+            self.pub_hold.put(encode(WorldHold("coordinator", until, lease)))
 
     def flush(self) -> None:
         recs = self.st.drain_dirty()
