@@ -13,7 +13,9 @@ Config (every field but `robots` optional; unknown fields are errors):
     map = "deploy/maps/warehouse.yaml"    # relative to the config file; default: the bundled warehouse
     router = "tcp/127.0.0.1:7447"
     ns = "demo"
-    world_speed = 10                     # simulated seconds per wall second, or "max"
+    world_speed = 10                     # simulated seconds per wall second, or "max": lockstep (the world
+                                         #   waits for every agent's command each step; it starts paused
+                                         #   and holds at each scripted submission; sim2d/README.md)
     speed_factor = 0.7                   # planning speed factor (DESIGN §1); default: the coordinator's
     [world]        args = ["--rate", "20"]      # extra arguments, passed through
     [coordinator]  args = []
@@ -346,13 +348,22 @@ def _point(v, omap, what, errors):
 
 
 # --- processes -------------------------------------------------------------------------------------
+def lockstep(cfg: FleetConfig) -> bool:
+    """The world runs in lockstep: world_speed "max" (unless its args say --no-lockstep), or --lockstep."""
+    if "--lockstep" in cfg.world_args:
+        return True
+    return cfg.world_speed == "max" and "--no-lockstep" not in cfg.world_args
+
+
 def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
     from deploy.process import python_module
 
+    # a lockstep world starts paused: world time does not run while agents warm up; released once they are up
+    paused = ["--paused"] if lockstep(cfg) and "--paused" not in cfg.world_args else []
     out = [
         ("router", python_module("deploy.router", "--listen", cfg.router)),
         ("world", python_module("sim2d.server", "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map),
-                                "--speed", cfg.world_speed, *cfg.world_args)),
+                                "--speed", cfg.world_speed, *cfg.world_args, *paused)),
         ("coordinator", python_module("coordinator.service", "--connect", cfg.router, "--ns", cfg.ns,
                                       "--map", str(cfg.map), "--speed-factor", f"{cfg.speed_factor:g}",
                                       *cfg.coordinator_args)),
@@ -443,6 +454,19 @@ class Launcher:
             self.clock.update(m.t, m.speed)
 
         self._decl.append(self.session.declare_subscriber(self.keys.world_clock, on_clock))
+        self.pub_hold = self.session.declare_publisher(self.keys.world_hold)
+
+    def hold(self, holder: str, until: float, lease: float = 3.0) -> None:
+        """Lockstep: hold the world at world time `until` (inf releases); a free-running world ignores it."""
+        from shared.msgs_world import WorldHold
+        from shared.wire import encode
+
+        self.pub_hold.put(encode(WorldHold(holder, until, lease)))
+
+    def release_start(self) -> None:
+        """Release the hold a lockstep world started with (--paused): the fleet is up."""
+        if lockstep(self.cfg):
+            self.hold("start", math.inf)
 
     def status(self, timeout: float = 2.0):
         from shared.msgs_fleet import StatusQuery, StatusReply
@@ -509,6 +533,10 @@ class Launcher:
                 self.say("jitfleet up: no world clock")
                 return 1
             t_start = self.clock.now()
+            lock = lockstep(self.cfg)
+            if lock and self.cfg.tasks:  # a lockstep world waits at each scripted submission until it is sent
+                self.hold("launcher", t_start + self.cfg.tasks[0].submit_at)
+            self.release_start()
             self.say(f"fleet up: ns={self.cfg.ns} router={self.cfg.router} world t={t_start:.2f}; "
                      f"Ctrl-C stops it")
             pending = list(self.cfg.tasks)
@@ -516,7 +544,7 @@ class Launcher:
             last_view = 0.0
             while not stop.is_set():
                 now = self.clock.now()
-                while pending and now - t_start >= pending[0].submit_at:
+                while pending and now - t_start + 1e-6 >= pending[0].submit_at:
                     t = pending.pop(0)
                     rep = self.submit(t)
                     self.submitted.append((self.clock.now(), rep))
@@ -536,7 +564,10 @@ class Launcher:
                         self.say(f"t={self.clock.now():8.2f} every scripted task has ended")
                         break
                 wait = 0.5 if self.tty else 0.25
-                if pending:
+                if lock:
+                    self.hold("launcher", t_start + pending[0].submit_at if pending else math.inf)
+                    wait = min(wait, 0.02) if pending else wait
+                elif pending:
                     speed = self.clock.speed if self.clock.speed > 0 else 1.0
                     wait = min(wait, max(0.0, (t_start + pending[0].submit_at - now) / speed))
                 stop.wait(wait)

@@ -66,7 +66,7 @@ import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from deploy.launcher import ConfigError, FleetConfig, Launcher, _num, _unknown, load_config
+from deploy.launcher import ConfigError, FleetConfig, Launcher, _num, _unknown, load_config, lockstep
 from shared.maps import OccupancyMap
 
 SCENARIO_FIELDS = {"name", "description", "time_limit", "transform", "tasks", "generator", "events"}
@@ -76,6 +76,7 @@ GEN_FIELDS = {"rate", "duration", "seed", "lead", "load", "unload", "pickups", "
 TRANSFORM_FIELDS = {"scale", "offset", "source"}
 EVENT_FIELDS = {"kill": {"kind", "robot", "at", "while_driving"}, "close_road": {"kind", "rect", "at", "until", "id"}}
 TERMINAL = ("delivered", "late", "failed", "rejected")
+EPS = 1e-6  # world s: a lockstep world held at t0 + submit_at stops at a tick t >= it; t - t0 may round below
 
 
 # --- the scenario file ---------------------------------------------------------------------------
@@ -642,6 +643,11 @@ class Runner:
                     result["error"] = "not every agent registered with the coordinator within 30 s"
                     return result
             self.t0 = self.launcher.clock.now()
+            lock = lockstep(cfg)
+            if lock:  # hold at the first submission or event, then let the world run
+                first = min([t.submit_at for t in self.scen.tasks] + [e.at for e in self.scen.events], default=0.0)
+                self.launcher.hold("scenario", self.t0 + first)
+                self.launcher.release_start()
             t_up = time.monotonic() - wall0
             self.say(f"fleet up in {t_up:.1f} s wall (router {cfg.router}, ns {cfg.ns}); scenario clock starts "
                      f"at world t={self.t0:.2f}")
@@ -652,7 +658,7 @@ class Runner:
             st = None
             ended_why = "time limit"
             while not stop.is_set():
-                now = self.launcher.clock.now() - self.t0
+                now = self.launcher.clock.now() - self.t0 + EPS
                 while pending and now >= pending[0].submit_at:
                     self.submit_async(pending.pop(0))
                 while todo and now >= todo[0].at:
@@ -685,8 +691,14 @@ class Runner:
                 spd = self.launcher.clock.speed if self.launcher.clock.speed > 0 else 1.0
                 nxt = pending[0].submit_at if pending else math.inf
                 if todo:
-                    nxt = min(nxt, todo[0].at)
-                if math.isfinite(nxt):
+                    # a kill waiting for its robot to drive: let the world run on in small steps meanwhile
+                    nxt = min(nxt, todo[0].at if now < todo[0].at else now + 0.5)
+                if lock:
+                    # the world stops at the next submission or event until we have done it (a lockstep
+                    # world does not wait for this loop otherwise); re-sent each turn, so the lease renews
+                    self.launcher.hold("scenario", self.t0 + nxt)
+                    wait = 0.02
+                elif math.isfinite(nxt):
                     wait = min(wait, max(0.0, (nxt - now) / spd))
                 stop.wait(wait)
             st = self.launcher.status(timeout=3.0)
