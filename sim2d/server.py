@@ -61,7 +61,7 @@ class Config:
     dt: float = 0.05
     substeps: int = 4
     cmd_timeout: float = 1.0  # wall seconds without a command -> the robot is told to stop
-    lockstep: bool | None = None  # None: on exactly when speed is max
+    lockstep: bool | None = None  # None: on exactly when speed is max; with a finite speed also paced to it
     lockstep_timeout: float = 2.0  # wall seconds the world waits for one agent's answer to one step
     paused: bool = False  # lockstep: start held by "start" until a WorldHold("start", inf) releases it
 
@@ -106,7 +106,8 @@ def parse_args(argv) -> Config:
     ap.add_argument("--cmd-timeout", type=positive("--cmd-timeout"), default=1.0,
                     help="wall seconds without a command before a robot is stopped (not in lockstep)")
     ap.add_argument("--lockstep", dest="lockstep", action="store_true", default=None,
-                    help="advance only when every agent has answered the last poses (default with --speed max)")
+                    help="advance only when every agent has answered the last poses (default with --speed max; "
+                         "with a finite --speed, also no faster than it)")
     ap.add_argument("--no-lockstep", dest="lockstep", action="store_false",
                     help="--speed max runs free, without waiting for agents")
     ap.add_argument("--lockstep-timeout", type=positive("--lockstep-timeout"), default=2.0,
@@ -375,7 +376,9 @@ HEARTBEAT = 0.5  # wall s: while held or waiting, re-publish the last poses and 
 
 
 def run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_events, stop) -> None:
-    """Lockstep: one tick (the physics steps up to the next poses message) per answered poses message."""
+    """Lockstep: one tick (the physics steps up to the next poses message) per answered poses message.
+
+    With a finite --speed the ticks are also paced to it (never faster; slower when agents are slow)."""
     barrier = service.barrier
     pub_period = 1.0 / cfg.rate
     next_pub = world.time + pub_period
@@ -383,12 +386,17 @@ def run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_even
     barrier.open(service.seq, now)
     last_pub = now
     win_wall, win_sim = now, world.time
+    wall0, sim0 = now, world.time  # pacing origin (finite speed only)
     while not stop.is_set():
         now = time.monotonic()
         service.held = service.holds.held_by(world.time, now)
+        due = wall0 + (next_pub - sim0) / cfg.speed if cfg.speed > 0 else now
         if service.held:
             barrier.hold(now)
-        elif barrier.ready(now):
+            wall0, sim0 = now, world.time  # after a hold, pace from where it ended
+        elif barrier.ready(now) and now >= due:
+            if now - due > 1.0:
+                wall0, sim0 = now, world.time  # fell behind (slow agents): do not catch up in a burst
             late = barrier.close(now)
             if late:
                 service.stop_late(late)
@@ -418,7 +426,7 @@ def run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_even
         # wait for an answer, a hold to change or the timeout
         wait = min(HEARTBEAT - (now - last_pub), service.holds.next_change(now))
         if not service.held:
-            wait = min(wait, barrier.wait_left(now))
+            wait = min(wait, max(barrier.wait_left(now), due - now))
         try:
             item = inbox.get(timeout=max(0.0, min(wait, HEARTBEAT)))
         except queue.Empty:

@@ -1,6 +1,7 @@
 """The demo's two scenarios on a real local fleet (router, world, coordinator, one agent process per robot),
-each at the world speed its file sets (the fastest at which this 2-core machine keeps the fleet on time:
-see the comments in deploy/scenarios/*.toml), asserting on the written report."""
+at maximum world speed in lockstep (the world advances only when every agent has answered the last poses,
+and holds while a plan is in flight or a submission is due: sim2d/README.md), asserting on the written
+report."""
 
 from __future__ import annotations
 
@@ -22,10 +23,13 @@ pytestmark = pytest.mark.integration
 def _run(name: str, tmp_path_factory) -> tuple[dict, Path, str]:
     out = io.StringIO()
     run_dir = tmp_path_factory.mktemp(name)
-    rc, run_dir = run_scenario(SCENARIOS / f"{name}.toml", run_dir, out=out, stop=StopFlag(install=False))
+    rc, run_dir = run_scenario(SCENARIOS / f"{name}.toml", run_dir, speed="max", out=out,
+                               stop=StopFlag(install=False))
     text = out.getvalue()
     assert rc == 0, f"scenario {name} failed:\n{text[-3000:]}"
     run = json.loads((run_dir / "run.json").read_text())
+    world_log = (run_dir / "logs" / "world.log").read_text()
+    assert "speed=max" in world_log and "lockstep=1" in world_log, world_log[-2000:]
     assert all(p["rc"] is not None for p in run["processes"].values()), f"processes left running: {run['processes']}"
     return json.loads((run_dir / "report.json").read_text()), run_dir, text
 
