@@ -29,7 +29,8 @@ def parse_args(argv):
                                              "coordinator, one agent process per robot), then the offline RUF "
                                              "study; write a report with plots per scenario.")
     ap.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
-    ap.add_argument("--speed", default=None, help="world speed for both scenarios (default: each file's)")
+    ap.add_argument("--speed", default=None, help="world speed for both scenarios (default: each file's, 10x in lockstep; 'max': lockstep as "
+                         "fast as the fleet can follow)")
     ap.add_argument("--only", choices=[Path(d).stem for d in DEMO], default=None, help="run one scenario only")
     ap.add_argument("--no-ruf", action="store_true", help="skip the offline RUF study")
     return ap.parse_args(argv)
