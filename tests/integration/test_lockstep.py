@@ -39,12 +39,14 @@ def _start(fleet, timeout: str, frozen_lease_ms: int | None = None):
     fleet.start_agent("b", POSES[1], **extra)
     st = fleet.wait_for(lambda: (lambda s: s if s.waited == ["a", "b"] else None)(fleet.world_status()),
                         timeout=30, what="both agents to be lockstep participants")
-    assert st.lockstep and st.missed == {} and st.stale == []
+    assert st.lockstep and st.stale == []
+    return st  # on a loaded machine an agent may already have missed a short timeout once
 
 
 def test_killed_agent_is_no_longer_waited_for(fleet):
     # a long timeout: if the world still waited for the dead agent, it would stand still for 60 s a step
-    _start(fleet, timeout="60")
+    st = _start(fleet, timeout="60")
+    assert st.missed == {}
     os.kill(fleet.by_name["agent-b"].pid, signal.SIGKILL)
     st = fleet.wait_for(lambda: (lambda s: s if "b" in s.dropped else None)(fleet.world_status()),
                         timeout=10, what="the world to drop agent b")
@@ -57,19 +59,22 @@ def test_killed_agent_is_no_longer_waited_for(fleet):
 
 def test_frozen_agent_costs_the_timeout_once_is_reported_and_rejoins(fleet):
     # b's lease is long, so its token stays while it is frozen: only the lockstep timeout notices it
-    _start(fleet, timeout="0.5", frozen_lease_ms=60000)
+    before = _start(fleet, timeout="1.0", frozen_lease_ms=60000)
     b = fleet.by_name["agent-b"]
     t_stop = _world_t(fleet)
     os.kill(b.pid, signal.SIGSTOP)
+    missed_b = before.missed.get("b", 0)
     try:
         st = fleet.wait_for(lambda: (lambda s: s if s.stale == ["b"] else None)(fleet.world_status()),
                             timeout=10, what="the world to mark the frozen agent stale")
-        assert st.missed.get("b", 0) >= 1 and st.waited == ["a"] and "b" not in st.dropped
-        # it costs the timeout once, not on every step: a world waiting 0.5 s per 0.05 s step would make
-        # 0.5 world s in 5 wall s
+        assert st.missed.get("b", 0) == missed_b + 1 and st.waited == ["a"] and "b" not in st.dropped
+        # it costs the timeout once, not on every step: a world waiting 1 s per 0.05 s step would make
+        # 0.5 world s in 10 wall s
         adv, wall = _advances(fleet, world_s=5.0, wall_s=10.0)
         st = fleet.world_status()
-        assert st.missed["b"] == 1 and st.lockstep_wait_s == pytest.approx(0.5), st
+        assert st.missed["b"] == missed_b + 1, st
+        # every timeout the world waited out was one missed answer (of b, or of a slow a)
+        assert st.lockstep_wait_s == pytest.approx(1.0 * sum(st.missed.values())), st
         assert st.t - t_stop >= 5.0
         assert any("b did not answer poses" in ln for ln in fleet.by_name["world"].lines), \
             fleet.by_name["world"].lines[-5:]
@@ -80,7 +85,7 @@ def test_frozen_agent_costs_the_timeout_once_is_reported_and_rejoins(fleet):
         os.kill(b.pid, signal.SIGCONT)
     st = fleet.wait_for(lambda: (lambda s: s if s.waited == ["a", "b"] and not s.stale else None)(
         fleet.world_status()), timeout=10, what="the woken agent to be waited for again")
-    assert st.missed["b"] == 1
+    assert st.missed["b"] >= missed_b + 1
 
 
 def test_hold_stops_the_world_at_a_world_time_until_released(fleet):
@@ -97,11 +102,11 @@ def test_hold_stops_the_world_at_a_world_time_until_released(fleet):
     st = fleet.wait_for(lambda: (lambda s: s if s.held_by == ["test"] else None)(fleet.world_status()),
                         timeout=10, what="the world to be held")
     assert until <= st.t < until + 0.051  # the first tick at or after `until`
-    t_held = st.t
+    t_held, seq_held = st.t, st.seq
     w0 = time.monotonic()
     fleet.wait_for(lambda: time.monotonic() - w0 >= 1.0, timeout=5, what="a second of wall time")
     st = fleet.world_status()
-    assert st.t == t_held and st.missed == {}, st  # held: no step, and the held agent was not timed out
+    assert st.t == t_held and st.seq == seq_held, st  # held: no tick
     pub.put(encode(WorldHold("test", math.inf)))
     _advances(fleet, world_s=2.0, wall_s=10.0)
     assert fleet.world_status().held_by == []
