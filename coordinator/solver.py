@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
-from scipy.sparse.csgraph import min_weight_full_bipartite_matching
+from scipy.sparse.csgraph import maximum_bipartite_matching, min_weight_full_bipartite_matching
 
 from shared.costs import Problem
 from shared.model import Mode
@@ -41,6 +41,13 @@ HORIZON_ABOVE = 1500  # sparse class solves above this many tasks use the rollin
 HORIZON_BLOCK = 1000  # tasks per window of the rolling horizon (sparse, time-sorted problems)
 HORIZON_OVERLAP = 0  # tasks at the end of a window re-solved by the next one
 SWAP_WINDOW = 6  # swap partners tried per task, nearest in delivery time
+EXCHANGE_ROUNDS = 3  # passes of the tail exchange over all pairs of chains of different classes
+RELOCATE_REPEAT = 30  # relocations, each followed by exact solves of the changed classes
+RELOCATE_ROUNDS = 4  # passes of the cheap relocation over the flexible tasks
+COVER_ITERS = 20  # subgradient iterations of the coverage Lagrangian
+COVER_CANDIDATES = 8  # labellings with the fewest chains that the coverage Lagrangian solves exactly
+FLEET_WINDOW = 8  # ejection partners tried per task in the fleet phase, each side in delivery time
+FLEET_COVERS = 3000  # maximum matchings the fleet phase may spend
 CANDIDATES = 24  # cheapest feasible predecessors kept per task in a sparse solve
 
 
@@ -269,6 +276,44 @@ class _Classes:
         self.memo: dict[tuple[int, frozenset], ClassSolution] = {}
         self.solves = 0  # LSA solves done
         self.evals = 0  # class solutions asked for (solves + memo hits)
+        self._arcs: dict[int, sp.csr_array] = {}
+        self.cover_memo: dict[tuple[int, frozenset], int] = {}
+        self.cover_solves = 0  # maximum matchings done
+
+    def arcs(self, c: int) -> sp.csr_array:
+        """Class c's feasible subsequent arcs (k -> j) as a 0/1 matrix over all the problem's tasks."""
+        a = self._arcs.get(c)
+        if a is None:
+            sub = self.p.subsequent[c]
+            if sp.issparse(sub):
+                coo = sp.coo_array(sub)
+                ok = (coo.row != coo.col) & (coo.data < self.p.kappa)
+                a = sp.csr_array((np.ones(int(ok.sum()), dtype=np.int8), (coo.row[ok], coo.col[ok])), shape=sub.shape)
+            else:
+                v = _valid(sub, self.p.kappa)
+                np.fill_diagonal(v, False)
+                a = sp.csr_array(v.astype(np.int8))
+            self._arcs[c] = a
+        return a
+
+    def cover(self, c: int, tasks: frozenset) -> int:
+        """Fewest class-c chains that cover `tasks`: |tasks| - a maximum matching of the feasible arcs among
+        them (the minimum path cover; chains may skip tasks since feasibility is pairwise in time). A lower
+        bound on the class's robots in its exact solve, equal when robots are plentiful: a cheap screen."""
+        key = (c, tasks)
+        v = self.cover_memo.get(key)
+        if v is None:
+            if not tasks:
+                v = 0
+            else:
+                # Latest tasks first: scipy's Hopcroft-Karp was up to 1000x slower on time-ascending
+                # order for these interval-like graphs (measured: 0.2 ms vs 240 ms at 300 tasks).
+                idx = np.fromiter(sorted(tasks, reverse=True), dtype=np.int64, count=len(tasks))
+                m = maximum_bipartite_matching(self.arcs(c)[idx][:, idx], perm_type="column")
+                v = len(idx) - int((m >= 0).sum())
+            self.cover_solves += 1
+            self.cover_memo[key] = v
+        return v
 
     def solve(self, c: int, tasks: frozenset) -> ClassSolution:
         self.evals += 1  # memo hits too: the search budget counts evaluations, so it always ends
@@ -411,6 +456,109 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
     return best_sets, best_score
 
 
+def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
+                         tasks: np.ndarray, K: "_Classes", known: list, iters: int = COVER_ITERS):
+    """Labels and a lower bound from the Lagrangian relaxation of coverage (each flexible task done by
+    exactly one class): with a price lam[t] per flexible task, the classes decouple, and each is one
+    exact assignment over every task it can do, where leaving t out costs lam[t] (its self-assignment)
+    and a task only it can do keeps the rejection cost. L(lam) = sum of the class optima - sum over
+    flexible t of lam[t] * (classes able to do t - 1) is a lower bound on the weighted objective
+    (rejections, robot weights, distance), and its best value equals the LP relaxation of the flow
+    MILP's. Prices move along 1 - (classes covering t), deflected subgradient steps of Polyak size
+    towards the weighted value of `known` (class solutions of a plan).
+
+    Primal labels each iteration: every covered task to one of the classes that cover it, by each
+    priority order of the classes (the class first in the order keeps what its own optimum took),
+    uncovered ones to the last able class in the order; scored by class covers (`_Classes.cover`).
+    Returns (the labels with the fewest chains, the best of up to COVER_CANDIDATES of them by exact
+    score, the lower bound, its unit: the robot weight 1 in distance)."""
+    cls = K.cls
+    L, T = len(problem.classes), np.asarray(tasks, dtype=np.int64)
+    M = len(T)
+    E = elig[:, T]
+    flex = E.sum(axis=0) > 1
+    blocks, col_max = [], np.zeros(M)
+    for c in range(L):
+        cols = np.nonzero(E[c])[0]
+        rows = np.nonzero((cls == c) & robot_ok)[0]
+        f = problem.first[np.ix_(rows, T[cols])]
+        fv = _valid(f, problem.kappa)
+        b = _dense(_take(problem.subsequent[c], T[cols]))
+        bv = _valid(b, problem.kappa)
+        np.fill_diagonal(bv, False)
+        np.maximum.at(col_max, cols, np.where(fv, f, 0).max(axis=0, initial=0))
+        np.maximum.at(col_max, cols, np.where(bv, b, 0).max(axis=0, initial=0))
+        blocks.append((cols, rows, f, fv, b, bv))
+    bound = float(col_max.sum()) + 1.0
+    w_all = np.asarray(weights, dtype=float) * bound
+    reject = (float(w_all[robot_ok].max(initial=0.0)) + bound) * (int(robot_ok.sum()) + 1)
+    mats = []
+    for cols, rows, f, fv, b, bv in blocks:
+        C = np.full((len(rows) + len(cols), len(cols)), np.inf)
+        C[:len(rows)] = np.where(fv, f + w_all[rows][:, None], np.inf)
+        C[len(rows):] = np.where(bv, b, np.inf)
+        mats.append((cols, len(rows), C))
+    n_able = E.sum(axis=0).astype(float)
+    ub = sum(reject * len(x.rejected) + sum(w_all[i] for i in x.first_of) + x.distance for x in known)
+    lam = np.where(flex, min(reject, bound * max(1.0, ub / bound) / max(M, 1)), 0.0)
+    orders = list(__import__("itertools").permutations(range(L))) if L <= 4 else [
+        tuple(np.roll(np.arange(L), k)) for k in range(L)]
+    best_lb, best_sets, best_cover = -np.inf, None, None
+    direction = np.zeros(M)
+    theta = 1.0
+    for _ in range(iters):
+        z = np.zeros((L, M), dtype=bool)
+        value = 0.0
+        for c, (cols, R, C) in enumerate(mats):
+            n = len(cols)
+            C[R + np.arange(n), np.arange(n)] = np.where(flex[cols], lam[cols], reject)
+            r, cc = linear_sum_assignment(C)
+            value += float(C[r, cc].sum())
+            took = r != R + cc
+            z[c, cols[cc[took]]] = True
+        lb = value - float((lam * (n_able - 1))[flex].sum())
+        best_lb = max(best_lb, lb)
+        for order in orders:
+            lab = np.full(M, -1)
+            for c in order[::-1]:
+                lab[z[c]] = c
+            for jj in np.nonzero(lab < 0)[0]:
+                lab[jj] = next(c for c in order[::-1] if E[c, jj])
+            sets = [frozenset(T[lab == c].tolist()) for c in range(L)]
+            cover = sum(K.cover(c, sets[c]) for c in range(L))
+            if best_cover is None or cover < best_cover:
+                best_cover, best_sets = cover, [sets]
+            elif cover == best_cover and len(best_sets) < COVER_CANDIDATES and sets not in best_sets:
+                best_sets.append(sets)
+        g = np.where(flex, 1.0 - z.sum(axis=0), 0.0)
+        direction = g + 0.5 * direction
+        norm = float((direction * direction).sum())
+        if not (g != 0).any() or norm == 0:
+            break  # every flexible task covered exactly once: the relaxation's labels are optimal
+        lam = np.clip(lam + theta * max(ub - lb, 1e-3 * bound) / norm * direction, 0.0, reject)
+        theta *= 0.95
+    best = min(best_sets, key=K.score_sets)  # ties in cover: the exact solves decide (distance)
+    return [set(x) for x in best], best_lb, bound
+
+
+def coverage_bound(problem: Problem, iters: int = 60) -> tuple[float, float]:
+    """A lower bound on the lexicographic plan (all usable robots, activation weights as `solve`'s):
+    (bound on robot weights * unit + distance, the unit). With all robots active, the optimum uses at
+    least ceil(bound / unit - 1) robots, and at r robots at least bound - r * unit of distance."""
+    N = len(problem.robots)
+    usable = np.array([r.mode != Mode.FAILED for r in problem.robots], dtype=bool)
+    rest = problem.is_rest()
+    weights = np.where(rest, 1.0 + 1.0 / (N + 1), 1.0)
+    fv = _valid(problem.first, problem.kappa) & usable[:, None]
+    tasks = np.nonzero(fv.any(axis=0))[0]
+    K = _Classes(problem, usable, weights, None)
+    elig = _eligible(problem, usable)
+    start = min(_packings(problem, elig, tasks, usable), key=K.score_sets)
+    sols = [K.solve(c, frozenset(x)) for c, x in enumerate(start)]
+    _, lb, unit = _coverage_lagrangian(problem, usable, weights, elig, tasks, K, sols, iters)
+    return lb, unit
+
+
 def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, tasks: np.ndarray,
                       candidates: int | None, budget: int) -> tuple[list[ClassSolution], int]:
     """Class-consistent chains for `tasks` (problem indices) with the robots in `robot_ok`.
@@ -430,7 +578,15 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
     if len(tasks) <= LAGRANGE_MAX_TASKS:
         lag, _ = _lagrangian_sets(problem, robot_ok, weights, elig, tasks, K)
         starts.append(lag)
+        known = min(starts, key=K.score_sets)
+        cov, _, _ = _coverage_lagrangian(problem, robot_ok, weights, elig, tasks, K,
+                                         [K.solve(c, frozenset(x)) for c, x in enumerate(known)])
+        starts.append(cov)
     search = _LabelSearch(problem, K, elig, tasks, robot_ok, min(starts, key=K.score_sets))
+    search.reduce_fleet(FLEET_COVERS)
+    for _ in range(RELOCATE_REPEAT):  # cheap moves on the chains of the exact solves, again while they help
+        if not (search.exchange() | search.relocate()):
+            break
     search.descend(budget)
     rng = np.random.default_rng(0)
     evals_cap = K.evals + 4 * budget  # memo hits cost no solve: cap the evaluations too, so this ends
@@ -490,6 +646,278 @@ class _LabelSearch:
         self.cls_of.update(changes)
         self.sols, self.score = trial, score
         return True
+
+    def relabel(self, changes: dict[int, int]) -> None:
+        """Give tasks new classes without solving (the fleet phase works on covers only)."""
+        for j, d in changes.items():
+            self.sets[self.cls_of[j]].discard(j)
+            self.sets[d].add(j)
+            self.cls_of[j] = d
+
+    def reduce_fleet(self, max_covers: int, window: int = FLEET_WINDOW) -> bool:
+        """Fleet-reducing moves on the class covers (cheap maximum matchings, no assignment solves): a task
+        whose removal frees a chain of its class moves to another class that absorbs it without a new
+        chain; if none does, a task of that class due close to it in time is ejected to a third class
+        that absorbs it (or back to the first one, keeping the freed chain). Then the classes are solved
+        exactly and the labels are kept only if the exact score improves. Returns whether it did."""
+        K, L = self.K, self.L
+        saved = self.snapshot()
+        cv = [K.cover(c, frozenset(self.sets[c])) for c in range(L)]
+        start = K.cover_solves
+        pos = {j: i for i, j in enumerate(self.by_time)}
+        changed, improved = False, True
+        while improved and K.cover_solves - start < max_covers:
+            improved = False
+            for j in self.by_time:
+                if K.cover_solves - start >= max_covers:
+                    break
+                c = self.cls_of[j]
+                minus = frozenset(self.sets[c]) - {j}
+                if K.cover(c, minus) >= cv[c]:
+                    continue  # j shares a chain in every minimum cover of its class: moving it frees nothing
+                move = None
+                for d in self.others(j, c):
+                    if K.cover(d, frozenset(self.sets[d] | {j})) <= cv[d]:
+                        move = {j: d}
+                        break
+                if move is None:
+                    i = pos[j]
+                    near = [m for m in self.by_time[max(0, i - window):i + window + 1] if m != j]
+                    for d in self.others(j, c):
+                        plus = frozenset(self.sets[d] | {j})
+                        for m in near:
+                            if self.cls_of[m] != d:
+                                continue
+                            for e in self.others(m, d):
+                                base = minus if e == c else frozenset(self.sets[e])
+                                want = cv[c] - 1 if e == c else cv[e]
+                                if K.cover(d, plus - {m}) <= cv[d] and K.cover(e, base | {m}) <= want:
+                                    move = {j: d, m: e}
+                                    break
+                            if move:
+                                break
+                        if move:
+                            break
+                if move:
+                    self.relabel(move)
+                    cv = [K.cover(c2, frozenset(self.sets[c2])) for c2 in range(L)]
+                    improved = changed = True
+        if not changed:
+            return False
+        self.sols = [K.solve(c, frozenset(self.sets[c])) for c in range(L)]
+        self.score = K.score(self.sols)
+        if self.score < saved[3]:
+            return True
+        self.restore(saved)
+        return False
+
+    def relocate(self, rounds: int = RELOCATE_ROUNDS) -> bool:
+        """Move single tasks between classes by cheapest insertion, priced from the matrices (no solve):
+        take task j out of its chain (its neighbours join up, or its robot is freed when j was alone),
+        put it where it costs least in another class's chains (before a chain's first task, between two
+        tasks, or after the last), if that lowers (robots, woken robots, distance). Each such move is a
+        feasible plan, so the exact class solves afterwards are at least as good; kept if they improve
+        the score. Dense subsequent matrices only. Returns whether the score improved."""
+        p, K, L = self.p, self.K, self.L
+        if any(sp.issparse(x) for x in p.subsequent) or not self.flexible:
+            return False
+        kappa, first, rest = p.kappa, p.first, p.is_rest()
+        ok = lambda v: np.isfinite(v) & (v < kappa)
+        saved = self.snapshot()
+        nxt = [dict(x.next_of) for x in self.sols]
+        prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
+        robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]  # chain head -> robot
+        in_chain = [set(x.first_of.values()) | set(x.next_of.values()) for x in self.sols]
+        changed = set()
+        for _ in range(rounds):
+            moved = False
+            for j in self.by_time:
+                c = self.cls_of[j]
+                if j not in in_chain[c]:
+                    continue  # rejected: the exact moves handle it
+                Sc = p.subsequent[c]
+                a, b = prv[c].get(j), nxt[c].get(j)
+                i = robot_of[c].get(j)
+                enter = float(Sc[a, j]) if a is not None else float(first[i, j])
+                if a is None and b is None:
+                    gain = (-1, -int(rest[i]), -enter)
+                else:
+                    if b is None:
+                        link = 0.0
+                    else:
+                        link = float(Sc[a, b]) if a is not None else float(first[i, b])
+                        if not ok(link):
+                            continue
+                    gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
+                best = None
+                for d in self.others(j, c):
+                    if not in_chain[d]:
+                        continue
+                    Sd = p.subsequent[d]
+                    opts = []
+                    ks = np.fromiter(nxt[d].keys(), dtype=np.int64, count=len(nxt[d]))
+                    if len(ks):
+                        vs = np.fromiter(nxt[d].values(), dtype=np.int64, count=len(ks))
+                        x, y = Sd[ks, j], Sd[j, vs]
+                        val = np.where(ok(x) & ok(y), x + y - Sd[ks, vs], np.inf)
+                        k = int(np.argmin(val))
+                        opts.append((float(val[k]), ("mid", int(ks[k]), int(vs[k]))))
+                    hs = np.fromiter(robot_of[d].keys(), dtype=np.int64, count=len(robot_of[d]))
+                    rs = np.fromiter(robot_of[d].values(), dtype=np.int64, count=len(hs))
+                    x, y = first[rs, j], Sd[j, hs]
+                    val = np.where(ok(x) & ok(y), x + y - first[rs, hs], np.inf)
+                    k = int(np.argmin(val))
+                    opts.append((float(val[k]), ("head", int(rs[k]), int(hs[k]))))
+                    tails = np.fromiter(in_chain[d] - nxt[d].keys(), dtype=np.int64)
+                    x = Sd[tails, j]
+                    val = np.where(ok(x), x, np.inf)
+                    k = int(np.argmin(val))
+                    opts.append((float(val[k]), ("tail", int(tails[k]), -1)))
+                    cost, where = min(opts, key=lambda o: o[0])
+                    if np.isfinite(cost) and (best is None or cost < best[0]):
+                        best = (cost, d, where)
+                if best is None:
+                    continue
+                delta = (gain[0], gain[1], gain[2] + best[0])
+                if not delta < (0, 0, -1e-9):
+                    continue
+                # apply: out of c ...
+                if a is not None:
+                    del nxt[c][a]
+                    del prv[c][j]
+                else:
+                    del robot_of[c][j]
+                if b is not None:
+                    del nxt[c][j]
+                    del prv[c][b]
+                    if a is not None:
+                        nxt[c][a], prv[c][b] = b, a
+                    else:
+                        robot_of[c][b] = i
+                in_chain[c].discard(j)
+                # ... into d
+                d, (kind, u, v) = best[1], best[2]
+                if kind == "mid":
+                    nxt[d][u], prv[d][j], nxt[d][j], prv[d][v] = j, u, v, j
+                elif kind == "head":
+                    del robot_of[d][v]
+                    robot_of[d][j] = u
+                    nxt[d][j], prv[d][v] = v, j
+                else:
+                    nxt[d][u], prv[d][j] = j, u
+                in_chain[d].add(j)
+                self.relabel({j: d})
+                changed |= {c, d}
+                moved = True
+            if not moved:
+                break
+        if not changed:
+            return False
+        for c in changed:
+            self.sols[c] = K.solve(c, frozenset(self.sets[c]))
+        self.score = K.score(self.sols)
+        if self.score < saved[3]:
+            return True
+        self.restore(saved)
+        return False
+
+    def exchange(self, rounds: int = EXCHANGE_ROUNDS) -> bool:
+        """Tail exchange between chains of different classes (2-opt* across classes), priced from the
+        matrices: chains A (class c, robot a) and B (class d, robot b) become A[:p] + B[q:] and
+        B[:q] + A[p:], every cut pair (p, q) at once; the moved tails take the other class, which must be
+        able to do them, with its own costs and feasibility. A chain left empty frees its robot, so this
+        also merges two chains into one. Best exchange per pair of chains if it lowers (robots, woken,
+        distance); then exact solves of the changed classes, kept if the score improves."""
+        p, K, L = self.p, self.K, self.L
+        if any(sp.issparse(x) for x in p.subsequent) or L < 2:
+            return False
+        kappa, first, rest, elig = p.kappa, p.first, p.is_rest(), self.elig
+        ok = lambda v: np.isfinite(v) & (v < kappa)
+        saved = self.snapshot()
+        chains = [[(i, _chain(x, h)) for i, h in x.first_of.items()] for x in self.sols]
+
+        def parts(i, X, own, other):
+            """Prefix costs in `own` (with robot i's first task) and suffix costs/feasibility in `other`."""
+            X = np.asarray(X, dtype=np.int64)
+            n = len(X)
+            arc_own = p.subsequent[own][X[:-1], X[1:]]
+            pre = np.zeros(n + 1)
+            pre[1:] = first[i, X[0]] + np.concatenate([[0.0], np.cumsum(arc_own)])
+            arc = p.subsequent[other][X[:-1], X[1:]]
+            good = ok(arc)
+            suf = np.zeros(n + 1)
+            suf[:n - 1] = np.cumsum(np.where(good, arc, 0.0)[::-1])[::-1]
+            bad = np.zeros(n + 1, dtype=bool)  # X[q:] not doable by `other`
+            bad_arc = np.concatenate([~good, [False, False]])
+            bad_task = np.concatenate([~elig[other, X], [False]])
+            bad[:] = np.logical_or.accumulate((bad_arc | bad_task)[::-1])[::-1]
+            return X, pre, suf, bad
+
+        changed = set()
+        for _ in range(rounds):
+            moved = False
+            for c in range(L):
+                for d in range(c + 1, L):
+                    for ai in range(len(chains[c])):
+                        for bi in range(len(chains[d])):
+                            a, A = chains[c][ai]
+                            b, B = chains[d][bi]
+                            A_, preA, sufA_d, badA = parts(a, A, c, d)
+                            B_, preB, sufB_c, badB = parts(b, B, d, c)
+                            nA, nB = len(A_), len(B_)
+                            # new A' = A[:p] + B[q:] in class c; B' = B[:q] + A[p:] in class d
+                            Sc, Sd = p.subsequent[c], p.subsequent[d]
+                            linkA = np.zeros((nA + 1, nB + 1))  # into B[q] after A[p-1] (or robot a)
+                            linkA[1:, :nB] = Sc[np.ix_(A_, B_)]
+                            linkA[0, :nB] = first[a, B_]
+                            linkB = np.zeros((nB + 1, nA + 1))
+                            linkB[1:, :nA] = Sd[np.ix_(B_, A_)]
+                            linkB[0, :nA] = first[b, A_]
+                            linkB = linkB.T  # [p, q]
+                            costA = preA[:, None] + np.where(ok(linkA), linkA, np.inf) + sufB_c[None, :]
+                            costA[:, nB] = preA  # nothing of B moves over
+                            costA[badB[None, :].repeat(nA + 1, 0)] = np.inf
+                            costA[:, nB] = preA
+                            costB = preB[None, :] + np.where(ok(linkB), linkB, np.inf) + sufA_d[:, None]
+                            costB[nA, :] = preB
+                            costB[badA[:, None].repeat(nB + 1, 1)] = np.inf
+                            costB[nA, :] = preB
+                            emptyA = np.zeros((nA + 1, nB + 1), dtype=bool)
+                            emptyA[0, nB] = True
+                            emptyB = np.zeros((nA + 1, nB + 1), dtype=bool)
+                            emptyB[nA, 0] = True
+                            costA[emptyA] = 0.0
+                            costB[emptyB] = 0.0
+                            d_rob = -(emptyA.astype(int) + emptyB.astype(int))
+                            d_wok = -(emptyA * int(rest[a]) + emptyB * int(rest[b]))
+                            d_dist = costA + costB - preA[nA] - preB[nB]
+                            key = d_rob * 1e15 + d_wok * 1e12 + d_dist
+                            key[nA, nB] = np.inf  # no change
+                            key[0, 0] = np.inf  # whole chains swap robots: not a change of labels
+                            k = int(np.argmin(key))
+                            pp, qq = divmod(k, nB + 1)
+                            if not key[pp, qq] < -1e-9:
+                                continue
+                            newA = A[:pp] + B[qq:]
+                            newB = B[:qq] + A[pp:]
+                            self.relabel({j: c for j in B[qq:]} | {j: d for j in A[pp:]})
+                            chains[c][ai] = (a, newA)
+                            chains[d][bi] = (b, newB)
+                            changed |= {c, d}
+                            moved = True
+                    chains[c] = [x for x in chains[c] if x[1]]
+                    chains[d] = [x for x in chains[d] if x[1]]
+            if not moved:
+                break
+        if not changed:
+            return False
+        for c in changed:
+            self.sols[c] = K.solve(c, frozenset(self.sets[c]))
+        self.score = K.score(self.sols)
+        if self.score < saved[3]:
+            return True
+        self.restore(saved)
+        return False
 
     def perturb(self, rng: np.random.Generator, n: int) -> None:
         picks = rng.choice(len(self.flexible), size=n, replace=False)
