@@ -34,6 +34,8 @@ from shared.verify import PlanRejected, verify
 
 METHODS = ("lexicographic", "dream", "milp")
 SPARSE_ABOVE = 1000  # tasks in one class solve above which candidate edges are pruned
+FLOW_LAGRANGE_MAX = 150
+SEARCH_WORK = 60000
 LAGRANGE_ITERS = 12  # subgradient iterations of the Lagrangian labelling
 LAGRANGE_MAX_TASKS = 1500  # above this, labels start from the packings only (the relaxation is dense)
 SEARCH_BUDGET = 400  # class solves the heterogeneous label search may spend
@@ -43,11 +45,12 @@ HORIZON_OVERLAP = 0  # tasks at the end of a window re-solved by the next one
 SWAP_WINDOW = 6  # swap partners tried per task, nearest in delivery time
 EXCHANGE_ROUNDS = 3  # passes of the tail exchange over all pairs of chains of different classes
 RELOCATE_REPEAT = 30  # relocations, each followed by exact solves of the changed classes
-RELOCATE_ROUNDS = 4  # passes of the cheap relocation over the flexible tasks
-COVER_ITERS = 20  # subgradient iterations of the coverage Lagrangian
+RELOCATE_ROUNDS = 2  # passes of the cheap relocation over the flexible tasks
+COVER_WORK = 4000  # coverage Lagrangian: iterations = this / tasks, clipped to 10..20 (each is one LSA per class)
+ILS_POLISH = 1  # cheap-move rounds after each perturbation
 COVER_CANDIDATES = 8  # labellings with the fewest chains that the coverage Lagrangian solves exactly
 FLEET_WINDOW = 8  # ejection partners tried per task in the fleet phase, each side in delivery time
-FLEET_COVERS = 3000  # maximum matchings the fleet phase may spend
+FLEET_COVERS = 400  # maximum matchings the fleet phase may spend
 CANDIDATES = 24  # cheapest feasible predecessors kept per task in a sparse solve
 
 
@@ -277,6 +280,7 @@ class _Classes:
         self.solves = 0  # LSA solves done
         self.evals = 0  # class solutions asked for (solves + memo hits)
         self._arcs: dict[int, sp.csr_array] = {}
+        self._dense_arcs: dict[int, np.ndarray] = {}
         self.cover_memo: dict[tuple[int, frozenset], int] = {}
         self.cover_solves = 0  # maximum matchings done
 
@@ -309,7 +313,13 @@ class _Classes:
                 # Latest tasks first: scipy's Hopcroft-Karp was up to 1000x slower on time-ascending
                 # order for these interval-like graphs (measured: 0.2 ms vs 240 ms at 300 tasks).
                 idx = np.fromiter(sorted(tasks, reverse=True), dtype=np.int64, count=len(tasks))
-                m = maximum_bipartite_matching(self.arcs(c)[idx][:, idx], perm_type="column")
+                dense = self._dense_arcs.get(c)
+                if len(idx) <= 80 and dense is None and not sp.issparse(self.p.subsequent[c]):
+                    dense = self._dense_arcs[c] = self.arcs(c).toarray().astype(bool)
+                if len(idx) <= 80 and dense is not None:  # small sets: a dense slice is 3x cheaper
+                    m = maximum_bipartite_matching(sp.csr_array(dense[np.ix_(idx, idx)]), perm_type="column")
+                else:
+                    m = maximum_bipartite_matching(self.arcs(c)[idx][:, idx], perm_type="column")
                 v = len(idx) - int((m >= 0).sum())
             self.cover_solves += 1
             self.cover_memo[key] = v
@@ -457,7 +467,7 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
 
 
 def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
-                         tasks: np.ndarray, K: "_Classes", known: list, iters: int = COVER_ITERS):
+                         tasks: np.ndarray, K: "_Classes", known: list, iters: int | None = None):
     """Labels and a lower bound from the Lagrangian relaxation of coverage (each flexible task done by
     exactly one class): with a price lam[t] per flexible task, the classes decouple, and each is one
     exact assignment over every task it can do, where leaving t out costs lam[t] (its self-assignment)
@@ -475,6 +485,7 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
     cls = K.cls
     L, T = len(problem.classes), np.asarray(tasks, dtype=np.int64)
     M = len(T)
+    iters = int(np.clip(COVER_WORK // max(M, 1), 10, 20)) if iters is None else iters
     E = elig[:, T]
     flex = E.sum(axis=0) > 1
     blocks, col_max = [], np.zeros(M)
@@ -575,24 +586,23 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
             ClassSolution({}, {}, [], 0.0) for _ in range(L - 1)], K.solves
     elig = _eligible(problem, robot_ok)
     starts = _packings(problem, elig, tasks, robot_ok)
-    if len(tasks) <= LAGRANGE_MAX_TASKS:
+    if len(tasks) <= FLOW_LAGRANGE_MAX:
         lag, _ = _lagrangian_sets(problem, robot_ok, weights, elig, tasks, K)
         starts.append(lag)
-        known = min(starts, key=K.score_sets)
-        cov, _, _ = _coverage_lagrangian(problem, robot_ok, weights, elig, tasks, K,
-                                         [K.solve(c, frozenset(x)) for c, x in enumerate(known)])
-        starts.append(cov)
+    if len(tasks) <= LAGRANGE_MAX_TASKS:
+        known = [K.solve(c, frozenset(x)) for c, x in enumerate(min(starts, key=K.score_sets))]
+        starts.append(_coverage_lagrangian(problem, robot_ok, weights, elig, tasks, K, known)[0])
     search = _LabelSearch(problem, K, elig, tasks, robot_ok, min(starts, key=K.score_sets))
     search.reduce_fleet(FLEET_COVERS)
-    for _ in range(RELOCATE_REPEAT):  # cheap moves on the chains of the exact solves, again while they help
-        if not (search.exchange() | search.relocate()):
-            break
+    search.polish()
+    budget = min(budget, max(100, SEARCH_WORK // len(tasks)))
     search.descend(budget)
     rng = np.random.default_rng(0)
     evals_cap = K.evals + 4 * budget  # memo hits cost no solve: cap the evaluations too, so this ends
     while K.solves < budget and K.evals < evals_cap and search.flexible:
         saved = search.snapshot()
         search.perturb(rng, min(len(search.flexible), 2 + int(rng.integers(3))))
+        search.polish(ILS_POLISH)
         search.descend(budget)
         if not search.score < saved[3]:
             search.restore(saved)
@@ -751,29 +761,7 @@ class _LabelSearch:
                     gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
                 best = None
                 for d in self.others(j, c):
-                    if not in_chain[d]:
-                        continue
-                    Sd = p.subsequent[d]
-                    opts = []
-                    ks = np.fromiter(nxt[d].keys(), dtype=np.int64, count=len(nxt[d]))
-                    if len(ks):
-                        vs = np.fromiter(nxt[d].values(), dtype=np.int64, count=len(ks))
-                        x, y = Sd[ks, j], Sd[j, vs]
-                        val = np.where(ok(x) & ok(y), x + y - Sd[ks, vs], np.inf)
-                        k = int(np.argmin(val))
-                        opts.append((float(val[k]), ("mid", int(ks[k]), int(vs[k]))))
-                    hs = np.fromiter(robot_of[d].keys(), dtype=np.int64, count=len(robot_of[d]))
-                    rs = np.fromiter(robot_of[d].values(), dtype=np.int64, count=len(hs))
-                    x, y = first[rs, j], Sd[j, hs]
-                    val = np.where(ok(x) & ok(y), x + y - first[rs, hs], np.inf)
-                    k = int(np.argmin(val))
-                    opts.append((float(val[k]), ("head", int(rs[k]), int(hs[k]))))
-                    tails = np.fromiter(in_chain[d] - nxt[d].keys(), dtype=np.int64)
-                    x = Sd[tails, j]
-                    val = np.where(ok(x), x, np.inf)
-                    k = int(np.argmin(val))
-                    opts.append((float(val[k]), ("tail", int(tails[k]), -1)))
-                    cost, where = min(opts, key=lambda o: o[0])
+                    cost, where = _cheapest_insertion(p, d, j, nxt[d], robot_of[d], in_chain[d])
                     if np.isfinite(cost) and (best is None or cost < best[0]):
                         best = (cost, d, where)
                 if best is None:
@@ -862,6 +850,8 @@ class _LabelSearch:
                         for bi in range(len(chains[d])):
                             a, A = chains[c][ai]
                             b, B = chains[d][bi]
+                            if not A or not B:
+                                continue  # emptied by an earlier exchange: its robot is free
                             A_, preA, sufA_d, badA = parts(a, A, c, d)
                             B_, preB, sufB_c, badB = parts(b, B, d, c)
                             nA, nB = len(A_), len(B_)
@@ -919,6 +909,62 @@ class _LabelSearch:
         self.restore(saved)
         return False
 
+    def covers_drop(self, changes: dict[int, int]) -> bool:
+        """Whether relabelling `changes` lowers the sum of class covers (a lower bound on robots); always
+        True while tasks are rejected, where covers do not tell what a move is worth."""
+        if _rejected_set(self.sols):
+            return True
+        new = {}
+        for j, d in changes.items():
+            for c in (self.cls_of[j], d):
+                new.setdefault(c, set(self.sets[c]))
+            new[self.cls_of[j]].discard(j)
+            new[d].add(j)
+        K = self.K
+        return sum(K.cover(c, frozenset(ts)) for c, ts in new.items()) < sum(
+            K.cover(c, frozenset(self.sets[c])) for c in new)
+
+    def priced_moves(self) -> list[tuple[tuple, int, int]]:
+        """Every single move (task j to class d) of a task in a chain, with its estimated change of
+        (robots, woken, distance) by removal and cheapest insertion (an upper bound on what the exact
+        solves give), best first."""
+        p, first, rest = self.p, self.p.first, self.p.is_rest()
+        ok = lambda v: np.isfinite(v) & (v < p.kappa)
+        nxt = [x.next_of for x in self.sols]
+        prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
+        robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]
+        in_chain = [set(x.first_of.values()) | set(x.next_of.values()) for x in self.sols]
+        out = []
+        for j in self.by_time:
+            c = self.cls_of[j]
+            if j not in in_chain[c]:
+                continue
+            Sc = p.subsequent[c]
+            a, b, i = prv[c].get(j), nxt[c].get(j), robot_of[c].get(j)
+            enter = float(Sc[a, j]) if a is not None else float(first[i, j])
+            if a is None and b is None:
+                gain = (-1, -int(rest[i]), -enter)
+            else:
+                link = 0.0 if b is None else float(Sc[a, b]) if a is not None else float(first[i, b])
+                if not ok(link):
+                    continue
+                gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
+            for d in self.others(j, c):
+                cost, _ = _cheapest_insertion(p, d, j, nxt[d], robot_of[d], in_chain[d])
+                est = (gain[0], gain[1], gain[2] + cost) if np.isfinite(cost) else (gain[0] + 1, gain[1], gain[2])
+                out.append((est, j, d))
+        out.sort(key=lambda m: (m[0], m[1], m[2]))
+        return out
+
+    def polish(self, repeat: int = RELOCATE_REPEAT) -> bool:
+        """Tail exchanges and relocations on the chains of the exact solves, again while they help."""
+        improved = False
+        for _ in range(repeat):
+            if not (self.exchange() | self.relocate()):
+                break
+            improved = True
+        return improved
+
     def perturb(self, rng: np.random.Generator, n: int) -> None:
         picks = rng.choice(len(self.flexible), size=n, replace=False)
         changes = {}
@@ -942,14 +988,26 @@ class _LabelSearch:
                     if self.cls_of.get(head) != c:
                         continue
                     chain = [j for j in _chain(self.sols[c], head) if self.others(j, c)]
-                    improved |= self.assign({j: min(self.others(j, c), key=lambda d: _entry_cost(
-                        p, d, j, self.sets[d], self.robot_ok, K.cls)) for j in chain})
-            # 2. Single tasks (rejected ones first), to every other class that can do them.
+                    move = {j: min(self.others(j, c), key=lambda d: _entry_cost(
+                        p, d, j, self.sets[d], self.robot_ok, K.cls)) for j in chain}
+                    if not self.covers_drop(move):
+                        continue  # the class covers say no robot is saved: not worth three solves
+                    improved |= self.assign(move)
+            # 2. Single tasks: rejected ones first, to every other class that can do them; then the
+            #    others in the order of their priced change (removal + cheapest insertion), skipping
+            #    moves priced to need a new robot while nothing is rejected.
             rejected = _rejected_set(self.sols)
-            for j in sorted(self.flexible, key=lambda j: (j not in rejected, j)):
+            for j in sorted(j for j in self.flexible if j in rejected):
                 if K.solves >= budget:
                     break
                 if any(self.assign({j: d}) for d in self.others(j, self.cls_of[j])):
+                    improved = True
+            for est, j, d in self.priced_moves():
+                if K.solves >= budget:
+                    break
+                if est[0] > 0 and not _rejected_set(self.sols):
+                    break
+                if self.cls_of[j] != d and self.assign({j: d}):
                     improved = True
             if improved:
                 continue
@@ -968,6 +1026,35 @@ class _LabelSearch:
                            for e in range(L)):
                         improved = True
                         break
+
+
+def _cheapest_insertion(p: Problem, d: int, j: int, nxt: dict, robot_of: dict, in_chain: set):
+    """Cheapest place for task j in class d's chains (next-task map `nxt`, chain head -> robot
+    `robot_of`): before a chain's first task, between two tasks, or after the last; (cost, where)."""
+    if not in_chain:
+        return np.inf, None
+    kappa, first, Sd = p.kappa, p.first, p.subsequent[d]
+    ok = lambda v: np.isfinite(v) & (v < kappa)
+    opts = []
+    ks = np.fromiter(nxt.keys(), dtype=np.int64, count=len(nxt))
+    if len(ks):
+        vs = np.fromiter(nxt.values(), dtype=np.int64, count=len(ks))
+        x, y = Sd[ks, j], Sd[j, vs]
+        val = np.where(ok(x) & ok(y), x + y - Sd[ks, vs], np.inf)
+        k = int(np.argmin(val))
+        opts.append((float(val[k]), ("mid", int(ks[k]), int(vs[k]))))
+    hs = np.fromiter(robot_of.keys(), dtype=np.int64, count=len(robot_of))
+    rs = np.fromiter(robot_of.values(), dtype=np.int64, count=len(hs))
+    x, y = first[rs, j], Sd[j, hs]
+    val = np.where(ok(x) & ok(y), x + y - first[rs, hs], np.inf)
+    k = int(np.argmin(val))
+    opts.append((float(val[k]), ("head", int(rs[k]), int(hs[k]))))
+    tails = np.fromiter(in_chain - nxt.keys(), dtype=np.int64)
+    x = Sd[tails, j]
+    val = np.where(ok(x), x, np.inf)
+    k = int(np.argmin(val))
+    opts.append((float(val[k]), ("tail", int(tails[k]), -1)))
+    return min(opts, key=lambda o: o[0])
 
 
 def _entry(sub, k: int, j: int) -> float:
