@@ -12,9 +12,17 @@ Methods
 Heterogeneous fleets. The paper's literal rows, one subsequent row per (class, task) in one assignment,
 let a class-B row follow a task that a class-A robot executes, which orphans tasks
 (`literal_orphans` measures it). Here every chain is built inside one class: tasks are labelled with a
-class, each class is solved exactly on its own tasks, and labels are improved by moving tasks and whole
-chains between classes while the lexicographic objective improves. Labels start from the literal
-relaxation (the class of each task's predecessor row), which is a lower bound and usually close.
+class, each class is solved exactly on its own tasks (one assignment), and the labels are searched:
+- starts: simple packings, the flow-Lagrangian labels (small instances) and the coverage Lagrangian
+  (`_coverage_lagrangian`: a price per flexible task decouples the classes into exact assignments;
+  labels recovered by class priority orders and ranked by class covers, i.e. minimum path covers
+  from maximum matchings, ~20x cheaper than an assignment); it also gives a lower bound
+  (`coverage_bound`);
+- cheap moves priced from the matrices and confirmed by exact class solves: fleet-reducing moves and
+  ejections on the covers, relocation by cheapest insertion, and tail exchanges between chains of
+  different classes (2-opt* across classes, which also merges two chains);
+- an exact descent (moves ranked by their priced change) and a seeded iterated local search, within
+  a budget of class solves, so the plan is deterministic.
 """
 
 from __future__ import annotations
@@ -34,8 +42,8 @@ from shared.verify import PlanRejected, verify
 
 METHODS = ("lexicographic", "dream", "milp")
 SPARSE_ABOVE = 1000  # tasks in one class solve above which candidate edges are pruned
-FLOW_LAGRANGE_MAX = 150
-SEARCH_WORK = 60000
+FLOW_LAGRANGE_MAX = 150  # the flow-Lagrangian start up to this many tasks (its LSA has L*M rows)
+SEARCH_WORK = 60000  # the search budget is min(budget, max(100, SEARCH_WORK / tasks)) class solves
 LAGRANGE_ITERS = 12  # subgradient iterations of the Lagrangian labelling
 LAGRANGE_MAX_TASKS = 1500  # above this, labels start from the packings only (the relaxation is dense)
 SEARCH_BUDGET = 400  # class solves the heterogeneous label search may spend
@@ -467,7 +475,8 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
 
 
 def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
-                         tasks: np.ndarray, K: "_Classes", known: list, iters: int | None = None):
+                         tasks: np.ndarray, K: "_Classes", known: list, iters: int | None = None,
+                         stall: int | None = None):
     """Labels and a lower bound from the Lagrangian relaxation of coverage (each flexible task done by
     exactly one class): with a price lam[t] per flexible task, the classes decouple, and each is one
     exact assignment over every task it can do, where leaving t out costs lam[t] (its self-assignment)
@@ -514,7 +523,7 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
     lam = np.where(flex, min(reject, bound * max(1.0, ub / bound) / max(M, 1)), 0.0)
     orders = list(__import__("itertools").permutations(range(L))) if L <= 4 else [
         tuple(np.roll(np.arange(L), k)) for k in range(L)]
-    best_lb, best_sets, best_cover = -np.inf, None, None
+    best_lb, best_sets, best_cover, since = -np.inf, None, None, 0
     direction = np.zeros(M)
     theta = 1.0
     for _ in range(iters):
@@ -528,8 +537,11 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
             took = r != R + cc
             z[c, cols[cc[took]]] = True
         lb = value - float((lam * (n_able - 1))[flex].sum())
-        best_lb = max(best_lb, lb)
-        for order in orders:
+        if lb > best_lb + 1e-9:
+            best_lb, since = lb, 0
+        else:
+            since = since + 1 if best_lb > -np.inf else 0
+        for order in (orders if stall is None else ()):  # the bound alone needs no labels
             lab = np.full(M, -1)
             for c in order[::-1]:
                 lab[z[c]] = c
@@ -547,26 +559,29 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
         if not (g != 0).any() or norm == 0:
             break  # every flexible task covered exactly once: the relaxation's labels are optimal
         lam = np.clip(lam + theta * max(ub - lb, 1e-3 * bound) / norm * direction, 0.0, reject)
-        theta *= 0.95
+        if stall is None:
+            theta *= 0.95
+        elif since >= stall:  # for the bound: halve the step only when the bound stops rising
+            theta, since = theta / 2, 0
+    if best_sets is None:
+        return None, best_lb, bound
     best = min(best_sets, key=K.score_sets)  # ties in cover: the exact solves decide (distance)
     return [set(x) for x in best], best_lb, bound
 
 
-def coverage_bound(problem: Problem, iters: int = 60) -> tuple[float, float]:
+def coverage_bound(problem: Problem, iters: int = 100) -> tuple[float, float]:
     """A lower bound on the lexicographic plan (all usable robots, activation weights as `solve`'s):
-    (bound on robot weights * unit + distance, the unit). With all robots active, the optimum uses at
-    least ceil(bound / unit - 1) robots, and at r robots at least bound - r * unit of distance."""
+    (a bound on robot weights * unit + distance, the unit). With all robots active the optimum uses
+    more than bound / unit - 1 robots, and at r robots at least bound - r * unit of distance. The
+    coverage Lagrangian with `iters` steps aimed at `solve`'s own plan, halved when it stalls."""
     N = len(problem.robots)
     usable = np.array([r.mode != Mode.FAILED for r in problem.robots], dtype=bool)
-    rest = problem.is_rest()
-    weights = np.where(rest, 1.0 + 1.0 / (N + 1), 1.0)
-    fv = _valid(problem.first, problem.kappa) & usable[:, None]
-    tasks = np.nonzero(fv.any(axis=0))[0]
+    weights = np.where(problem.is_rest(), 1.0 + 1.0 / (N + 1), 1.0)
+    tasks = np.nonzero((_valid(problem.first, problem.kappa) & usable[:, None]).any(axis=0))[0]
+    known, _ = _solve_consistent(problem, usable, weights, tasks, CANDIDATES, SEARCH_BUDGET)
     K = _Classes(problem, usable, weights, None)
-    elig = _eligible(problem, usable)
-    start = min(_packings(problem, elig, tasks, usable), key=K.score_sets)
-    sols = [K.solve(c, frozenset(x)) for c, x in enumerate(start)]
-    _, lb, unit = _coverage_lagrangian(problem, usable, weights, elig, tasks, K, sols, iters)
+    _, lb, unit = _coverage_lagrangian(problem, usable, weights, _eligible(problem, usable), tasks, K,
+                                       known, iters, stall=3)
     return lb, unit
 
 

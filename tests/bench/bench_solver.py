@@ -19,7 +19,7 @@ import time
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from coordinator.solver import HORIZON_ABOVE, HORIZON_BLOCK, literal_orphans, solve
+from coordinator.solver import HORIZON_ABOVE, HORIZON_BLOCK, coverage_bound, literal_orphans, solve
 from shared.costs import DENSE_LIMIT, build_problem
 from shared.generate import heterogeneous, random_tasks
 from shared.maps import OccupancyMap
@@ -101,22 +101,36 @@ def table_scaling(sizes, dense_max: int, log) -> list[str]:
 
 
 def table_heterogeneous(sizes, seeds, log) -> list[str]:
-    lines = ["| tasks | seed | robots | jitfleet (ms) | MILP (ms) | speed-up | robots jitfleet / MILP | rejected jitfleet / MILP | distance gap | literal rows: orphaned tasks |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    """`seeds` maps a size to its seeds. jitfleet's time is the median of three solves (the plan is
+    deterministic); the MILP runs once, in this run. The bound is the coverage Lagrangian's
+    (`coverage_bound`, 100 subgradient steps): robots > bound - 1 (a plan's distance is below one
+    robot unit), so at least floor(bound)."""
+    top, verdict = max(sizes), []
+    lines = ["| tasks | seed | robots | jitfleet (ms) | MILP (ms) | speed-up | robots jitfleet / MILP | rejected jitfleet / MILP | distance gap | coverage Lagrangian: robots >= (bound) | literal rows: orphaned tasks |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for M in sizes:
-        for seed in seeds:
+        for seed in seeds[M]:
             n_robots = max(6, M // 3)
             log(f"  three classes, {M} tasks, seed {seed} ...")
             robots, tasks = heterogeneous(M, n_robots, seed, rate=0.25)
             problem = build_problem(robots, tasks, 0.0)
             fast = solve(problem)
+            ms = statistics.median([fast.solve_ms] + [solve(problem, check=False).solve_ms for _ in range(2)])
             exact = solve(problem, "milp", time_limit=MILP_LIMIT_S)
+            lb, unit = coverage_bound(problem)
             same = fast.robots_used == exact.robots_used and len(fast.rejected) == len(exact.rejected)
             gap = f"{(fast.total_distance / exact.total_distance - 1) * 100:+.2f} %" if same else "(fleet differs)"
-            lines.append(f"| {M} | {seed} | {n_robots} | {fast.solve_ms:.1f} | {exact.solve_ms:.0f} | "
-                         f"{exact.solve_ms / fast.solve_ms:.0f}x | {fast.robots_used} / {exact.robots_used} | "
-                         f"{len(fast.rejected)} / {len(exact.rejected)} | {gap} | {literal_orphans(problem)} |"
+            lines.append(f"| {M} | {seed} | {n_robots} | {ms:.1f} | {exact.solve_ms:.0f} | "
+                         f"{exact.solve_ms / ms:.0f}x | {fast.robots_used} / {exact.robots_used} | "
+                         f"{len(fast.rejected)} / {len(exact.rejected)} | {gap} | >= {int(np.floor(lb / unit + 1e-9))} ({lb / unit:.2f}) | {literal_orphans(problem)} |"
                          + ("" if exact.notes == ["MILP optimal"] else " MILP hit its time limit |"))
+            if M == top:
+                verdict.append((seed, same, same and fast.total_distance <= exact.total_distance * 1.01,
+                                exact.solve_ms / ms >= 100))
+    if verdict:
+        says = lambda k: ", ".join(f"seed {v[0]}: {'met' if v[k] else 'missed'}" for v in verdict)
+        lines += ["", f"Targets at {top} tasks: same fleet and rejections as the MILP: {says(1)}; "
+                      f"distance <= 1 % above it: {says(2)}; >= 100x faster: {says(3)}."]
     return lines
 
 
@@ -201,9 +215,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     log = lambda m: print(m, file=sys.stderr, flush=True)
     if args.quick:
-        sizes, dense_max, het, seeds = [10, 100, 500, 3500], 500, [50], [0]
+        sizes, dense_max, het, seeds = [10, 100, 500, 3500], 500, [50], {50: [0]}
     else:
-        sizes, dense_max, het, seeds = [10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000], 2000, [50, 100, 200, 400], [0, 1]
+        sizes, dense_max, het = [10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000], 2000, [50, 100, 200, 400]
+        seeds = {50: [0, 1], 100: [0, 1], 200: [0, 1, 2, 3], 400: [0, 1, 2, 3]}
     out = ["## Planning core (`python -m tests.bench.bench_solver`)", "",
            "### One robot class: jitfleet beside dense scipy on the same instance", "",
            "60 identical robots (1 m/s) on a 40 m x 25 m plane, Poisson deliveries at 0.5 per s, each due "

@@ -91,14 +91,16 @@ def test_heterogeneous_plans_never_orphan_and_stay_near_the_milp(seed, n_tasks, 
     assert solve(problem).chains == plan.chains  # deterministic
     exact = solve(problem, "milp")
     assert len(plan.rejected) >= len(exact.rejected)  # the MILP is the optimum: a broken one shows here
-    # The gap measured over random instances (tests/bench/README.md, "gap distribution": at the same
-    # fleet median 0 %, p99 below 4 %, worst 5.3 % in 200 instances): at most two extra rejections when
-    # the fleet is saturated, otherwise one; at most one extra robot; at most 8 % more distance.
+    # The gap measured over 300 draws of this test's distribution: 1 extra rejection, no extra robot
+    # at equal rejections, and at the same fleet distance median 0 %, p90 1.2 %, p99 3.7 %, worst
+    # 6.0 % (tests/bench/README.md, "gap distribution", for the bench's own sample): at most two extra
+    # rejections when the fleet is saturated, otherwise one; at most one extra robot; at most 7 % more
+    # distance.
     assert len(plan.rejected) <= len(exact.rejected) + (2 if n_robots < n_tasks / 4 else 1)
     if len(plan.rejected) == len(exact.rejected):
         assert exact.robots_used <= plan.robots_used <= exact.robots_used + 1
     if not plan.rejected and not exact.rejected and plan.robots_used == exact.robots_used:
-        assert exact.total_distance - 1e-6 <= plan.total_distance <= exact.total_distance * 1.08 + 1e-6
+        assert exact.total_distance - 1e-6 <= plan.total_distance <= exact.total_distance * 1.07 + 1e-6
 
 
 def test_the_papers_literal_rows_orphan_tasks_and_ours_do_not():
@@ -227,3 +229,32 @@ def test_plan_on_a_map_instance(tmp_path, capsys):
     f.write_text(json.dumps(inst))
     assert main([str(f)]) == 2
     assert "inside an obstacle" in capsys.readouterr().err
+
+
+@SETTINGS
+@given(tasks_strategy(max_tasks=20), st.floats(0.5, 2.0))
+def test_class_cover_is_the_minimum_path_cover(raw, speed):
+    from coordinator.solver import _Classes
+
+    tasks = make_tasks(raw)
+    robots = [Robot(f"R{i}", (10.0, 10.0), speed) for i in range(len(tasks))]
+    problem = build_problem(robots, tasks, 0.0)
+    K = _Classes(problem, np.ones(len(robots), dtype=bool), np.ones(len(robots)), None)
+    for served in (range(len(tasks)), range(0, len(tasks), 2)):
+        served = list(served)
+        assert K.cover(0, frozenset(served)) == min_path_cover(problem, served)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_coverage_bound_is_below_the_milp_optimum(seed):
+    from coordinator.solver import coverage_bound
+
+    robots, tasks = heterogeneous(24, 16, seed, rate=0.3)
+    problem = build_problem(robots, tasks, 0.0)
+    exact = solve(problem, "milp")
+    # no task rejected for want of robots (ones nobody can reach in time are outside both)
+    assert all(r.code is not RejectCode.FLEET_BUSY for r in exact.rejected) and not problem.is_rest().any()
+    lb, unit = coverage_bound(problem)
+    assert lb <= exact.robots_used * unit + exact.total_distance + 1e-6 * unit
+    assert int(np.floor(lb / unit + 1e-9)) <= exact.robots_used
+    assert lb > (exact.robots_used - 2) * unit  # not vacuous: within two robots of the optimum
