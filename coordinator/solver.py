@@ -57,6 +57,7 @@ RELOCATE_ROUNDS = 2  # passes of the cheap relocation over the flexible tasks
 COVER_WORK = 4000  # coverage Lagrangian: iterations = this / tasks, clipped to 10..20 (each is one LSA per class)
 ILS_POLISH = 1  # cheap-move rounds after each perturbation
 COVER_CANDIDATES = 8  # labellings with the fewest chains that the coverage Lagrangian solves exactly
+COVER_SCREEN_MIN = 100  # flexible tasks above which chain dissolves are screened by covers (below, a solve is cheaper)
 FLEET_WINDOW = 8  # ejection partners tried per task in the fleet phase, each side in delivery time
 FLEET_COVERS = 400  # maximum matchings the fleet phase may spend
 CANDIDATES = 24  # cheapest feasible predecessors kept per task in a sparse solve
@@ -1005,7 +1006,7 @@ class _LabelSearch:
                     chain = [j for j in _chain(self.sols[c], head) if self.others(j, c)]
                     move = {j: min(self.others(j, c), key=lambda d: _entry_cost(
                         p, d, j, self.sets[d], self.robot_ok, K.cls)) for j in chain}
-                    if not self.covers_drop(move):
+                    if len(self.flexible) > COVER_SCREEN_MIN and not self.covers_drop(move):
                         continue  # the class covers say no robot is saved: not worth three solves
                     improved |= self.assign(move)
             # 2. Single tasks: rejected ones first, to every other class that can do them; then the
