@@ -238,10 +238,19 @@ class GridPaths:
             return None
         if sa == sb:
             return [tuple(a), tuple(b)]
-        f = self.field_of_node(sb)
-        if not np.isfinite(f[sa]):
-            return None
-        cells = self._descend(f, sa, sb)
+        # Descend whichever endpoint's field is cached (the graph is undirected): a robot that starts a
+        # move usually has its own pose's field from costing its rows, and a new goal's would cost a search.
+        key = (self.map.name, self.map.version, round(self.radius, 6))
+        if key + (sb,) not in self.cache and key + (sa,) in self.cache:
+            f = self.field_of_node(sa)
+            if not np.isfinite(f[sb]):
+                return None
+            cells = self._descend(f, sb, sa)[::-1]
+        else:
+            f = self.field_of_node(sb)
+            if not np.isfinite(f[sa]):
+                return None
+            cells = self._descend(f, sa, sb)
         W = self.node.shape[1]
         pts = [tuple(a)]
         for n in cells[1:-1]:
