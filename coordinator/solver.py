@@ -664,6 +664,17 @@ class _LabelSearch:
     def restore(self, saved) -> None:
         self.sets, self.cls_of, self.sols, self.score = saved[0], saved[1], saved[2], saved[3]
 
+    def commit_if_better(self, classes, saved) -> bool:
+        """Solve `classes` exactly on the current labels; keep them if the score beats the snapshot
+        `saved`, else restore it. Returns whether they were kept."""
+        for c in classes:
+            self.sols[c] = self.K.solve(c, frozenset(self.sets[c]))
+        self.score = self.K.score(self.sols)
+        if self.score < saved[3]:
+            return True
+        self.restore(saved)
+        return False
+
     def others(self, j: int, c: int) -> list[int]:
         return [int(d) for d in np.nonzero(self.elig[:, j])[0] if d != c]
 
@@ -746,14 +757,7 @@ class _LabelSearch:
                     self.relabel(move)
                     cv = [K.cover(c2, frozenset(self.sets[c2])) for c2 in range(L)]
                     improved = changed = True
-        if not changed:
-            return False
-        self.sols = [K.solve(c, frozenset(self.sets[c])) for c in range(L)]
-        self.score = K.score(self.sols)
-        if self.score < saved[3]:
-            return True
-        self.restore(saved)
-        return False
+        return changed and self.commit_if_better(range(L), saved)
 
     def relocate(self, rounds: int = RELOCATE_ROUNDS) -> bool:
         """Move single tasks between classes by cheapest insertion, priced from the matrices (no solve):
@@ -833,15 +837,7 @@ class _LabelSearch:
                 moved = True
             if not moved:
                 break
-        if not changed:
-            return False
-        for c in changed:
-            self.sols[c] = K.solve(c, frozenset(self.sets[c]))
-        self.score = K.score(self.sols)
-        if self.score < saved[3]:
-            return True
-        self.restore(saved)
-        return False
+        return bool(changed) and self.commit_if_better(changed, saved)
 
     def exchange(self, rounds: int = EXCHANGE_ROUNDS) -> bool:
         """Tail exchange between chains of different classes (2-opt* across classes), priced from the
@@ -933,15 +929,7 @@ class _LabelSearch:
                     chains[d] = [x for x in chains[d] if x[1]]
             if not moved:
                 break
-        if not changed:
-            return False
-        for c in changed:
-            self.sols[c] = K.solve(c, frozenset(self.sets[c]))
-        self.score = K.score(self.sols)
-        if self.score < saved[3]:
-            return True
-        self.restore(saved)
-        return False
+        return bool(changed) and self.commit_if_better(changed, saved)
 
     def covers_drop(self, changes: dict[int, int]) -> bool:
         """Whether relabelling `changes` lowers the sum of class covers (a lower bound on robots); always
