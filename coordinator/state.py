@@ -971,7 +971,11 @@ class CoordinatorState:
                    f"{plan.robots_used} robot(s), {n_rej} rejected{more}, missing {missing or 'none'}",
                    plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing, deferred=deferred,
                    solve_ms=round(plan.solve_ms, 3), rows_ms=round(result.rows_ms, 3))
-        committed = {rid: rr.committed for rid, rr in self.robots.items() if rr.committed}
+        committed = {}  # what the ledger holds committed, and to whom: the winner of a raced start
+        for rid, rr in self.robots.items():
+            rec = self.tasks.get(rr.committed) if rr.committed else None
+            if rec is not None and rec.state in COMMITTED and rec.robot == rid:
+                committed[rid] = rec.task.id
         return Assignment(rnd.plan_id, rnd.request.t_ref, first, nxt, msgs,
                           [r for r in plan.activated if r in first], sorted(rest), missing, committed)
 
