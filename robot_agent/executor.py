@@ -206,9 +206,11 @@ class Executor:
             self._go_rest()
 
     def go_rest(self) -> None:
-        """Told to rest with nothing to do (an assignment's rest list, or rest mode at start)."""
+        """Told to rest with nothing to do (an assignment's rest list, or rest mode at start). A robot
+        already resting or on its way stays as it is: every plan repeats the rest list, and re-arriving
+        made each resting robot report `resting` once per plan (a report storm at 20 plans a second)."""
         self._want_rest = True
-        if self.committed is None and not self.queue:
+        if self.committed is None and not self.queue and self.phase not in (Phase.RESTING, Phase.TO_REST):
             self._go_rest()
 
     # --- the control step ------------------------------------------------------------------------

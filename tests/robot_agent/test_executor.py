@@ -182,6 +182,24 @@ def test_a_raced_task_already_loaded_is_kept(omap):
     assert ex.committed == A and [e.kind for e in ex.drain()] == ["conflict"]
 
 
+def test_a_resting_robot_told_to_rest_again_reports_nothing(omap):
+    ex, body = make(omap, pose=CHARGER, rest=True)
+    ex.go_rest()
+    assert ex.phase == Phase.RESTING and [e.kind for e in ex.drain()] == ["resting"]
+    for pid in range(1, 4):  # every plan names it in its rest list again
+        assert ex.apply(pid, [], rest=True)
+        ex.go_rest()
+    assert ex.phase == Phase.RESTING and ex.drain() == []
+    # on its way to the charger: the same, and it still arrives
+    ex, body = make(omap, pose=(10.0, 3.0))
+    ex.go_rest()
+    assert ex.phase == Phase.TO_REST
+    ex.apply(1, [], rest=True)
+    ex.go_rest()
+    t, evs = run(ex, body, 0.0, 60.0, until=lambda ex, ev: ex.phase == Phase.RESTING)
+    assert ex.phase == Phase.RESTING and [e.kind for e in evs].count("resting") == 1
+
+
 def test_old_and_repeated_plans_are_ignored(omap):
     ex, body = make(omap)
     A = task("a", (10.0, 3.0), (4.0, 8.0), 40.0)
