@@ -883,6 +883,7 @@ class CoordinatorState:
         rej = {r.task: r for r in plan.rejected}
         robot_of = plan.robot_of()
         deferred: list[str] = []
+        retry = False  # some accepted task could not be decided because agents were missing
         for t in rnd.tasks:
             planned = {k: round(getattr(times[t.id], k), 3) for k in ("arrive_pickup", "arrive_delivery",
                                                                      "deliver", "free")} if t.id in times else {}
@@ -920,21 +921,23 @@ class CoordinatorState:
             else:
                 r = rej.get(t.id)
                 reason = r.reason if r else "no plan could include it"
-                if not problem.robots:  # no robot at all (e.g. just after a restart): wait for one
-                    self._set(rec, TaskState.ACCEPTED, robot=None, planned={}, reason="waiting for a robot")
-                elif missing and (self._retries < self.retry_limit or
+                if missing and (self._retries < self.retry_limit or
                                   any(self._may_serve(rid, t) for rid in missing)):
-                    # Maybe only because agents were missing: keep it accepted. Retried at once a few
-                    # times; after that the next trigger replans it, and check_overdue ends it if no plan
-                    # ever can. An accepted task is never failed just because its robots answered late.
+                    # Maybe only because agents were missing (late, or their rows were for another map
+                    # version; even all of them): keep it accepted. Retried at once a few times; after
+                    # that the next trigger replans it, and check_overdue ends it if no plan ever can.
+                    # An accepted task is never failed just because its robots answered late.
                     self._set(rec, TaskState.ACCEPTED, robot=None, planned={})
-                    if self._retries < self.retry_limit:
-                        self._retries += 1
-                        self._trigger(Trigger.RETRY)
+                    retry = True
+                elif not problem.robots:  # no robot at all (e.g. just after a restart): wait for one
+                    self._set(rec, TaskState.ACCEPTED, robot=None, planned={}, reason="waiting for a robot")
                 else:
                     self._set(rec, TaskState.FAILED, robot=None, planned={}, code=r.code.value if r else "infeasible",
                               reason=f"no longer feasible: {reason}")
                     self.event(now, "task_failed", None, t.id, rec.reason)
+        if retry and self._retries < self.retry_limit:
+            self._retries += 1  # one retry round per round, however many tasks it kept
+            self._trigger(Trigger.RETRY)
         if not missing:
             self._retries = 0
         # Robots: chains, modes.

@@ -325,6 +325,25 @@ def test_a_raced_start_names_the_winner_in_the_next_assignment_and_the_release_i
     assert "released" in [ev.kind for ev in st.drain_events()]
 
 
+def test_a_round_that_every_agent_misses_is_retried_and_its_tasks_stay_accepted():
+    # e.g. the map changed between the request and the rows: every row is for the old version
+    st = make(A, B)
+    for i, x in enumerate((1, 2)):
+        st.submit(submit((x, 0), (3, 0), 100.0 + i, tid=f"t{i}"), 0.0, 0.0, i)
+    run_round(st, [A, B])
+    assert {st.tasks[t].state for t in ("t0", "t1")} == {TaskState.PLANNED}
+    st.triggers.add(Trigger.MAP_CHANGE)
+    for k in range(st.retry_limit):
+        _, res = run_round(st, [A, B], now=1.0 + k, wall=10.0 + k, answer=set())
+        assert {st.tasks[t].state for t in ("t0", "t1")} == {TaskState.ACCEPTED}
+        assert Trigger.RETRY in st.triggers, f"no retry after missed round {k + 1}"
+    _, res = run_round(st, [A, B], now=5.0, wall=20.0, answer=set())
+    assert not st.wants_round()  # bounded: the next trigger (or check_overdue) takes them from here
+    st.triggers.add(Trigger.ROBOT_JOINED)
+    _, res = run_round(st, [A, B], now=6.0, wall=30.0)
+    assert {st.tasks[t].state for t in ("t0", "t1")} == {TaskState.PLANNED}
+
+
 def _rep(rid, kind, t, task=None, pose=(0, 0)):
     return AgentReport(rid, kind, t, pose, task)
 
