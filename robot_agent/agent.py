@@ -114,6 +114,8 @@ class TaskCache:
     def tasks(self, table, oracle, map_version: int):
         import numpy as np
 
+        from shared.costs import task_legs
+
         if oracle is not self.oracle or map_version != self.map_version:
             self.oracle, self.map_version, self.items = oracle, map_version, {}
         items, new = self.items, {}
@@ -125,9 +127,8 @@ class TaskCache:
             hit = items.get(key)
             if hit is None:
                 self.misses += 1
-                t = Task(tid, (r[0], r[1]), (r[2], r[3]), r[4], r[5], r[6],
-                         frozenset(skills[j]) if j in skills else frozenset())
-                hit = (t, oracle.distance(t.pickup, t.delivery))
+                t = table.task(j)
+                hit = (t, float(task_legs([t], oracle)[0]))  # the cost builder's own leg (its delivery's field)
             else:
                 self.hits += 1
             new[key] = hit
