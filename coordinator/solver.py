@@ -643,6 +643,33 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
     return search.sols, K.solves
 
 
+class _ArcCosts:
+    """Subsequent costs S[rows, cols] by index (arrays broadcast), for the label search's move pricing,
+    of a dense matrix or a sparse one, whose absent entries (infeasible or pruned) read as inf."""
+
+    def __init__(self, S) -> None:
+        self.dense = None if sp.issparse(S) else S
+        if self.dense is None:
+            G = sp.csr_array(S)
+            G.sort_indices()
+            self.n = G.shape[1]
+            self.keys = np.repeat(np.arange(G.shape[0], dtype=np.int64), np.diff(G.indptr)) * self.n + G.indices
+            self.data = G.data
+
+    def __getitem__(self, idx):
+        rows, cols = idx
+        if self.dense is not None:
+            return self.dense[rows, cols]
+        rows, cols = np.broadcast_arrays(np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64))
+        want = rows * self.n + cols
+        if len(self.keys) == 0:
+            out = np.full(want.shape, np.inf)
+        else:
+            pos = np.minimum(np.searchsorted(self.keys, want), len(self.keys) - 1)
+            out = np.where(self.keys[pos] == want, self.data[pos], np.inf)
+        return out if out.ndim else float(out)
+
+
 class _LabelSearch:
     """Task-to-class labels and their exact per-class solutions, improved by moves that keep only
     changes that improve the lexicographic score (rejections, robots, woken robots, distance)."""
@@ -656,6 +683,7 @@ class _LabelSearch:
         self.sols = [K.solve(c, frozenset(self.sets[c])) for c in range(self.L)]
         self.score = K.score(self.sols)
         self.flexible = [int(j) for j in tasks if elig[:, j].sum() > 1]
+        self.S = [_ArcCosts(x) for x in problem.subsequent]
         self.by_time = sorted(self.flexible, key=lambda j: problem.tasks[j].delivery_time)
 
     def snapshot(self):
@@ -783,7 +811,7 @@ class _LabelSearch:
                 c = self.cls_of[j]
                 if j not in in_chain[c]:
                     continue  # rejected: the exact moves handle it
-                Sc = p.subsequent[c]
+                Sc = self.S[c]
                 a, b = prv[c].get(j), nxt[c].get(j)
                 i = robot_of[c].get(j)
                 enter = float(Sc[a, j]) if a is not None else float(first[i, j])
@@ -799,7 +827,7 @@ class _LabelSearch:
                     gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
                 best = None
                 for d in self.others(j, c):
-                    cost, where = _cheapest_insertion(p, d, j, nxt[d], robot_of[d], in_chain[d])
+                    cost, where = _cheapest_insertion(p, self.S[d], j, nxt[d], robot_of[d], in_chain[d])
                     if np.isfinite(cost) and (best is None or cost < best[0]):
                         best = (cost, d, where)
                 if best is None:
@@ -961,7 +989,7 @@ class _LabelSearch:
             c = self.cls_of[j]
             if j not in in_chain[c]:
                 continue
-            Sc = p.subsequent[c]
+            Sc = self.S[c]
             a, b, i = prv[c].get(j), nxt[c].get(j), robot_of[c].get(j)
             enter = float(Sc[a, j]) if a is not None else float(first[i, j])
             if a is None and b is None:
@@ -972,7 +1000,7 @@ class _LabelSearch:
                     continue
                 gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
             for d in self.others(j, c):
-                cost, _ = _cheapest_insertion(p, d, j, nxt[d], robot_of[d], in_chain[d])
+                cost, _ = _cheapest_insertion(p, self.S[d], j, nxt[d], robot_of[d], in_chain[d])
                 est = (gain[0], gain[1], gain[2] + cost) if np.isfinite(cost) else (gain[0] + 1, gain[1], gain[2])
                 out.append((est, j, d))
         out.sort(key=lambda m: (m[0], m[1], m[2]))
@@ -1050,12 +1078,13 @@ class _LabelSearch:
                         break
 
 
-def _cheapest_insertion(p: Problem, d: int, j: int, nxt: dict, robot_of: dict, in_chain: set):
-    """Cheapest place for task j in class d's chains (next-task map `nxt`, chain head -> robot
-    `robot_of`): before a chain's first task, between two tasks, or after the last; (cost, where)."""
+def _cheapest_insertion(p: Problem, Sd: "_ArcCosts", j: int, nxt: dict, robot_of: dict, in_chain: set):
+    """Cheapest place for task j in a class's chains (its subsequent costs `Sd`, next-task map `nxt`,
+    chain head -> robot `robot_of`): before a chain's first task, between two tasks, or after the
+    last; (cost, where)."""
     if not in_chain:
         return np.inf, None
-    kappa, first, Sd = p.kappa, p.first, p.subsequent[d]
+    kappa, first = p.kappa, p.first
     ok = lambda v: np.isfinite(v) & (v < kappa)
     opts = []
     ks = np.fromiter(nxt.keys(), dtype=np.int64, count=len(nxt))

@@ -258,3 +258,18 @@ def test_coverage_bound_is_below_the_milp_optimum(seed):
     assert lb <= exact.robots_used * unit + exact.total_distance + 1e-6 * unit
     assert int(np.floor(lb / unit + 1e-9)) <= exact.robots_used
     assert lb > (exact.robots_used - 2) * unit  # not vacuous: within two robots of the optimum
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_heterogeneous_plans_on_sparse_candidate_matrices(seed):
+    """Above DENSE_LIMIT_CLASSES tasks the subsequent matrices are sparse candidates; the label search's
+    move pricing reads them too (it crashed on them, and read absent entries as free arcs). Forced
+    sparse here so the path runs on a small instance."""
+    robots, tasks = heterogeneous(60, 20, seed, rate=0.3)
+    dense = build_problem(robots, tasks, 0.0)
+    sparse = build_problem(robots, tasks, 0.0, sparse=True)
+    assert sp.issparse(sparse.subsequent[0])
+    plan, ref = solve(sparse), solve(dense)  # both verified by solve()
+    assert len(plan.rejected) == len(ref.rejected)
+    assert plan.robots_used <= ref.robots_used + 1
+    assert plan.total_distance <= ref.total_distance * 1.05 or plan.robots_used < ref.robots_used
