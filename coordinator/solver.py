@@ -18,6 +18,9 @@ class, each class is solved exactly on its own tasks (one assignment), and the l
   labels recovered by class priority orders and ranked by class covers, i.e. minimum path covers
   from maximum matchings, ~20x cheaper than an assignment); it also gives a lower bound
   (`coverage_bound`);
+- at the fleet found, the distance Lagrangian (`_distance_lagrangian`): coverage and the fleet size
+  priced in distance units, the classes decoupled into sparse matchings; its labels close most of
+  what the moves below leave (at 400 tasks 3-5 % above the MILP before it, under 0.5 % with it);
 - cheap moves priced from the matrices and confirmed by exact class solves: fleet-reducing moves and
   ejections on the covers, relocation by cheapest insertion, and tail exchanges between chains of
   different classes (2-opt* across classes, which also merges two chains);
@@ -27,6 +30,7 @@ class, each class is solved exactly on its own tasks (one assignment), and the l
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass
 
@@ -61,6 +65,15 @@ COVER_SCREEN_MIN = 100  # flexible tasks above which chain dissolves are screene
 FLEET_WINDOW = 8  # ejection partners tried per task in the fleet phase, each side in delivery time
 FLEET_COVERS = 400  # maximum matchings the fleet phase may spend
 CANDIDATES = 24  # cheapest feasible predecessors kept per task in a sparse solve
+DISTANCE_WORK = 8000  # subgradient steps of the distance Lagrangian (fleet held): this / tasks, clipped to 20..60;
+#                       each step is one sparse matching per class
+DISTANCE_RECOVER = 2  # it recovers labels every this many steps (from its 5th on) ...
+DISTANCE_TRIALS = 2  # ... and solves exactly this many of them, those with the fewest chains
+DISTANCE_PRED = 24  # predecessors kept per task in its matchings (cheapest and latest-due, as in _prune)
+DISTANCE_ROBOTS = 6  # robots kept per task in its matchings (the nearest)
+DISTANCE_THETA = 1.0  # its first step, in Polyak units (deflected steps and 0.5 measured worse)
+DESCEND_AFTER_DISTANCE = 40  # exact solves the descent may spend after the distance Lagrangian ...
+DESCEND_WORK = 16000  # ... or this / tasks if more (small instances: solves are cheap, the search helps more)
 
 
 class SolveError(ValueError):
@@ -540,7 +553,7 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
     n_able = E.sum(axis=0).astype(float)
     ub = sum(reject * len(x.rejected) + sum(w_all[i] for i in x.first_of) + x.distance for x in known)
     lam = np.where(flex, min(reject, bound * max(1.0, ub / bound) / max(M, 1)), 0.0)
-    orders = list(__import__("itertools").permutations(range(L))) if L <= 4 else [
+    orders = list(itertools.permutations(range(L))) if L <= 4 else [
         tuple(np.roll(np.arange(L), k)) for k in range(L)]
     best_lb, best_sets, best_cover, since = -np.inf, None, None, 0
     direction = np.zeros(M)
@@ -604,14 +617,185 @@ def coverage_bound(problem: Problem, iters: int = 100) -> tuple[float, float]:
     return lb, unit
 
 
+class _CoverMatchings:
+    """The coverage relaxation with the fleet held, for `_distance_lagrangian`: one sparse matching
+    per class over every task it can do (tasks as rows; each task's predecessors are class robots,
+    pruned to the DISTANCE_ROBOTS nearest, other tasks, pruned as `_prune` does, or itself, which
+    means "left out"). Only robot and self entries change between steps, so each class keeps its
+    graph and rewrites those entries in place."""
+
+    def __init__(self, problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
+                 T: np.ndarray, cls: np.ndarray) -> None:
+        due = np.array([t.delivery_time for t in problem.tasks], dtype=float)[T]
+        self.parts = []
+        self.bound = 1.0
+        for c in range(len(problem.classes)):
+            cols = np.nonzero(elig[c, T])[0]
+            rows = np.nonzero((cls == c) & robot_ok)[0]
+            n, R = len(cols), len(rows)
+            if n == 0:
+                self.parts.append(None)
+                continue
+            f = problem.first[np.ix_(rows, T[cols])]
+            fv = _valid(f, problem.kappa)
+            if R:
+                fm = np.where(fv, f, np.inf)
+                kr = min(DISTANCE_ROBOTS, R)
+                near = np.argpartition(fm, kr - 1, axis=0)[:kr]
+                keep = np.zeros_like(fv)
+                keep[near, np.broadcast_to(np.arange(n), near.shape)] = True
+                fr, fc = np.nonzero(keep & fv)
+            else:
+                fr = fc = np.zeros(0, dtype=np.int64)
+            sub = _take(problem.subsequent[c], T[cols])
+            if sp.issparse(sub):
+                coo = sp.coo_array(sub)
+                ok = (coo.row != coo.col) & (coo.data < problem.kappa)
+                sr, sc, sd = coo.row[ok], coo.col[ok], coo.data[ok]
+            else:
+                sv = _valid(sub, problem.kappa)
+                np.fill_diagonal(sv, False)
+                pruned = _prune(sub, sv, DISTANCE_PRED, due[cols]) if n > DISTANCE_PRED else None
+                if pruned is None:
+                    sr, sc = np.nonzero(sv)
+                    sd = sub[sr, sc]
+                else:
+                    sr, sc, sd = pruned.row, pruned.col, pruned.data
+            r = np.concatenate([fr, R + sr, R + np.arange(n)])
+            j = np.concatenate([fc, sc, np.arange(n)])
+            d = np.concatenate([f[fr, fc], sd, np.zeros(n)])
+            kind = np.concatenate([np.zeros(len(fr), np.int8), np.ones(len(sr), np.int8), np.full(n, 2, np.int8)])
+            order = np.lexsort((r, j))  # CSR order: by task (row), then predecessor
+            r, j, d, kind = r[order], j[order], d[order], kind[order]
+            self.bound += float(np.where(kind == 2, 0.0, d).max(initial=0.0)) * n
+            rob = np.nonzero(kind == 0)[0]
+            self.parts.append(dict(
+                cols=cols, n=n, R=R, width=R + n, base=d, indices=r.astype(np.int32),
+                indptr=np.concatenate([[0], np.cumsum(np.bincount(j, minlength=n))]).astype(np.int32),
+                keys=j.astype(np.int64) * (R + n) + r, rob=rob, rob_w=weights[rows][r[rob]],
+                diag=np.nonzero(kind == 2)[0]))
+
+    def solve(self, lam: np.ndarray, mu: float, leave: np.ndarray):
+        """Each class's optimum where a robot costs its first task + mu * its weight and leaving task t
+        out costs lam[t] (`leave`: whether it may be left out at all). Returns (z [classes, tasks]: who
+        covers what, the summed optima, robots used)."""
+        z = np.zeros((len(self.parts), len(lam)), dtype=bool)
+        value, robots = 0.0, 0
+        big = self.bound * 1e3
+        for c, part in enumerate(self.parts):
+            if part is None:
+                continue
+            cols, n, R = part["cols"], part["n"], part["R"]
+            d = part["base"].copy()
+            d[part["rob"]] += mu * part["rob_w"]
+            d[part["diag"]] = np.where(leave[cols], lam[cols], big)
+            shift = 1.0 - min(0.0, float(d.min()))  # one entry per task: a shift moves no optimum
+            G = sp.csr_array((d + shift, part["indices"], part["indptr"]), shape=(n, part["width"]))
+            t, pred = min_weight_full_bipartite_matching(G)
+            value += float(d[np.searchsorted(part["keys"], t.astype(np.int64) * part["width"] + pred)].sum())
+            took = pred != R + t
+            z[c, cols[t[took]]] = True
+            robots += int((pred < R).sum())
+        return z, value, robots
+
+
+def _distance_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
+                         K: "_Classes", search: "_LabelSearch", iters: int | None = None) -> list[set] | None:
+    """Labels for less distance at the incumbent's fleet: a Lagrangian relaxation of coverage (each
+    flexible task done by exactly one class, price lam[t]) and of the fleet (at most F robots, price mu
+    per robot, in distance units, so that no big-M weight blurs the distance). The classes decouple
+    into sparse matchings (`_CoverMatchings`); Polyak steps aim at the best distance known at the
+    incumbent's (rejections, robots, woken robots). Measured on the bench's 400-task seed 0: run on the
+    unpruned matrices for 80 steps, its bound is 0.09 % below the MILP's optimum; the label search
+    alone had stopped 3.15 % above it.
+
+    Labels are recovered from the classes' cover z every DISTANCE_RECOVER steps: the incumbent's labels
+    where z is ambiguous (no class or several cover a task, the incumbent's among them), or every
+    priority order of the classes; the DISTANCE_TRIALS candidates with the fewest class chains (covers)
+    within the incumbent's fleet are solved exactly. Returns the best labels if they beat the incumbent,
+    else None. Rejected tasks keep their labels and stay out of the relaxation."""
+    L = len(problem.classes)
+    rejected = _rejected_set(search.sols)
+    T = np.array(sorted(set(search.cls_of) - rejected), dtype=np.int64)
+    if len(T) == 0:
+        return None
+    E = elig[:, T]
+    n_able = E.sum(axis=0)
+    flex = n_able > 1
+    if not flex.any():
+        return None
+    iters = int(np.clip(DISTANCE_WORK // len(T), 20, 60)) if iters is None else iters
+    kept = [frozenset(j for j in rejected if search.cls_of[j] == c) for c in range(L)]
+    relax = _CoverMatchings(problem, robot_ok, weights, elig, T, K.cls)
+    fleet = search.score[1]
+    target = search.score[3]
+    lam = np.where(flex, target / len(T), 0.0)
+    mu = 0.3 * target / max(fleet, 1)
+    orders = list(itertools.permutations(range(L))) if L <= 4 else [
+        tuple(np.roll(np.arange(L), k)) for k in range(L)]
+    best_sets, best_score = None, search.score
+    incumbent = np.array([search.cls_of[int(j)] for j in T])
+    best_lb, since, theta = -np.inf, 0, DISTANCE_THETA
+    for it in range(iters):
+        z, value, robots = relax.solve(lam, mu, flex)
+        lb = value - float((lam * (n_able - 1))[flex].sum()) - mu * fleet
+        if lb > best_lb + 1e-9:
+            best_lb, since = lb, 0
+        else:
+            since += 1
+            if since >= 3:
+                theta, since = theta / 2, 0
+        cover = z.sum(axis=0)
+        if it >= 4 and (it % DISTANCE_RECOVER == DISTANCE_RECOVER - 1 or it == iters - 1):
+            sole = np.argmax(z, axis=0)
+            lab = incumbent.copy()
+            moved = (cover == 1) | ((cover > 1) & ~z[incumbent, np.arange(len(T))])
+            lab[moved] = sole[moved]
+            labs = [lab]
+            for order in orders:
+                lab = np.full(len(T), -1)
+                for c in order[::-1]:
+                    lab[z[c]] = c
+                for jj in np.nonzero(lab < 0)[0]:
+                    lab[jj] = next(c for c in order[::-1] if E[c, jj])
+                labs.append(lab)
+            trials = []
+            for lab in labs:
+                sets = [frozenset(T[lab == c].tolist()) | kept[c] for c in range(L)]
+                if all(sets != t[1] for t in trials):
+                    trials.append((sum(K.cover(c, x) for c, x in enumerate(sets)), sets, lab))
+            trials.sort(key=lambda t: t[0])
+            for cov, sets, lab in trials[:DISTANCE_TRIALS]:
+                if cov > fleet:
+                    break
+                score = K.score_sets(sets)
+                if score < best_score:
+                    best_sets, best_score, incumbent = sets, score, lab
+                    if score[:3] == search.score[:3]:
+                        target = min(target, score[3])
+        if target - best_lb <= 1e-6 * max(target, 1.0):
+            break  # the relaxation proves the best labels optimal for it
+        g = np.where(flex, 1.0 - cover, 0.0)
+        g_fleet = robots - fleet
+        norm = float((g * g).sum()) + g_fleet * g_fleet
+        if norm == 0:
+            break  # every flexible task covered once at exactly the fleet: the relaxation is integral
+        step = theta * (target - lb) / norm  # Polyak, halved when the bound stalls for 3 steps
+        lam = lam + step * g
+        mu = max(0.0, mu + step * g_fleet)
+    return None if best_sets is None else [set(x) for x in best_sets]
+
+
 def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, tasks: np.ndarray,
                       candidates: int | None, budget: int) -> tuple[list[ClassSolution], int]:
     """Class-consistent chains for `tasks` (problem indices) with the robots in `robot_ok`.
 
     Labels (which class does each task) start from the best of a few packings and the Lagrangian
-    labels; a local search improves them (`_LabelSearch.descend`), then iterated local search spends
-    the rest of the budget: perturb a few flexible tasks (seeded, so the plan is reproducible),
-    descend again, keep the result if it is better.
+    labels; the fleet phase lowers the robot count on class covers; the distance Lagrangian then
+    relabels at that fleet; a local search improves the labels (`_LabelSearch.descend`), then
+    iterated local search spends the rest of the budget: perturb a few flexible tasks (seeded, so the
+    plan is reproducible), descend again, keep the result if it is better. After the distance
+    Lagrangian the search gets DESCEND_AFTER_DISTANCE more solves (more on small instances).
     """
     L = len(problem.classes)
     K = _Classes(problem, robot_ok, weights, candidates)
@@ -628,8 +812,13 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
         starts.append(_coverage_lagrangian(problem, robot_ok, weights, elig, tasks, K, known)[0])
     search = _LabelSearch(problem, K, elig, tasks, robot_ok, min(starts, key=K.score_sets))
     search.reduce_fleet(FLEET_COVERS)
-    search.polish()
     budget = min(budget, max(100, SEARCH_WORK // len(tasks)))
+    if len(tasks) <= LAGRANGE_MAX_TASKS:
+        better = _distance_lagrangian(problem, robot_ok, weights, elig, K, search)
+        if better is not None:
+            search = _LabelSearch(problem, K, elig, tasks, robot_ok, better)
+        budget = min(budget, K.solves + max(DESCEND_AFTER_DISTANCE, DESCEND_WORK // len(tasks)))
+    search.polish()
     search.descend(budget)
     rng = np.random.default_rng(0)
     evals_cap = K.evals + 4 * budget  # memo hits cost no solve: cap the evaluations too, so this ends

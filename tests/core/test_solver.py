@@ -261,6 +261,64 @@ def test_coverage_bound_is_below_the_milp_optimum(seed):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
+def test_cover_matchings_are_each_class_optimum(seed):
+    """_CoverMatchings (the distance Lagrangian's sparse per-class matchings) against a dense LSA of the
+    same costs, written out independently: robots cost first + mu * weight, leaving a task out costs
+    its price, a task only this class can do may not be left out. Small enough that nothing is pruned."""
+    from scipy.optimize import linear_sum_assignment
+
+    from coordinator.solver import DISTANCE_PRED, DISTANCE_ROBOTS, _CoverMatchings, _eligible
+
+    robots, tasks = heterogeneous(DISTANCE_PRED, DISTANCE_ROBOTS * 3, seed, rate=0.3)
+    problem = build_problem(robots, tasks, 0.0)
+    ok = np.ones(len(robots), dtype=bool)
+    weights = np.where(np.arange(len(robots)) % 4 == 0, 1.5, 1.0)
+    elig = _eligible(problem, ok)
+    T = np.nonzero(elig.any(axis=0))[0]
+    cls = problem.robot_class_index()
+    rng = np.random.default_rng(seed)
+    lam = rng.uniform(-5.0, 40.0, len(T))
+    leave = elig[:, T].sum(axis=0) > 1
+    mu = 17.0
+    z, value, used = _CoverMatchings(problem, ok, weights, elig, T, cls).solve(lam, mu, leave)
+    want, want_used = 0.0, 0
+    for c in range(len(problem.classes)):
+        cols = np.nonzero(elig[c, T])[0]
+        rows = np.nonzero(cls == c)[0]
+        n, R = len(cols), len(rows)
+        if not n:
+            continue
+        C = np.full((R + n, n), np.inf)
+        for a, i in enumerate(rows):
+            for b, j in enumerate(T[cols]):
+                if problem.first[i, j] < problem.kappa:
+                    C[a, b] = problem.first[i, j] + mu * weights[i]
+        for a, k in enumerate(T[cols]):
+            for b, j in enumerate(T[cols]):
+                v = problem.subsequent[c][k, j]
+                if a != b and np.isfinite(v) and v < problem.kappa:
+                    C[R + a, b] = v
+        for b in range(n):
+            C[R + b, b] = lam[cols[b]] if leave[cols[b]] else 1e12
+        r, cc = linear_sum_assignment(C)
+        want += C[r, cc].sum()
+        want_used += int((r < R).sum())
+    assert value == pytest.approx(want, rel=1e-9)
+    assert used == want_used
+    assert (z.sum(axis=0) >= 1)[~leave].all()  # a task no other class can do is always covered
+
+
+def test_heterogeneous_100_tasks_within_one_percent_of_the_milp():
+    """The distance Lagrangian's labels: at 100 tasks the label search alone stopped 1.31 % above the
+    MILP on this instance (tests/bench/README.md before it); the target is 1 %."""
+    robots, tasks = heterogeneous(100, 33, 0, rate=0.25)
+    problem = build_problem(robots, tasks, 0.0)
+    plan, exact = solve(problem), solve(problem, "milp")
+    assert (plan.robots_used, len(plan.rejected)) == (exact.robots_used, len(exact.rejected))
+    assert exact.total_distance - 1e-6 <= plan.total_distance <= exact.total_distance * 1.01
+
+
+@pytest.mark.parametrize("seed", [0, 1])
 def test_heterogeneous_plans_on_sparse_candidate_matrices(seed):
     """Above DENSE_LIMIT_CLASSES tasks the subsequent matrices are sparse candidates; the label search's
     move pricing reads them too (it crashed on them, and read absent entries as free arcs). Forced
