@@ -730,7 +730,8 @@ def _distance_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
     fleet = search.score[1]
     target = search.score[3]
     lam = np.where(flex, target / len(T), 0.0)
-    mu = 0.3 * target / max(fleet, 1)
+    priced = bool(np.asarray(weights)[robot_ok].any())  # dream's inner solves give robots no weight
+    mu = 0.3 * target / max(fleet, 1) if priced else 0.0
     orders = list(itertools.permutations(range(L))) if L <= 4 else [
         tuple(np.roll(np.arange(L), k)) for k in range(L)]
     best_sets, best_score = None, search.score
@@ -776,7 +777,7 @@ def _distance_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
         if target - best_lb <= 1e-6 * max(target, 1.0):
             break  # the relaxation proves the best labels optimal for it
         g = np.where(flex, 1.0 - cover, 0.0)
-        g_fleet = robots - fleet
+        g_fleet = robots - fleet if priced else 0
         norm = float((g * g).sum()) + g_fleet * g_fleet
         if norm == 0:
             break  # every flexible task covered once at exactly the fleet: the relaxation is integral
