@@ -91,16 +91,17 @@ def test_heterogeneous_plans_never_orphan_and_stay_near_the_milp(seed, n_tasks, 
     assert solve(problem).chains == plan.chains  # deterministic
     exact = solve(problem, "milp")
     assert len(plan.rejected) >= len(exact.rejected)  # the MILP is the optimum: a broken one shows here
-    # The gap measured over 300 draws of this test's distribution: 1 extra rejection, no extra robot
-    # at equal rejections, and at the same fleet distance median 0 %, p90 1.2 %, p99 3.7 %, worst
-    # 6.0 % (tests/bench/README.md, "gap distribution", for the bench's own sample): at most two extra
-    # rejections when the fleet is saturated, otherwise one; at most one extra robot; at most 7 % more
+    # Measured over 300 draws of this test's distribution (rng 11, with the distance Lagrangian): 3
+    # plans with 1 extra rejection, 1 with 1 extra robot at equal rejections, and at the same fleet
+    # distance median 0 %, p90 0 %, p99 1.12 %, worst 1.77 % (before it: p99 3.7 %, worst 6.0 %; see
+    # tests/bench/README.md, "gap distribution", for the bench's own sample): at most two extra
+    # rejections when the fleet is saturated, otherwise one; at most one extra robot; at most 3 % more
     # distance.
     assert len(plan.rejected) <= len(exact.rejected) + (2 if n_robots < n_tasks / 4 else 1)
     if len(plan.rejected) == len(exact.rejected):
         assert exact.robots_used <= plan.robots_used <= exact.robots_used + 1
     if not plan.rejected and not exact.rejected and plan.robots_used == exact.robots_used:
-        assert exact.total_distance - 1e-6 <= plan.total_distance <= exact.total_distance * 1.07 + 1e-6
+        assert exact.total_distance - 1e-6 <= plan.total_distance <= exact.total_distance * 1.03 + 1e-6
 
 
 def test_the_papers_literal_rows_orphan_tasks_and_ours_do_not():
