@@ -95,17 +95,64 @@ def _dense(sub) -> np.ndarray:
     return out
 
 
-def _entries(G: sp.csr_array, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """G[rows, cols] for a CSR array without duplicates, by binary search in its sorted row keys."""
-    if not G.has_sorted_indices:
-        G.sort_indices()
-    n = G.shape[1]
-    keys = np.repeat(np.arange(G.shape[0], dtype=np.int64), np.diff(G.indptr)) * n + G.indices
-    want = rows.astype(np.int64) * n + cols
-    pos = np.searchsorted(keys, want)
-    if np.any(pos >= len(keys)) or np.any(keys[np.minimum(pos, len(keys) - 1)] != want):
-        raise ValueError("matched an edge that is not in the graph")
-    return G.data[pos]
+def _pred_lists(sub, M: int):
+    """A sparse `sub` [K, M] as per-task predecessor lists: a canonical CSC (column j holds task j's
+    candidate rows k, sorted) without the k (mod M) == j entries. Returns (indptr, rows, data, task of
+    each entry)."""
+    S = sp.csc_array(sub)
+    if not S.has_canonical_format:
+        S = S.copy()
+        S.sum_duplicates()
+    K = S.shape[0]
+    ns = np.diff(S.indptr)
+    k, sd = S.indices, S.data
+    js = np.repeat(np.arange(M), ns)
+    own = (k == js) if K == M else (k % M == js)
+    if own.any():
+        keep = ~own
+        k, sd, js = k[keep], sd[keep], js[keep]
+        ns = np.bincount(js, minlength=M)
+    ptr = np.zeros(M + 1, dtype=np.int64)
+    np.cumsum(ns, out=ptr[1:])
+    return ptr, k, sd, js
+
+
+def _task_graph(first, fv, w, reject, ptr, k, sd, js, K):
+    """The sparse solve's graph as a canonical CSR, built without a COO sort: row j = task j, columns
+    = robots 0..R-1 then task rows R + k, weights +1 (a sparse graph has no zero weights). Each row is
+    laid out in a padded [M, R + 1 + max predecessors] block in column order (its robots, then its
+    predecessors with its own reject entry R + j in place) and the used slots are read out row by
+    row: the very matrix a COO build gives, with the int32 indices scipy's matching converts to."""
+    R, M = first.shape
+    ns = np.diff(ptr)
+    W = R + 1 + int(ns.max(initial=0))
+    itype = np.int32 if max(M * W, R + K) < np.iinfo(np.int32).max else np.int64
+    vals = np.empty((M, W))
+    cols = np.empty((M, W), dtype=itype)
+    used = np.empty((M, W), dtype=bool)
+    np.add(first.T, w, out=vals[:, :R])
+    vals[:, :R] += 1.0
+    cols[:, :R] = np.arange(R)
+    used[:, :R] = fv.T
+    used[:, R:] = False
+    slot = np.arange(len(k)) + (np.arange(M) * W + R - ptr[:-1])[js]
+    after = k > js  # predecessors that come after the task's own reject column
+    if after.any():
+        slot += after
+        before = ns - np.bincount(js[after], minlength=M)
+    else:
+        before = ns
+    vf, cf, uf = vals.reshape(-1), cols.reshape(-1), used.reshape(-1)
+    vf[slot] = sd + 1.0
+    cf[slot] = R + k
+    uf[slot] = True
+    slot = np.arange(M) * W + R + before
+    vf[slot] = reject + 1.0
+    cf[slot] = np.arange(R, R + M)
+    uf[slot] = True
+    indptr = np.zeros(M + 1, dtype=itype)
+    np.cumsum(fv.sum(axis=0) + ns + 1, out=indptr[1:])
+    return sp.csr_array((vals[used], cols[used], indptr), shape=(M, R + K))
 
 
 def _take(sub, idx: np.ndarray):
@@ -143,44 +190,60 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     if sparse_in and M > HORIZON_ABOVE and K == M and not col_costs:
         return solve_class_horizon(first, sub, kappa, robot_weight)
     fv = _valid(first, kappa)
-    if sparse_in:
-        sub = sp.coo_array(sub)
-        keep = sub.row % M != sub.col
-        sr, sc, sd = sub.row[keep], sub.col[keep], sub.data[keep]
+    sparse_solve = sparse_in or M > SPARSE_ABOVE
+    # The bound: the sum over columns of the largest usable entry (0 for a column without one).
+    col_max = np.max(np.where(fv, first, 0.0), axis=0, initial=0.0)
+    if sparse_solve:
+        if sparse_in:
+            ptr, k, sd, js = _pred_lists(sub, M)
+        else:
+            sv = _valid(sub, kappa)
+            for b in range(K // M):
+                np.fill_diagonal(sv[b * M:(b + 1) * M], False)
+            if candidates is not None and M > candidates * 4:
+                edges = _prune(sub, sv, candidates, order)
+            else:
+                sr, sc = np.nonzero(sv)
+                edges = sp.coo_array((sub[sr, sc], (sr, sc)), shape=sub.shape)
+            ptr, k, sd, js = _pred_lists(edges, M)
+        has = ptr[1:] > ptr[:-1]
+        if has.any():
+            col_max[has] = np.maximum(col_max[has], np.maximum.reduceat(sd, ptr[:-1][has]))
     else:
         sv = _valid(sub, kappa)
         for b in range(K // M):
             np.fill_diagonal(sv[b * M:(b + 1) * M], False)
-        if candidates is not None and M > candidates * 4:
-            pruned = _prune(sub, sv, candidates, order)
-            sr, sc, sd = pruned.row, pruned.col, pruned.data
-        else:
-            sr, sc = np.nonzero(sv)
-            sd = sub[sr, sc]
-    fr, fc = np.nonzero(fv)
-    fd = first[fr, fc]
-    col_max = np.zeros(M)
-    np.maximum.at(col_max, fc, fd)
-    np.maximum.at(col_max, sc, sd)
+        col_max = np.maximum(col_max, np.max(np.where(sv, sub, 0.0), axis=0, initial=0.0))
     bound = float(col_max.sum()) + 1.0
     w = np.asarray(robot_weight, dtype=float) * bound
     reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
-    sparse_solve = sparse_in or M > SPARSE_ABOVE
     diag = np.arange(M)
-    r = np.concatenate([fr, R + sr, R + diag])
-    c = np.concatenate([fc, sc, diag])
-    d = np.concatenate([fd + w[fr], sd, np.full(M, reject)])
     if not sparse_solve:
-        C = np.full((R + K, M), np.inf)
-        C[r, c] = d
+        C = np.empty((R + K, M))
+        C[:R] = np.where(fv, first + w[:, None], np.inf)
+        C[R:] = np.where(sv, sub, np.inf)
+        C[R + diag, diag] = reject
         rows, cols = linear_sum_assignment(C)
         used = C[rows, cols]
     else:
         # Tasks as the rows (the smaller side, all matched): a little faster than the transpose.
-        # +1: a sparse graph has no zero weights.
-        G = sp.csr_array((d + 1.0, (c, r)), shape=(M, R + K))
-        cols, rows = min_weight_full_bipartite_matching(G)
-        used = _entries(G, cols, rows) - 1.0
+        G = _task_graph(first, fv, w, reject, ptr, k, sd, js, K)
+        cols, rows = min_weight_full_bipartite_matching(G)  # cols = 0..M-1: every task row matched
+        # The matched weights, recomputed as the graph's entries were (bit for bit): a robot's, a
+        # rejection's, or a predecessor's found in the sorted (task, row) keys of the lists.
+        used = np.empty(M)
+        robot = rows < R
+        used[robot] = first[rows[robot], cols[robot]] + w[rows[robot]] + 1.0
+        own = rows == R + cols
+        used[own] = reject + 1.0
+        other = ~robot & ~own
+        keys = js * K + k
+        want = cols[other] * K + (rows[other] - R)
+        at = np.searchsorted(keys, want)
+        if np.any(at >= len(keys)) or np.any(keys[np.minimum(at, len(keys) - 1)] != want):
+            raise ValueError("matched an edge that is not in the graph")
+        used[other] = sd[at] + 1.0
+        used -= 1.0
     pred = np.full(M, -1, dtype=np.int64)
     pred[cols] = rows
     own = rows == R + cols
