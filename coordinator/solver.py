@@ -97,47 +97,48 @@ def _dense(sub) -> np.ndarray:
 
 def _pred_lists(sub, M: int):
     """A sparse `sub` [K, M] as per-task predecessor lists: a canonical CSC (column j holds task j's
-    candidate rows k, sorted) without the k (mod M) == j entries. Returns (indptr, rows, data, task of
-    each entry)."""
-    S = sp.csc_array(sub)
-    if not S.has_canonical_format:
-        S = S.copy()
+    candidate rows k, sorted) without the k (mod M) == j entries. Returns (indptr, lengths, rows, data,
+    task of each entry)."""
+    if sub.format == "csr" and sub.has_canonical_format:
+        S = sub.tocsc()  # a counting-sort transpose: rows sorted, and no duplicates to sum
+    else:
+        S = sp.csc_array(sub, copy=True)  # copied: summing duplicates sorts in place
         S.sum_duplicates()
-    K = S.shape[0]
-    ns = np.diff(S.indptr)
-    k, sd = S.indices, S.data
+    ptr, k, sd = S.indptr, S.indices, S.data
+    ns = ptr[1:] - ptr[:-1]
     js = np.repeat(np.arange(M), ns)
-    own = (k == js) if K == M else (k % M == js)
+    own = (k == js) if S.shape[0] == M else (k % M == js)
     if own.any():
         keep = ~own
         k, sd, js = k[keep], sd[keep], js[keep]
         ns = np.bincount(js, minlength=M)
-    ptr = np.zeros(M + 1, dtype=np.int64)
-    np.cumsum(ns, out=ptr[1:])
-    return ptr, k, sd, js
+        ptr = np.zeros(M + 1, dtype=np.int64)
+        np.cumsum(ns, out=ptr[1:])
+    return ptr, ns, k, sd, js
 
 
-def _task_graph(first, fv, w, reject, ptr, k, sd, js, K):
+def _task_graph(first, fv, w, reject, ptr, ns, k, sd, js, K):
     """The sparse solve's graph as a canonical CSR, built without a COO sort: row j = task j, columns
     = robots 0..R-1 then task rows R + k, weights +1 (a sparse graph has no zero weights). Each row is
     laid out in a padded [M, R + 1 + max predecessors] block in column order (its robots, then its
     predecessors with its own reject entry R + j in place) and the used slots are read out row by
     row: the very matrix a COO build gives, with the int32 indices scipy's matching converts to."""
     R, M = first.shape
-    ns = np.diff(ptr)
     W = R + 1 + int(ns.max(initial=0))
     itype = np.int32 if max(M * W, R + K) < np.iinfo(np.int32).max else np.int64
     vals = np.empty((M, W))
     cols = np.empty((M, W), dtype=itype)
     used = np.empty((M, W), dtype=bool)
-    np.add(first.T, w, out=vals[:, :R])
-    vals[:, :R] += 1.0
+    robot = np.add(first.T, w)  # contiguous, then one copy into the block: twice as fast as in place
+    robot += 1.0
+    vals[:, :R] = robot
     cols[:, :R] = np.arange(R)
     used[:, :R] = fv.T
     used[:, R:] = False
     slot = np.arange(len(k)) + (np.arange(M) * W + R - ptr[:-1])[js]
-    after = k > js  # predecessors that come after the task's own reject column
-    if after.any():
+    last = ptr[1:][ns > 0] - 1  # each list's latest row: any after the task's own reject column?
+    if np.any(k[last] > js[last]):
+        after = k > js
         slot += after
         before = ns - np.bincount(js[after], minlength=M)
     else:
@@ -195,7 +196,7 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     col_max = np.max(np.where(fv, first, 0.0), axis=0, initial=0.0)
     if sparse_solve:
         if sparse_in:
-            ptr, k, sd, js = _pred_lists(sub, M)
+            ptr, ns, k, sd, js = _pred_lists(sub, M)
         else:
             sv = _valid(sub, kappa)
             for b in range(K // M):
@@ -205,8 +206,8 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
             else:
                 sr, sc = np.nonzero(sv)
                 edges = sp.coo_array((sub[sr, sc], (sr, sc)), shape=sub.shape)
-            ptr, k, sd, js = _pred_lists(edges, M)
-        has = ptr[1:] > ptr[:-1]
+            ptr, ns, k, sd, js = _pred_lists(edges, M)
+        has = ns > 0
         if has.any():
             col_max[has] = np.maximum(col_max[has], np.maximum.reduceat(sd, ptr[:-1][has]))
     else:
@@ -227,7 +228,7 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
         used = C[rows, cols]
     else:
         # Tasks as the rows (the smaller side, all matched): a little faster than the transpose.
-        G = _task_graph(first, fv, w, reject, ptr, k, sd, js, K)
+        G = _task_graph(first, fv, w, reject, ptr, ns, k, sd, js, K)
         cols, rows = min_weight_full_bipartite_matching(G)  # cols = 0..M-1: every task row matched
         # The matched weights, recomputed as the graph's entries were (bit for bit): a robot's, a
         # rejection's, or a predecessor's found in the sorted (task, row) keys of the lists.
@@ -342,16 +343,14 @@ def _prune(sub: np.ndarray, valid: np.ndarray, k: int, order: np.ndarray | None 
 
 def _class_solution(pred: np.ndarray, robot_rows: np.ndarray, task_cols: np.ndarray, dist: float) -> ClassSolution:
     R = len(robot_rows)
-    first_of, next_of, rejected = {}, {}, []
-    for jj, p in enumerate(pred):
-        j = int(task_cols[jj])
-        if p < 0:
-            rejected.append(j)
-        elif p < R:
-            first_of[int(robot_rows[p])] = j
-        else:
-            next_of[int(task_cols[p - R])] = j
-    return ClassSolution(first_of, next_of, rejected, dist)
+    task_cols = np.asarray(task_cols)
+    pred = np.asarray(pred)
+    by_robot = (pred >= 0) & (pred < R)
+    by_task = pred >= R
+    # dicts in column order, as a loop over the columns would fill them
+    first_of = dict(zip(np.asarray(robot_rows)[pred[by_robot]].tolist(), task_cols[by_robot].tolist()))
+    next_of = dict(zip(task_cols[pred[by_task] - R].tolist(), task_cols[by_task].tolist()))
+    return ClassSolution(first_of, next_of, task_cols[pred < 0].tolist(), dist)
 
 
 # --- the lexicographic objective over classes -----------------------------------------------------
@@ -427,7 +426,11 @@ class _Classes:
     def _solve(self, c: int, tasks: frozenset) -> ClassSolution:
         rows = np.nonzero((self.cls == c) & self.robot_ok)[0]
         cols = np.array(sorted(tasks), dtype=np.int64)
-        first = self.p.first[np.ix_(rows, cols)] if len(cols) else np.zeros((len(rows), 0))
+        N, M = self.p.first.shape
+        if len(rows) == N and len(cols) == M:  # every robot and task (sorted, distinct): no copy
+            first = self.p.first
+        else:
+            first = self.p.first[np.ix_(rows, cols)] if len(cols) else np.zeros((len(rows), 0))
         sub = _take(self.p.subsequent[c], cols) if len(cols) else np.zeros((0, 0))
         pred, dist = solve_class(first, sub, self.p.kappa, self.weights[rows],
                                  self.candidates if len(cols) > SPARSE_ABOVE else None,
@@ -1229,18 +1232,22 @@ def _busy(problem: Problem, j: int, robot_ok: np.ndarray) -> Rejection:
 
 def _plan_from(problem: Problem, sols: list[ClassSolution], robot_ok: np.ndarray, method: str,
                solves: int, t0: float, pre_rejected: list[Rejection]) -> Plan:
-    chains: dict[str, list[str]] = {}
+    tasks, robots = problem.tasks, problem.robots
+    by_robot: dict[int, list[str]] = {}
     distance = 0.0
     rejected = list(pre_rejected)
     for s in sols:
-        for i, head in s.first_of.items():
-            chains[problem.robots[i].id] = [problem.tasks[j].id for j in _chain(s, head)]
+        nxt = s.next_of
+        for i, j in s.first_of.items():
+            chain = [tasks[j].id]
+            while (j := nxt.get(j)) is not None:
+                chain.append(tasks[j].id)
+            by_robot[i] = chain
         distance += s.distance
         rejected += [_busy(problem, j, robot_ok) for j in s.rejected]
-    order = {r.id: k for k, r in enumerate(problem.robots)}
-    chains = dict(sorted(chains.items(), key=lambda kv: order[kv[0]]))
-    activated = [r.id for r in problem.robots if r.mode == Mode.REST and r.id in chains]
-    rest = [r.id for r in problem.robots if r.id not in chains]
+    chains = {robots[i].id: by_robot[i] for i in sorted(by_robot)}  # in robot order
+    activated = [r.id for i, r in enumerate(robots) if i in by_robot and r.mode == Mode.REST]
+    rest = [r.id for i, r in enumerate(robots) if i not in by_robot]
     return Plan(chains, activated, rest, rejected, distance, solves, (time.perf_counter() - t0) * 1e3, method)
 
 
