@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -99,7 +100,9 @@ def _pred_lists(sub, M: int):
     """A sparse `sub` [K, M] as per-task predecessor lists: a canonical CSC (column j holds task j's
     candidate rows k, sorted) without the k (mod M) == j entries. Returns (indptr, lengths, rows, data,
     task of each entry)."""
-    if sub.format == "csr" and sub.has_canonical_format:
+    if sub.format == "csc" and sub.has_canonical_format:
+        S = sub  # read only
+    elif sub.format == "csr" and sub.has_canonical_format:
         S = sub.tocsc()  # a counting-sort transpose: rows sorted, and no duplicates to sum
     else:
         S = sp.csc_array(sub, copy=True)  # copied: summing duplicates sorts in place
@@ -128,13 +131,12 @@ def _task_graph(first, fv, w, reject, ptr, ns, k, sd, js, K):
     itype = np.int32 if max(M * W, R + K) < np.iinfo(np.int32).max else np.int64
     vals = np.empty((M, W))
     cols = np.empty((M, W), dtype=itype)
-    used = np.empty((M, W), dtype=bool)
+    used = np.zeros((M, W), dtype=bool)
     robot = np.add(first.T, w)  # contiguous, then one copy into the block: twice as fast as in place
     robot += 1.0
     vals[:, :R] = robot
     cols[:, :R] = np.arange(R)
     used[:, :R] = fv.T
-    used[:, R:] = False
     slot = np.arange(len(k)) + (np.arange(M) * W + R - ptr[:-1])[js]
     last = ptr[1:][ns > 0] - 1  # each list's latest row: any after the task's own reject column?
     if np.any(k[last] > js[last]):
@@ -233,11 +235,10 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
         # The matched weights, recomputed as the graph's entries were (bit for bit): a robot's, a
         # rejection's, or a predecessor's found in the sorted (task, row) keys of the lists.
         used = np.empty(M)
-        robot = rows < R
+        robot, own = rows < R, rows == R + cols
         used[robot] = first[rows[robot], cols[robot]] + w[rows[robot]] + 1.0
-        own = rows == R + cols
         used[own] = reject + 1.0
-        other = ~robot & ~own
+        other = ~(robot | own)
         keys = js * K + k
         want = cols[other] * K + (rows[other] - R)
         at = np.searchsorted(keys, want)
@@ -245,13 +246,10 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
             raise ValueError("matched an edge that is not in the graph")
         used[other] = sd[at] + 1.0
         used -= 1.0
+    robot, own = rows < R, rows == R + cols  # a robot row is never a task's own (reject) row
     pred = np.full(M, -1, dtype=np.int64)
-    pred[cols] = rows
-    own = rows == R + cols
-    pred[cols[own]] = -1
-    ok = ~own
-    cost = np.where(ok, used, 0.0)
-    robot = ok & (rows < R)
+    pred[cols] = np.where(own, -1, rows)
+    cost = np.where(own, 0.0, used)
     cost[robot] -= w[rows[robot]]
     dist = float(cost.sum())
     if col_costs:
@@ -271,7 +269,8 @@ def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.n
     chains grow across windows; each window is an exact assignment of its own columns.
     """
     R, M = first.shape
-    sub = sp.csc_array(sub)
+    sub = sub.tocsc() if sub.format == "csr" else sp.csc_array(sub, copy=True)
+    sub.sum_duplicates()  # canonical (a no-op check when it is): each window below keeps its order
     pred = np.full(M, -1, dtype=np.int64)
     has_next = np.zeros(M, dtype=bool)
     robot_free = np.ones(R, dtype=bool)
@@ -281,42 +280,48 @@ def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.n
         j1 = min(M, j0 + block)
         commit = M if j1 == M else j0 + step
         cols = np.arange(j0, j1)
-        S = sub[:, cols].tocoo()  # predecessors of this block's tasks (any earlier task)
-        earlier_open = ~has_next[S.row] & ((S.row >= j0) | (pred[S.row] >= 0))
-        rows_k = np.unique(S.row[earlier_open & (S.row < j0)])  # open chain ends before the block
+        nb = j1 - j0
+        # predecessors of this block's tasks (any earlier task): the block's CSC columns, in order
+        a, b = sub.indptr[j0], sub.indptr[j1]
+        row, data = sub.indices[a:b], sub.data[a:b]
+        col = np.repeat(np.arange(nb), np.diff(sub.indptr[j0:j1 + 1]))
+        earlier_open = ~has_next[row] & ((row >= j0) | (pred[row] >= 0))
+        rows_k = np.unique(row[earlier_open & (row < j0)])  # open chain ends before the block
+        ne = len(rows_k)
         rmap = np.full(M, -1, dtype=np.int64)
         # block-local rows: [free robots][chain ends before j0][block tasks]
         robots = np.nonzero(robot_free)[0]
-        rmap[rows_k] = np.arange(len(rows_k))
-        rmap[cols] = len(rows_k) + np.arange(len(cols))
-        ok = earlier_open & (rmap[S.row] >= 0)
-        local_sub = sp.coo_array((S.data[ok], (rmap[S.row[ok]], S.col[ok])), shape=(len(rows_k) + len(cols), len(cols)))
+        rmap[rows_k] = np.arange(ne)
+        rmap[cols] = ne + np.arange(nb)
+        local = rmap[row]
+        ok = earlier_open & (local >= 0)
         # Chain ends are rows without a robot weight: build as [robots + ends] "first" rows.
-        ends = local_sub.tocsr()[:len(rows_k)].toarray() if len(rows_k) else np.zeros((0, len(cols)))
+        end = ok & (local < ne)
+        ends = np.zeros((ne, nb))
+        ends[local[end], col[end]] = data[end]
         ends[ends == 0] = np.inf
-        f = np.vstack([first[np.ix_(robots, cols)], np.where(np.isfinite(ends), ends, kappa)])
-        w = np.concatenate([np.asarray(robot_weight, dtype=float)[robots], np.zeros(len(rows_k))])
-        inner = local_sub.tocsr()[len(rows_k):]
+        f = np.vstack([first[robots, j0:j1], np.where(np.isfinite(ends), ends, kappa)])
+        w = np.concatenate([np.asarray(robot_weight, dtype=float)[robots], np.zeros(ne)])
+        # The block's own rows as a CSC of the same order (rows j - j0 keep the columns' sorting).
+        own = ok & (local >= ne)
+        iptr = np.zeros(nb + 1, dtype=np.int64)
+        np.cumsum(np.bincount(col[own], minlength=nb), out=iptr[1:])
+        inner = sp.csc_array((data[own], local[own] - ne, iptr), shape=(nb, nb))
         bp, _, bcost = solve_class(f, inner, kappa, w, col_costs=True)
-        nr = len(robots)
-        for jj, p in enumerate(bp):
-            j = j0 + jj
-            if j >= commit:
-                break
-            if p < 0:
-                continue
-            dist += float(bcost[jj])
-            if p < nr:
-                pred[j] = robots[p]
-                robot_free[robots[p]] = False
-            elif p < nr + len(rows_k):
-                k = int(rows_k[p - nr])
-                pred[j] = R + k
-                has_next[k] = True
-            else:
-                k = j0 + (p - nr - len(rows_k))
-                pred[j] = R + k
-                has_next[k] = True
+        nr, ne = len(robots), len(rows_k)
+        jj = np.nonzero(bp[:commit - j0] >= 0)[0]  # committed, not rejected
+        for c in bcost[jj].tolist():  # summed one by one in task order, as ever
+            dist += c
+        p, j = bp[jj], j0 + jj
+        by = p < nr  # a free robot (each row is matched at most once)
+        pred[j[by]] = robots[p[by]]
+        robot_free[robots[p[by]]] = False
+        by = (p >= nr) & (p < nr + ne)  # an open chain end before the window
+        pred[j[by]] = R + rows_k[p[by] - nr]
+        has_next[rows_k[p[by] - nr]] = True
+        by = p >= nr + ne  # a task of this window
+        pred[j[by]] = R + j0 + (p[by] - nr - ne)
+        has_next[j0 + (p[by] - nr - ne)] = True
         if j1 == M:
             break
     return pred, dist
@@ -364,7 +369,6 @@ class _Classes:
         self.robot_ok = robot_ok  # robots that may be used
         self.weights = weights  # per robot: activation weight in units of the distance bound
         self.candidates = candidates
-        self.due = np.array([t.delivery_time for t in problem.tasks], dtype=float)
         self.memo: dict[tuple[int, frozenset], ClassSolution] = {}
         self.solves = 0  # LSA solves done
         self.evals = 0  # class solutions asked for (solves + memo hits)
@@ -372,6 +376,11 @@ class _Classes:
         self._dense_arcs: dict[int, np.ndarray] = {}
         self.cover_memo: dict[tuple[int, frozenset], int] = {}
         self.cover_solves = 0  # maximum matchings done
+
+    @cached_property
+    def due(self) -> np.ndarray:
+        """Delivery times per task (the pruning order), built on first use: few solves need them."""
+        return np.array([t.delivery_time for t in self.p.tasks], dtype=float)
 
     def arcs(self, c: int) -> sp.csr_array:
         """Class c's feasible subsequent arcs (k -> j) as a 0/1 matrix over all the problem's tasks."""
@@ -434,7 +443,7 @@ class _Classes:
         sub = _take(self.p.subsequent[c], cols) if len(cols) else np.zeros((0, 0))
         pred, dist = solve_class(first, sub, self.p.kappa, self.weights[rows],
                                  self.candidates if len(cols) > SPARSE_ABOVE else None,
-                                 self.due[cols] if len(cols) else None)
+                                 self.due[cols] if len(cols) > SPARSE_ABOVE else None)
         self.solves += 1
         return _class_solution(pred, rows, cols, dist)
 
@@ -1263,7 +1272,9 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     M = len(problem.tasks)
     N = len(problem.robots)
     usable = np.array([r.mode != Mode.FAILED for r in problem.robots], dtype=bool)
-    fv = _valid(problem.first, problem.kappa) & usable[:, None]
+    fv = _valid(problem.first, problem.kappa)
+    if not usable.all():
+        fv &= usable[:, None]
     alone = fv.any(axis=0) if N else np.zeros(M, dtype=bool)
     pre = [explain(problem, j, usable) for j in np.nonzero(~alone)[0]]
     tasks = np.nonzero(alone)[0]
