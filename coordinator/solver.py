@@ -195,7 +195,7 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     fv = _valid(first, kappa)
     sparse_solve = sparse_in or M > SPARSE_ABOVE
     # The bound: the sum over columns of the largest usable entry (0 for a column without one).
-    col_max = np.max(np.where(fv, first, 0.0), axis=0, initial=0.0)
+    col_max = np.maximum.reduce(np.where(fv, first, 0.0), axis=0, initial=0.0)
     if sparse_solve:
         if sparse_in:
             ptr, ns, k, sd, js = _pred_lists(sub, M)
@@ -216,7 +216,7 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
         sv = _valid(sub, kappa)
         for b in range(K // M):
             np.fill_diagonal(sv[b * M:(b + 1) * M], False)
-        col_max = np.maximum(col_max, np.max(np.where(sv, sub, 0.0), axis=0, initial=0.0))
+        col_max = np.maximum(col_max, np.maximum.reduce(np.where(sv, sub, 0.0), axis=0, initial=0.0))
     bound = float(col_max.sum()) + 1.0
     w = np.asarray(robot_weight, dtype=float) * bound
     reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
@@ -348,11 +348,22 @@ def _prune(sub: np.ndarray, valid: np.ndarray, k: int, order: np.ndarray | None 
 
 def _class_solution(pred: np.ndarray, robot_rows: np.ndarray, task_cols: np.ndarray, dist: float) -> ClassSolution:
     R = len(robot_rows)
+    if len(pred) < 16:  # a loop is cheaper than the masks for a few tasks (the label search's sets)
+        first_of, next_of, rejected = {}, {}, []
+        for jj, p in enumerate(pred):
+            j = int(task_cols[jj])
+            if p < 0:
+                rejected.append(j)
+            elif p < R:
+                first_of[int(robot_rows[p])] = j
+            else:
+                next_of[int(task_cols[p - R])] = j
+        return ClassSolution(first_of, next_of, rejected, dist)
     task_cols = np.asarray(task_cols)
     pred = np.asarray(pred)
     by_robot = (pred >= 0) & (pred < R)
     by_task = pred >= R
-    # dicts in column order, as a loop over the columns would fill them
+    # dicts in column order, as the loop fills them
     first_of = dict(zip(np.asarray(robot_rows)[pred[by_robot]].tolist(), task_cols[by_robot].tolist()))
     next_of = dict(zip(task_cols[pred[by_task] - R].tolist(), task_cols[by_task].tolist()))
     return ClassSolution(first_of, next_of, task_cols[pred < 0].tolist(), dist)
