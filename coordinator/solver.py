@@ -220,8 +220,8 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     bound = float(col_max.sum()) + 1.0
     w = np.asarray(robot_weight, dtype=float) * bound
     reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
-    diag = np.arange(M)
     if not sparse_solve:
+        diag = np.arange(M)
         C = np.empty((R + K, M))
         C[:R] = np.where(fv, first + w[:, None], np.inf)
         C[R:] = np.where(sv, sub, np.inf)
@@ -242,7 +242,7 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
         keys = js * K + k
         want = cols[other] * K + (rows[other] - R)
         at = np.searchsorted(keys, want)
-        if np.any(at >= len(keys)) or np.any(keys[np.minimum(at, len(keys) - 1)] != want):
+        if not np.array_equal(keys.take(at, mode="clip"), want):
             raise ValueError("matched an edge that is not in the graph")
         used[other] = sd[at] + 1.0
         used -= 1.0
