@@ -108,6 +108,8 @@ class Problem:
     first_late: np.ndarray | None = None
     oracles: list | None = None  # per class, for the verifier (None: verify against the matrices)
     fleet: Fleet = field(init=False)
+    _class_index: np.ndarray | None = field(init=False, default=None, repr=False, compare=False)
+    _rest: np.ndarray | None = field(init=False, default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.fleet = Fleet(self.robots)
@@ -126,11 +128,22 @@ class Problem:
     def classes(self) -> list[RobotClass]:
         return self.fleet.classes
 
+    # Both are read-only arrays built once: the robots (and their fleet) are fixed at construction,
+    # and the heterogeneous label search asks for them on every score.
     def robot_class_index(self) -> np.ndarray:
-        return np.array([self.fleet.class_of[r.id] for r in self.robots], dtype=np.int64)
+        if self._class_index is None:
+            self._class_index = _frozen(np.array([self.fleet.class_of[r.id] for r in self.robots], dtype=np.int64))
+        return self._class_index
 
     def is_rest(self) -> np.ndarray:
-        return np.array([r.mode == Mode.REST for r in self.robots], dtype=bool)
+        if self._rest is None:
+            self._rest = _frozen(np.array([r.mode == Mode.REST for r in self.robots], dtype=bool))
+        return self._rest
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 DENSE_LIMIT = 300  # above this many tasks, subsequent costs are sparse candidates (rolling horizon)
