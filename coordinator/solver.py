@@ -33,6 +33,7 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -108,17 +109,66 @@ def _dense(sub) -> np.ndarray:
     return out
 
 
-def _entries(G: sp.csr_array, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """G[rows, cols] for a CSR array without duplicates, by binary search in its sorted row keys."""
-    if not G.has_sorted_indices:
-        G.sort_indices()
-    n = G.shape[1]
-    keys = np.repeat(np.arange(G.shape[0], dtype=np.int64), np.diff(G.indptr)) * n + G.indices
-    want = rows.astype(np.int64) * n + cols
-    pos = np.searchsorted(keys, want)
-    if np.any(pos >= len(keys)) or np.any(keys[np.minimum(pos, len(keys) - 1)] != want):
-        raise ValueError("matched an edge that is not in the graph")
-    return G.data[pos]
+def _pred_lists(sub, M: int):
+    """A sparse `sub` [K, M] as per-task predecessor lists: a canonical CSC (column j holds task j's
+    candidate rows k, sorted) without the k (mod M) == j entries. Returns (indptr, lengths, rows, data,
+    task of each entry)."""
+    if sub.format == "csc" and sub.has_canonical_format:
+        S = sub  # read only
+    elif sub.format == "csr" and sub.has_canonical_format:
+        S = sub.tocsc()  # a counting-sort transpose: rows sorted, and no duplicates to sum
+    else:
+        S = sp.csc_array(sub, copy=True)  # copied: summing duplicates sorts in place
+        S.sum_duplicates()
+    ptr, k, sd = S.indptr, S.indices, S.data
+    ns = ptr[1:] - ptr[:-1]
+    js = np.repeat(np.arange(M), ns)
+    own = (k == js) if S.shape[0] == M else (k % M == js)
+    if own.any():
+        keep = ~own
+        k, sd, js = k[keep], sd[keep], js[keep]
+        ns = np.bincount(js, minlength=M)
+        ptr = np.zeros(M + 1, dtype=np.int64)
+        np.cumsum(ns, out=ptr[1:])
+    return ptr, ns, k, sd, js
+
+
+def _task_graph(first, fv, w, reject, ptr, ns, k, sd, js, K):
+    """The sparse solve's graph as a canonical CSR, built without a COO sort: row j = task j, columns
+    = robots 0..R-1 then task rows R + k, weights +1 (a sparse graph has no zero weights). Each row is
+    laid out in a padded [M, R + 1 + max predecessors] block in column order (its robots, then its
+    predecessors with its own reject entry R + j in place) and the used slots are read out row by
+    row: the very matrix a COO build gives, with the int32 indices scipy's matching converts to."""
+    R, M = first.shape
+    W = R + 1 + int(ns.max(initial=0))
+    itype = np.int32 if max(M * W, R + K) < np.iinfo(np.int32).max else np.int64
+    vals = np.empty((M, W))
+    cols = np.empty((M, W), dtype=itype)
+    used = np.zeros((M, W), dtype=bool)
+    robot = np.add(first.T, w)  # contiguous, then one copy into the block: twice as fast as in place
+    robot += 1.0
+    vals[:, :R] = robot
+    cols[:, :R] = np.arange(R)
+    used[:, :R] = fv.T
+    slot = np.arange(len(k)) + (np.arange(M) * W + R - ptr[:-1])[js]
+    last = ptr[1:][ns > 0] - 1  # each list's latest row: any after the task's own reject column?
+    if np.any(k[last] > js[last]):
+        after = k > js
+        slot += after
+        before = ns - np.bincount(js[after], minlength=M)
+    else:
+        before = ns
+    vf, cf, uf = vals.reshape(-1), cols.reshape(-1), used.reshape(-1)
+    vf[slot] = sd + 1.0
+    cf[slot] = R + k
+    uf[slot] = True
+    slot = np.arange(M) * W + R + before
+    vf[slot] = reject + 1.0
+    cf[slot] = np.arange(R, R + M)
+    uf[slot] = True
+    indptr = np.zeros(M + 1, dtype=itype)
+    np.cumsum(fv.sum(axis=0) + ns + 1, out=indptr[1:])
+    return sp.csr_array((vals[used], cols[used], indptr), shape=(M, R + K))
 
 
 def _take(sub, idx: np.ndarray):
@@ -156,51 +206,63 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     if sparse_in and M > HORIZON_ABOVE and K == M and not col_costs:
         return solve_class_horizon(first, sub, kappa, robot_weight)
     fv = _valid(first, kappa)
-    if sparse_in:
-        sub = sp.coo_array(sub)
-        keep = sub.row % M != sub.col
-        sr, sc, sd = sub.row[keep], sub.col[keep], sub.data[keep]
+    sparse_solve = sparse_in or M > SPARSE_ABOVE
+    # The bound: the sum over columns of the largest usable entry (0 for a column without one).
+    col_max = np.maximum.reduce(np.where(fv, first, 0.0), axis=0, initial=0.0)
+    if sparse_solve:
+        if sparse_in:
+            ptr, ns, k, sd, js = _pred_lists(sub, M)
+        else:
+            sv = _valid(sub, kappa)
+            for b in range(K // M):
+                np.fill_diagonal(sv[b * M:(b + 1) * M], False)
+            if candidates is not None and M > candidates * 4:
+                edges = _prune(sub, sv, candidates, order)
+            else:
+                sr, sc = np.nonzero(sv)
+                edges = sp.coo_array((sub[sr, sc], (sr, sc)), shape=sub.shape)
+            ptr, ns, k, sd, js = _pred_lists(edges, M)
+        has = ns > 0
+        if has.any():
+            col_max[has] = np.maximum(col_max[has], np.maximum.reduceat(sd, ptr[:-1][has]))
     else:
         sv = _valid(sub, kappa)
         for b in range(K // M):
             np.fill_diagonal(sv[b * M:(b + 1) * M], False)
-        if candidates is not None and M > candidates * 4:
-            pruned = _prune(sub, sv, candidates, order)
-            sr, sc, sd = pruned.row, pruned.col, pruned.data
-        else:
-            sr, sc = np.nonzero(sv)
-            sd = sub[sr, sc]
-    fr, fc = np.nonzero(fv)
-    fd = first[fr, fc]
-    col_max = np.zeros(M)
-    np.maximum.at(col_max, fc, fd)
-    np.maximum.at(col_max, sc, sd)
+        col_max = np.maximum(col_max, np.maximum.reduce(np.where(sv, sub, 0.0), axis=0, initial=0.0))
     bound = float(col_max.sum()) + 1.0
     w = np.asarray(robot_weight, dtype=float) * bound
     reject = (float(w.max(initial=0.0)) + bound) * (R + 1)
-    sparse_solve = sparse_in or M > SPARSE_ABOVE
-    diag = np.arange(M)
-    r = np.concatenate([fr, R + sr, R + diag])
-    c = np.concatenate([fc, sc, diag])
-    d = np.concatenate([fd + w[fr], sd, np.full(M, reject)])
     if not sparse_solve:
-        C = np.full((R + K, M), np.inf)
-        C[r, c] = d
+        diag = np.arange(M)
+        C = np.empty((R + K, M))
+        C[:R] = np.where(fv, first + w[:, None], np.inf)
+        C[R:] = np.where(sv, sub, np.inf)
+        C[R + diag, diag] = reject
         rows, cols = linear_sum_assignment(C)
         used = C[rows, cols]
     else:
         # Tasks as the rows (the smaller side, all matched): a little faster than the transpose.
-        # +1: a sparse graph has no zero weights.
-        G = sp.csr_array((d + 1.0, (c, r)), shape=(M, R + K))
-        cols, rows = min_weight_full_bipartite_matching(G)
-        used = _entries(G, cols, rows) - 1.0
+        G = _task_graph(first, fv, w, reject, ptr, ns, k, sd, js, K)
+        cols, rows = min_weight_full_bipartite_matching(G)  # cols = 0..M-1: every task row matched
+        # The matched weights, recomputed as the graph's entries were (bit for bit): a robot's, a
+        # rejection's, or a predecessor's found in the sorted (task, row) keys of the lists.
+        used = np.empty(M)
+        robot, own = rows < R, rows == R + cols
+        used[robot] = first[rows[robot], cols[robot]] + w[rows[robot]] + 1.0
+        used[own] = reject + 1.0
+        other = ~(robot | own)
+        keys = js * K + k
+        want = cols[other] * K + (rows[other] - R)
+        at = np.searchsorted(keys, want)
+        if not np.array_equal(keys.take(at, mode="clip"), want):
+            raise ValueError("matched an edge that is not in the graph")
+        used[other] = sd[at] + 1.0
+        used -= 1.0
+    robot, own = rows < R, rows == R + cols  # a robot row is never a task's own (reject) row
     pred = np.full(M, -1, dtype=np.int64)
-    pred[cols] = rows
-    own = rows == R + cols
-    pred[cols[own]] = -1
-    ok = ~own
-    cost = np.where(ok, used, 0.0)
-    robot = ok & (rows < R)
+    pred[cols] = np.where(own, -1, rows)
+    cost = np.where(own, 0.0, used)
     cost[robot] -= w[rows[robot]]
     dist = float(cost.sum())
     if col_costs:
@@ -220,7 +282,8 @@ def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.n
     chains grow across windows; each window is an exact assignment of its own columns.
     """
     R, M = first.shape
-    sub = sp.csc_array(sub)
+    sub = sub.tocsc() if sub.format == "csr" else sp.csc_array(sub, copy=True)
+    sub.sum_duplicates()  # canonical (a no-op check when it is): each window below keeps its order
     pred = np.full(M, -1, dtype=np.int64)
     has_next = np.zeros(M, dtype=bool)
     robot_free = np.ones(R, dtype=bool)
@@ -230,42 +293,48 @@ def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.n
         j1 = min(M, j0 + block)
         commit = M if j1 == M else j0 + step
         cols = np.arange(j0, j1)
-        S = sub[:, cols].tocoo()  # predecessors of this block's tasks (any earlier task)
-        earlier_open = ~has_next[S.row] & ((S.row >= j0) | (pred[S.row] >= 0))
-        rows_k = np.unique(S.row[earlier_open & (S.row < j0)])  # open chain ends before the block
+        nb = j1 - j0
+        # predecessors of this block's tasks (any earlier task): the block's CSC columns, in order
+        a, b = sub.indptr[j0], sub.indptr[j1]
+        row, data = sub.indices[a:b], sub.data[a:b]
+        col = np.repeat(np.arange(nb), np.diff(sub.indptr[j0:j1 + 1]))
+        earlier_open = ~has_next[row] & ((row >= j0) | (pred[row] >= 0))
+        rows_k = np.unique(row[earlier_open & (row < j0)])  # open chain ends before the block
+        ne = len(rows_k)
         rmap = np.full(M, -1, dtype=np.int64)
         # block-local rows: [free robots][chain ends before j0][block tasks]
         robots = np.nonzero(robot_free)[0]
-        rmap[rows_k] = np.arange(len(rows_k))
-        rmap[cols] = len(rows_k) + np.arange(len(cols))
-        ok = earlier_open & (rmap[S.row] >= 0)
-        local_sub = sp.coo_array((S.data[ok], (rmap[S.row[ok]], S.col[ok])), shape=(len(rows_k) + len(cols), len(cols)))
+        rmap[rows_k] = np.arange(ne)
+        rmap[cols] = ne + np.arange(nb)
+        local = rmap[row]
+        ok = earlier_open & (local >= 0)
         # Chain ends are rows without a robot weight: build as [robots + ends] "first" rows.
-        ends = local_sub.tocsr()[:len(rows_k)].toarray() if len(rows_k) else np.zeros((0, len(cols)))
+        end = ok & (local < ne)
+        ends = np.zeros((ne, nb))
+        ends[local[end], col[end]] = data[end]
         ends[ends == 0] = np.inf
-        f = np.vstack([first[np.ix_(robots, cols)], np.where(np.isfinite(ends), ends, kappa)])
-        w = np.concatenate([np.asarray(robot_weight, dtype=float)[robots], np.zeros(len(rows_k))])
-        inner = local_sub.tocsr()[len(rows_k):]
+        f = np.vstack([first[robots, j0:j1], np.where(np.isfinite(ends), ends, kappa)])
+        w = np.concatenate([np.asarray(robot_weight, dtype=float)[robots], np.zeros(ne)])
+        # The block's own rows as a CSC of the same order (rows j - j0 keep the columns' sorting).
+        own = ok & (local >= ne)
+        iptr = np.zeros(nb + 1, dtype=np.int64)
+        np.cumsum(np.bincount(col[own], minlength=nb), out=iptr[1:])
+        inner = sp.csc_array((data[own], local[own] - ne, iptr), shape=(nb, nb))
         bp, _, bcost = solve_class(f, inner, kappa, w, col_costs=True)
-        nr = len(robots)
-        for jj, p in enumerate(bp):
-            j = j0 + jj
-            if j >= commit:
-                break
-            if p < 0:
-                continue
-            dist += float(bcost[jj])
-            if p < nr:
-                pred[j] = robots[p]
-                robot_free[robots[p]] = False
-            elif p < nr + len(rows_k):
-                k = int(rows_k[p - nr])
-                pred[j] = R + k
-                has_next[k] = True
-            else:
-                k = j0 + (p - nr - len(rows_k))
-                pred[j] = R + k
-                has_next[k] = True
+        nr, ne = len(robots), len(rows_k)
+        jj = np.nonzero(bp[:commit - j0] >= 0)[0]  # committed, not rejected
+        for c in bcost[jj].tolist():  # summed one by one in task order, as ever
+            dist += c
+        p, j = bp[jj], j0 + jj
+        by = p < nr  # a free robot (each row is matched at most once)
+        pred[j[by]] = robots[p[by]]
+        robot_free[robots[p[by]]] = False
+        by = (p >= nr) & (p < nr + ne)  # an open chain end before the window
+        pred[j[by]] = R + rows_k[p[by] - nr]
+        has_next[rows_k[p[by] - nr]] = True
+        by = p >= nr + ne  # a task of this window
+        pred[j[by]] = R + j0 + (p[by] - nr - ne)
+        has_next[j0 + (p[by] - nr - ne)] = True
         if j1 == M:
             break
     return pred, dist
@@ -292,16 +361,25 @@ def _prune(sub: np.ndarray, valid: np.ndarray, k: int, order: np.ndarray | None 
 
 def _class_solution(pred: np.ndarray, robot_rows: np.ndarray, task_cols: np.ndarray, dist: float) -> ClassSolution:
     R = len(robot_rows)
-    first_of, next_of, rejected = {}, {}, []
-    for jj, p in enumerate(pred):
-        j = int(task_cols[jj])
-        if p < 0:
-            rejected.append(j)
-        elif p < R:
-            first_of[int(robot_rows[p])] = j
-        else:
-            next_of[int(task_cols[p - R])] = j
-    return ClassSolution(first_of, next_of, rejected, dist)
+    if len(pred) < 16:  # a loop is cheaper than the masks for a few tasks (the label search's sets)
+        first_of, next_of, rejected = {}, {}, []
+        for jj, p in enumerate(pred):
+            j = int(task_cols[jj])
+            if p < 0:
+                rejected.append(j)
+            elif p < R:
+                first_of[int(robot_rows[p])] = j
+            else:
+                next_of[int(task_cols[p - R])] = j
+        return ClassSolution(first_of, next_of, rejected, dist)
+    task_cols = np.asarray(task_cols)
+    pred = np.asarray(pred)
+    by_robot = (pred >= 0) & (pred < R)
+    by_task = pred >= R
+    # dicts in column order, as the loop fills them
+    first_of = dict(zip(np.asarray(robot_rows)[pred[by_robot]].tolist(), task_cols[by_robot].tolist()))
+    next_of = dict(zip(task_cols[pred[by_task] - R].tolist(), task_cols[by_task].tolist()))
+    return ClassSolution(first_of, next_of, task_cols[pred < 0].tolist(), dist)
 
 
 # --- the lexicographic objective over classes -----------------------------------------------------
@@ -315,7 +393,6 @@ class _Classes:
         self.robot_ok = robot_ok  # robots that may be used
         self.weights = weights  # per robot: activation weight in units of the distance bound
         self.candidates = candidates
-        self.due = np.array([t.delivery_time for t in problem.tasks], dtype=float)
         self.memo: dict[tuple[int, frozenset], ClassSolution] = {}
         self.solves = 0  # LSA solves done
         self.evals = 0  # class solutions asked for (solves + memo hits)
@@ -323,6 +400,11 @@ class _Classes:
         self._dense_arcs: dict[int, np.ndarray] = {}
         self.cover_memo: dict[tuple[int, frozenset], int] = {}
         self.cover_solves = 0  # maximum matchings done
+
+    @cached_property
+    def due(self) -> np.ndarray:
+        """Delivery times per task (the pruning order), built on first use: few solves need them."""
+        return np.array([t.delivery_time for t in self.p.tasks], dtype=float)
 
     def arcs(self, c: int) -> sp.csr_array:
         """Class c's feasible subsequent arcs (k -> j) as a 0/1 matrix over all the problem's tasks."""
@@ -377,11 +459,15 @@ class _Classes:
     def _solve(self, c: int, tasks: frozenset) -> ClassSolution:
         rows = np.nonzero((self.cls == c) & self.robot_ok)[0]
         cols = np.array(sorted(tasks), dtype=np.int64)
-        first = self.p.first[np.ix_(rows, cols)] if len(cols) else np.zeros((len(rows), 0))
+        N, M = self.p.first.shape
+        if len(rows) == N and len(cols) == M:  # every robot and task (sorted, distinct): no copy
+            first = self.p.first
+        else:
+            first = self.p.first[np.ix_(rows, cols)] if len(cols) else np.zeros((len(rows), 0))
         sub = _take(self.p.subsequent[c], cols) if len(cols) else np.zeros((0, 0))
         pred, dist = solve_class(first, sub, self.p.kappa, self.weights[rows],
                                  self.candidates if len(cols) > SPARSE_ABOVE else None,
-                                 self.due[cols] if len(cols) else None)
+                                 self.due[cols] if len(cols) > SPARSE_ABOVE else None)
         self.solves += 1
         return _class_solution(pred, rows, cols, dist)
 
@@ -1385,18 +1471,22 @@ def _busy(problem: Problem, j: int, robot_ok: np.ndarray) -> Rejection:
 
 def _plan_from(problem: Problem, sols: list[ClassSolution], robot_ok: np.ndarray, method: str,
                solves: int, t0: float, pre_rejected: list[Rejection]) -> Plan:
-    chains: dict[str, list[str]] = {}
+    tasks, robots = problem.tasks, problem.robots
+    by_robot: dict[int, list[str]] = {}
     distance = 0.0
     rejected = list(pre_rejected)
     for s in sols:
-        for i, head in s.first_of.items():
-            chains[problem.robots[i].id] = [problem.tasks[j].id for j in _chain(s, head)]
+        nxt = s.next_of
+        for i, j in s.first_of.items():
+            chain = [tasks[j].id]
+            while (j := nxt.get(j)) is not None:
+                chain.append(tasks[j].id)
+            by_robot[i] = chain
         distance += s.distance
         rejected += [_busy(problem, j, robot_ok) for j in s.rejected]
-    order = {r.id: k for k, r in enumerate(problem.robots)}
-    chains = dict(sorted(chains.items(), key=lambda kv: order[kv[0]]))
-    activated = [r.id for r in problem.robots if r.mode == Mode.REST and r.id in chains]
-    rest = [r.id for r in problem.robots if r.id not in chains]
+    chains = {robots[i].id: by_robot[i] for i in sorted(by_robot)}  # in robot order
+    activated = [r.id for i, r in enumerate(robots) if i in by_robot and r.mode == Mode.REST]
+    rest = [r.id for i, r in enumerate(robots) if i not in by_robot]
     return Plan(chains, activated, rest, rejected, distance, solves, (time.perf_counter() - t0) * 1e3, method)
 
 
@@ -1412,7 +1502,9 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     M = len(problem.tasks)
     N = len(problem.robots)
     usable = np.array([r.mode != Mode.FAILED for r in problem.robots], dtype=bool)
-    fv = _valid(problem.first, problem.kappa) & usable[:, None]
+    fv = _valid(problem.first, problem.kappa)
+    if not usable.all():
+        fv &= usable[:, None]
     alone = fv.any(axis=0) if N else np.zeros(M, dtype=bool)
     pre = [explain(problem, j, usable) for j in np.nonzero(~alone)[0]]
     tasks = np.nonzero(alone)[0]
