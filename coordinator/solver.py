@@ -887,7 +887,7 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
     L = len(problem.classes)
     K = _Classes(problem, robot_ok, weights, candidates)
     if L == 1 or len(tasks) == 0:
-        return [K.solve(0, frozenset(int(j) for j in tasks))] + [
+        return [K.solve(0, frozenset(np.asarray(tasks, dtype=np.int64).tolist()))] + [
             ClassSolution({}, {}, [], 0.0) for _ in range(L - 1)], K.solves
     elig = _eligible(problem, robot_ok)
     starts = _packings(problem, elig, tasks, robot_ok)
