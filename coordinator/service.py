@@ -21,6 +21,7 @@ import logging
 import os
 import queue
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from enum import Enum
@@ -38,6 +39,7 @@ from shared.maps import OccupancyMap, default_map_path
 from shared.model import ValidationError
 from shared.msgs_fleet import (AgentReport, CostRows, Hello, Register, StatusQuery, StatusReply, SubmitReply,
                                SubmitTask)
+from shared.paths import oracle_for, warm_fields
 from shared.wire import WireError, decode, encode, error_payload
 
 log = logging.getLogger("jitfleet.coordinator")
@@ -153,6 +155,10 @@ class Service:
         self._hello_wall = 0.0
         self._overdue_wall = 0.0
         self._decl: list = []
+        self._warm_q: "queue.SimpleQueue" = queue.SimpleQueue()
+        self._warmed: set = set()
+        self._warmer = threading.Thread(target=self._warm, name="warm-fields", daemon=True)
+        self._warmer.start()
 
     # callbacks (Zenoh threads): enqueue only
     def _on_alive(self, sample) -> None:
@@ -193,6 +199,39 @@ class Service:
         if self.cfg.world:
             self._decl += [s.declare_subscriber(k.world_clock, self._clock),
                            s.declare_subscriber(k.world_map, self._sub(Topic.MAP))]
+
+    # distance fields, warmed off the loop
+    def want_fields(self) -> None:
+        """Warm, on a background thread, the distance fields the verifier (and rows computed locally)
+        will read: every station, per registered footprint and map version. Without it the first rounds
+        after start-up (and after each road closure) built the map's graph and computed station fields
+        inside the loop: 1.1 s of the loop's time with 20 agents on the bundled map (py-spy on the
+        coordinator during tests/bench/bench_fleet.py), while every submission and report waited."""
+        omap = self.st.map
+        if omap is None:
+            return
+        for rec in self.st.robots.values():
+            if rec.spec is None:
+                continue
+            key = (id(omap), omap.version, round(float(rec.spec.radius), 6))
+            if key not in self._warmed:
+                self._warmed.add(key)
+                self._warm_q.put((omap, float(rec.spec.radius)))
+
+    def _warm(self) -> None:
+        while True:
+            item = self._warm_q.get()
+            if item is None:
+                return
+            omap, radius = item
+            t0 = time.perf_counter()
+            try:
+                n = warm_fields(oracle_for(omap, radius), omap)
+            except Exception:  # a warm-up is an optimisation: the rounds compute what they need anyway
+                log.exception("warming distance fields for radius %.2f failed", radius)
+                continue
+            log.info("warmed %d distance field(s) for radius %.2f on map version %s in %.2f s", n, radius,
+                     omap.version, time.perf_counter() - t0)
 
     # the loop
     def now(self) -> float:
@@ -257,6 +296,7 @@ class Service:
             err = self.st.on_map(m.version, m.closures, self.now())
             if err:
                 self.bad(err)
+            self.want_fields()
             return
         try:
             msg = decode(item.data, *types[item.topic])
@@ -269,6 +309,7 @@ class Service:
             return
         if isinstance(msg, Register):
             err = self.st.on_register(msg, self.now())
+            self.want_fields()
         elif isinstance(msg, AgentReport):
             err = self.st.on_report(msg, self.now())
         else:
@@ -409,6 +450,7 @@ class Service:
 
     def shutdown(self) -> None:
         """Answer whatever still waits, persist, undeclare."""
+        self._warm_q.put(None)
         for p in self.st.pending:
             self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", "shutdown"))
         if self.st.round is not None:

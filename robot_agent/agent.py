@@ -255,18 +255,10 @@ class Agent:
         without this, several agents computing cold fields at once on a small machine miss the row
         deadline. Returns (fields, wall seconds).
         """
+        from shared.paths import warm_fields
+
         t0 = time.perf_counter()
-        pts = [tuple(self.cfg.pose)]
-        for kind in ("pickup", "packing", "charging"):
-            pts += list(self.base_map.station_points(kind).values())
-        n = 0
-        field = getattr(self.oracle, "field", None)
-        if field is not None:
-            for p in pts:
-                if self.stop.is_set():
-                    break
-                if field(p) is not None:
-                    n += 1
+        n = warm_fields(self.oracle, self.base_map, [self.cfg.pose], self.stop)
         return n, time.perf_counter() - t0
 
     # --- callbacks: decode and enqueue only -------------------------------------------------------

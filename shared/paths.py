@@ -320,3 +320,25 @@ def oracle_for(omap: OccupancyMap | None, radius: float) -> DistanceOracle:
             while len(_PLANNERS) > 16:
                 _PLANNERS.popitem(last=False)
         return p
+
+
+STATION_KINDS = ("pickup", "packing", "charging")
+
+
+def warm_fields(oracle: DistanceOracle, omap: OccupancyMap | None, points=(), stop=None) -> int:
+    """Compute (and cache) the distance field of every station of `omap` and of `points`, so that the
+    first plan rounds read fields instead of computing them (about 10 ms each on the bundled map).
+    `stop`: an Event-like flag that ends it early. Returns the fields it has; 0 for the open plane."""
+    field = getattr(oracle, "field", None)
+    if field is None or omap is None:
+        return 0
+    pts = [tuple(p) for p in points]
+    for kind in STATION_KINDS:
+        pts += list(omap.station_points(kind).values())
+    n = 0
+    for p in pts:
+        if stop is not None and stop.is_set():
+            break
+        if field(p) is not None:
+            n += 1
+    return n
