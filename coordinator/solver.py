@@ -899,13 +899,14 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
         starts.append(_coverage_lagrangian(problem, robot_ok, weights, elig, tasks, K, known)[0])
     search = _LabelSearch(problem, K, elig, tasks, robot_ok, min(starts, key=K.score_sets))
     search.reduce_fleet(FLEET_COVERS)
+    search.polish()  # before the distance Lagrangian too: its tail exchanges merge chains, which frees robots
     budget = min(budget, max(100, SEARCH_WORK // len(tasks)))
     if len(tasks) <= LAGRANGE_MAX_TASKS:
         better = _distance_lagrangian(problem, robot_ok, weights, elig, K, search)
         if better is not None:
             search = _LabelSearch(problem, K, elig, tasks, robot_ok, better)
+            search.polish()
         budget = min(budget, K.solves + max(DESCEND_AFTER_DISTANCE, DESCEND_WORK // len(tasks)))
-    search.polish()
     search.descend(budget)
     rng = np.random.default_rng(0)
     evals_cap = K.evals + 4 * budget  # memo hits cost no solve: cap the evaluations too, so this ends

@@ -93,7 +93,7 @@ def test_heterogeneous_plans_never_orphan_and_stay_near_the_milp(seed, n_tasks, 
     assert len(plan.rejected) >= len(exact.rejected)  # the MILP is the optimum: a broken one shows here
     # Measured over 300 draws of this test's distribution (rng 11, with the distance Lagrangian): 3
     # plans with 1 extra rejection, 1 with 1 extra robot at equal rejections, and at the same fleet
-    # distance median 0 %, p90 0 %, p99 1.12 %, worst 1.77 % (before it: p99 3.7 %, worst 6.0 %; see
+    # distance median 0 %, p90 0 %, p99 0.90 %, worst 1.14 % (before it: p99 3.7 %, worst 6.0 %; see
     # tests/bench/README.md, "gap distribution", for the bench's own sample): at most two extra
     # rejections when the fleet is saturated, otherwise one; at most one extra robot; at most 3 % more
     # distance.
