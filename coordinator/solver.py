@@ -592,6 +592,22 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
     return best_sets, best_score
 
 
+def _class_orders(L: int) -> list[tuple]:
+    """Priority orders of the classes for label recovery: all of them up to 4 classes, else rotations."""
+    return list(itertools.permutations(range(L))) if L <= 4 else [tuple(np.roll(np.arange(L), k)) for k in range(L)]
+
+
+def _order_labels(z: np.ndarray, E: np.ndarray, order) -> np.ndarray:
+    """Labels from a relaxation's cover z [classes, tasks]: a covered task goes to the first class in
+    `order` that covers it, an uncovered one to the last class in `order` able to do it (E)."""
+    lab = np.full(z.shape[1], -1)
+    for c in order[::-1]:
+        lab[z[c]] = c
+    for jj in np.nonzero(lab < 0)[0]:
+        lab[jj] = next(c for c in order[::-1] if E[c, jj])
+    return lab
+
+
 def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
                          tasks: np.ndarray, K: "_Classes", known: list, iters: int | None = None,
                          stall: int | None = None):
@@ -639,8 +655,7 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
     n_able = E.sum(axis=0).astype(float)
     ub = sum(reject * len(x.rejected) + sum(w_all[i] for i in x.first_of) + x.distance for x in known)
     lam = np.where(flex, min(reject, bound * max(1.0, ub / bound) / max(M, 1)), 0.0)
-    orders = list(itertools.permutations(range(L))) if L <= 4 else [
-        tuple(np.roll(np.arange(L), k)) for k in range(L)]
+    orders = _class_orders(L)
     best_lb, best_sets, best_cover, since = -np.inf, None, None, 0
     direction = np.zeros(M)
     theta = 1.0
@@ -660,11 +675,7 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
         else:
             since = since + 1 if best_lb > -np.inf else 0
         for order in (orders if stall is None else ()):  # the bound alone needs no labels
-            lab = np.full(M, -1)
-            for c in order[::-1]:
-                lab[z[c]] = c
-            for jj in np.nonzero(lab < 0)[0]:
-                lab[jj] = next(c for c in order[::-1] if E[c, jj])
+            lab = _order_labels(z, E, order)
             sets = [frozenset(T[lab == c].tolist()) for c in range(L)]
             cover = sum(K.cover(c, sets[c]) for c in range(L))
             if best_cover is None or cover < best_cover:
@@ -818,8 +829,7 @@ def _distance_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
     lam = np.where(flex, target / len(T), 0.0)
     priced = bool(np.asarray(weights)[robot_ok].any())  # dream's inner solves give robots no weight
     mu = 0.3 * target / max(fleet, 1) if priced else 0.0
-    orders = list(itertools.permutations(range(L))) if L <= 4 else [
-        tuple(np.roll(np.arange(L), k)) for k in range(L)]
+    orders = _class_orders(L)
     best_sets, best_score = None, search.score
     incumbent = np.array([search.cls_of[int(j)] for j in T])
     best_lb, since, theta = -np.inf, 0, DISTANCE_THETA
@@ -838,14 +848,7 @@ def _distance_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
             lab = incumbent.copy()
             moved = (cover == 1) | ((cover > 1) & ~z[incumbent, np.arange(len(T))])
             lab[moved] = sole[moved]
-            labs = [lab]
-            for order in orders:
-                lab = np.full(len(T), -1)
-                for c in order[::-1]:
-                    lab[z[c]] = c
-                for jj in np.nonzero(lab < 0)[0]:
-                    lab[jj] = next(c for c in order[::-1] if E[c, jj])
-                labs.append(lab)
+            labs = [lab] + [_order_labels(z, E, order) for order in orders]
             trials = []
             for lab in labs:
                 sets = [frozenset(T[lab == c].tolist()) | kept[c] for c in range(L)]
@@ -1349,7 +1352,7 @@ class _LabelSearch:
                         improved = True
                         break
                     if any(self.elig[e, j] and self.elig[e, m]
-                           and _entry(p.subsequent[e], j, m) < p.kappa and self.assign({j: e, m: e})
+                           and self.S[e][j, m] < p.kappa and self.assign({j: e, m: e})
                            for e in range(L)):
                         improved = True
                         break
@@ -1383,14 +1386,6 @@ def _cheapest_insertion(p: Problem, Sd: "_ArcCosts", j: int, nxt: dict, robot_of
     k = int(np.argmin(val))
     opts.append((float(val[k]), ("tail", int(tails[k]), -1)))
     return min(opts, key=lambda o: o[0])
-
-
-def _entry(sub, k: int, j: int) -> float:
-    """One subsequent cost, dense or sparse (absent sparse entries are infeasible)."""
-    if sp.issparse(sub):
-        v = sp.csr_array(sub)[[k]][:, [j]].toarray()[0, 0]
-        return float(v) if v > 0 else np.inf
-    return float(sub[k, j])
 
 
 def _rejected_set(sols) -> set:
