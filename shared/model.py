@@ -7,11 +7,9 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Iterable
 
+from shared.errors import ValidationError
+
 Point = tuple[float, float]
-
-
-class ValidationError(ValueError):
-    """A task, robot or instance that breaks the model's rules; the message says which field and why."""
 
 
 class Mode(str, Enum):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from shared.errors import PlanRejected
 from shared.model import Mode
 
 EPS_T = 1e-6  # seconds
@@ -42,14 +43,6 @@ class Verdict:
     @property
     def ok(self) -> bool:
         return not self.errors
-
-
-class PlanRejected(RuntimeError):
-    """A solver produced a plan that the verifier refused; the plan must not be published."""
-
-    def __init__(self, verdict: Verdict):
-        super().__init__("plan failed verification: " + "; ".join(verdict.errors[:5]))
-        self.verdict = verdict
 
 
 def verify(plan, problem) -> Verdict:

@@ -21,14 +21,12 @@ from typing import Any, TypeVar
 import msgpack
 import numpy as np
 
+from shared.errors import WireError
+
 SCHEMA_VERSION = 1
 
 _REGISTRY: dict[str, type] = {}
 M = TypeVar("M")
-
-
-class WireError(ValueError):
-    """A payload that is not a valid message of the expected kind."""
 
 
 def message(kind: str):

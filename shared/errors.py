@@ -1,0 +1,36 @@
+"""Every exception the pure domain raises, in one place.
+
+- `ValidationError`: a task, robot, fleet spec, map or instance that breaks the model's rules; the message
+  names the field and says why (raised on construction and when files or messages are loaded).
+- `WireError`: a payload that is not a valid message of the expected kind (shared/wire.py).
+- `PlanRejected`: the independent verifier refused a plan (shared/verify.py); it must not be published.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from shared.verify import Verdict
+
+__all__ = ["PlanRejected", "ValidationError", "WireError"]
+
+
+class ValidationError(ValueError):
+    """A task, robot or instance that breaks the model's rules; the message says which field and why."""
+
+
+class WireError(ValueError):
+    """A payload that is not a valid message of the expected kind."""
+
+
+class PlanRejected(RuntimeError):
+    """A solver produced a plan that the verifier refused; the plan must not be published.
+
+    Attributes:
+        verdict: the verifier's `Verdict`, with every error it found.
+    """
+
+    def __init__(self, verdict: Verdict) -> None:
+        super().__init__("plan failed verification: " + "; ".join(verdict.errors[:5]))
+        self.verdict = verdict
