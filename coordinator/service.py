@@ -28,21 +28,38 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
+import zenoh
+
 from coordinator.ledger import DEFAULT_PATH, Ledger, LedgerError
 from coordinator.solver import METHODS
 from coordinator.state import DEFAULT_SPEED_FACTOR, CoordinatorState, RoundResult
-from deploy.process import StopFlag, ready
-from deploy.zsession import DEFAULT_ENDPOINT, client_config
+from shared.bus.node import Node, StopFlag, run_node
+from shared.bus.options import add_bus_arguments
+from shared.bus.session import DEFAULT_ENDPOINT, BusConfig
 from shared.clock import WallClock, WorldClock
+from shared.errors import ValidationError, WireError
 from shared.keys import DEFAULT_NS, Keys, robot_from_key
 from shared.maps import OccupancyMap, default_map_path
-from shared.model import ValidationError
-from shared.msgs_fleet import (AgentReport, CostRows, Hello, Register, StatusQuery, StatusReply, SubmitReply,
-                               SubmitTask)
+from shared.msgs_fleet import (
+    AgentReport,
+    CostRows,
+    EventKind,
+    Hello,
+    Register,
+    ReplyCode,
+    StatusQuery,
+    StatusReply,
+    SubmitReply,
+    SubmitTask,
+)
+from shared.msgs_world import ControlReply, FailRobot, MapChange, WorldHold
+from shared.msgs_world import WorldClock as ClockMsg
 from shared.paths import oracle_for, warm_fields
-from shared.wire import WireError, decode, encode, error_payload
+from shared.wire import decode, encode, error_payload
 
 log = logging.getLogger("jitfleet.coordinator")
+
+WARN_EVENTS = frozenset({EventKind.BAD_MESSAGE, EventKind.TASK_FAILED, EventKind.ROBOT_FAILED, EventKind.LATE})
 
 
 @dataclass(slots=True)
@@ -67,8 +84,7 @@ def parse_args(argv) -> Config:
                                  description="Run the fleet coordinator: accepts tasks, keeps them in an SQLite "
                                              "ledger, collects cost rows from the agents, plans, publishes "
                                              "assignments, tracks failures and answers status queries.")
-    ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
-    ap.add_argument("--ns", default=DEFAULT_NS, help=f"fleet namespace (default {DEFAULT_NS})")
+    add_bus_arguments(ap)
     ap.add_argument("--map", default=None, help="map YAML (default: the bundled warehouse map)")
     ap.add_argument("--method", choices=METHODS, default="lexicographic", help="solver method")
     ap.add_argument("--speed-factor", type=float, default=DEFAULT_SPEED_FACTOR,
@@ -149,21 +165,19 @@ class Service:
         self.ledger = ledger
         self.clock = clock
         self.keys = Keys(cfg.ns)
-        self.inbox: "queue.Queue" = queue.Queue()
+        self.inbox: queue.Queue = queue.Queue()
         self.started_wall = time.monotonic()
         self.reconciled = False
         self._hello_wall = 0.0
         self._overdue_wall = 0.0
         self._decl: list = []
-        self._warm_q: "queue.SimpleQueue" = queue.SimpleQueue()
+        self._warm_q: queue.SimpleQueue = queue.SimpleQueue()
         self._warmed: set = set()
         self._warmer = threading.Thread(target=self._warm, name="warm-fields", daemon=True)
         self._warmer.start()
 
     # callbacks (Zenoh threads): enqueue only
     def _on_alive(self, sample) -> None:
-        import zenoh
-
         try:
             rid = robot_from_key(str(sample.key_expr))
         except ValueError:
@@ -174,8 +188,6 @@ class Service:
         return lambda sample: self.inbox.put(Sample(topic, str(sample.key_expr), sample.payload.to_bytes()))
 
     def _clock(self, sample) -> None:
-        from shared.msgs_world import WorldClock as ClockMsg
-
         try:
             m = decode(sample.payload.to_bytes(), ClockMsg)
         except WireError:
@@ -278,7 +290,7 @@ class Service:
 
     def bad(self, what: str, robot: str | None = None) -> None:
         log.warning("bad message: %s", what)
-        self.st.event(self.now(), "bad_message", robot, detail=what)
+        self.st.event(self.now(), EventKind.BAD_MESSAGE, robot, detail=what)
 
     def on_sample(self, item: Sample) -> None:
         if item.topic == Topic.WORLD_REPLY:
@@ -286,8 +298,6 @@ class Service:
             return
         types = {Topic.REGISTER: (Register,), Topic.REPORT: (AgentReport,), Topic.ROWS: (CostRows,)}
         if item.topic == Topic.MAP:
-            from shared.msgs_world import MapChange
-
             try:
                 m = decode(item.data, MapChange)
             except WireError as e:
@@ -340,7 +350,7 @@ class Service:
             return
         if not self.clock.synced():
             self.reply(q, SubmitReply(False, msg.id or "", "the coordinator has no world clock yet "
-                                      f"(nothing published on {self.keys.world_clock})", "not_ready"))
+                                      f"(nothing published on {self.keys.world_clock})", ReplyCode.NOT_READY))
             return
         rep = self.st.submit(msg, self.now(), time.monotonic(), q)
         if rep is not None:
@@ -403,8 +413,6 @@ class Service:
 
     def hold_world(self, on: bool) -> None:
         """A lockstep world starts no step while a plan is in flight (a free-running world ignores this)."""
-        from shared.msgs_world import WorldHold
-
         if self.cfg.world:
             until = self.now() if on else float("inf")
             lease = 2.0 * self.cfg.row_deadline + 10.0  # outlives a slow solve; lapses if we die mid-round
@@ -419,19 +427,17 @@ class Service:
                 log.exception("ledger write failed (%d record(s)); they stay in memory", len(recs))
                 self.st._dirty.update(r.task.id for r in recs)
         for ev in self.st.drain_events():
-            (log.warning if ev.kind in ("bad_message", "task_failed", "robot_failed", "late") else log.info)(
+            (log.warning if ev.kind in WARN_EVENTS else log.info)(
                 "event %s robot=%s task=%s %s", ev.kind, ev.robot, ev.task, ev.detail)
             try:
                 self.pub_events.put(encode(ev))
             except Exception:
                 log.exception("could not publish event %s", ev.kind)
-            if ev.kind == "robot_failed" and self.cfg.world and ev.robot:
+            if ev.kind == EventKind.ROBOT_FAILED and self.cfg.world and ev.robot:
                 self.tell_world(ev.robot)
 
     def tell_world(self, rid: str) -> None:
         """Ask the world to keep the failed robot's body as an obstacle; no world, no answer: fine."""
-        from shared.msgs_world import ControlReply, FailRobot
-
         def on_reply(r) -> None:
             try:
                 if r.ok is not None:
@@ -452,10 +458,10 @@ class Service:
         """Answer whatever still waits, persist, undeclare."""
         self._warm_q.put(None)
         for p in self.st.pending:
-            self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", "shutdown"))
+            self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", ReplyCode.SHUTDOWN))
         if self.st.round is not None:
             for p in self.st.round.pending:
-                self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", "shutdown"))
+                self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", ReplyCode.SHUTDOWN))
         while True:
             try:
                 item = self.inbox.get_nowait()
@@ -472,6 +478,8 @@ class Service:
 
 
 def run(cfg: Config) -> int:
+    """Run the coordinator until SIGTERM/SIGINT: 0 after a clean stop, 1 when the router cannot be reached,
+    2 for a bad map or ledger."""
     logging.basicConfig(stream=sys.stderr, level=getattr(logging, cfg.log_level.upper(), logging.INFO),
                         format="coordinator %(levelname)s %(message)s")
     stop = StopFlag()
@@ -495,33 +503,27 @@ def run(cfg: Config) -> int:
     state.restore(recs)
     clock = WorldClock() if cfg.world else WallClock(start=time.time())
 
-    import zenoh
-
-    try:
-        session = zenoh.open(client_config(cfg.connect))
-    except Exception as e:  # ZError: no router there
-        print(f"jitfleet coordinator: cannot connect to {cfg.connect}: {e}", file=sys.stderr)
-        ledger.close()
-        return 1
-    svc = Service(cfg, session, state, ledger, clock)
-    try:
+    def serve(node: Node) -> int:
+        svc = Service(cfg, node.session, state, ledger, clock)
         svc.declare()
         svc.hello()
         # What exists now lives as long as the process: out of the collector, so that a full collection
         # in a planning round is not a pause of tens of ms (measured 40-80 ms on this machine, loaded).
         gc.collect()
         gc.freeze()
-        ready("coordinator", connect=cfg.connect, ns=cfg.ns, pid=os.getpid(), ledger=ledger.path,
-              reloaded=len(recs), clock="world" if cfg.world else "wall")
-        svc.loop(stop)
+        node.ready(connect=cfg.connect, ns=cfg.ns, pid=os.getpid(), ledger=ledger.path, reloaded=len(recs),
+                   clock="world" if cfg.world else "wall")
+        svc.loop(node.stop)
         svc.shutdown()
+        return 0
+
+    try:
+        return run_node("coordinator", BusConfig(cfg.connect, cfg.ns), serve, stop=stop)
     finally:
-        session.close()
         ledger.close()
-    return 0
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     return run(parse_args(sys.argv[1:] if argv is None else argv))
 
 

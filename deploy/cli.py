@@ -27,7 +27,7 @@ def _usage() -> str:
     width = max(map(len, COMMANDS))
     lines = ["usage: jitfleet COMMAND [ARGS...]", "",
              "Online pick-up and just-in-time delivery for a heterogeneous robot fleet.", "", "commands:"]
-    for name, (module, text) in COMMANDS.items():
+    for name, (_module, text) in COMMANDS.items():
         lines.append(f"  {name.ljust(width)}  {text}")
     lines += ["", "`jitfleet COMMAND --help` explains each command."]
     return "\n".join(lines)

@@ -16,11 +16,14 @@ import queue
 import sys
 import time
 
-from deploy.zsession import DEFAULT_ENDPOINT, client_config
+import zenoh
+
+from shared.bus.node import StopFlag
+from shared.bus.options import point
+from shared.bus.session import DEFAULT_ENDPOINT, client_config
 from shared.keys import DEFAULT_NS, Keys
 from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply, SubmitReply, SubmitTask
 from shared.wire import ErrorReply, WireError, decode, encode
-from deploy.cliargs import point
 
 REJECTED = 3
 
@@ -40,7 +43,6 @@ def _no_answer(args) -> str:
 
 
 def _open(args):
-    import zenoh
 
     try:
         return zenoh.open(client_config(args.connect, connect_timeout_ms=max(1, int(args.timeout * 1000))))
@@ -237,7 +239,6 @@ def render_event(ev: FleetEvent) -> str:
 
 
 def main_events(argv=None) -> int:
-    from deploy.process import StopFlag
 
     args = parse_events(sys.argv[1:] if argv is None else argv)
     stop = StopFlag()
@@ -246,7 +247,7 @@ def main_events(argv=None) -> int:
     except NoAnswer as e:
         print(f"jitfleet events: {e}", file=sys.stderr)
         return 1
-    q: "queue.Queue[bytes]" = queue.Queue()
+    q: queue.Queue[bytes] = queue.Queue()
     try:
         sub = s.declare_subscriber(Keys(args.ns).events, lambda smp: q.put(smp.payload.to_bytes()))
         try:  # is anyone there to produce events?

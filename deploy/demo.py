@@ -18,6 +18,11 @@ import sys
 import time
 from pathlib import Path
 
+from deploy.launcher import ConfigError
+from deploy.ruf import run_study
+from deploy.scenario import run_scenario
+from shared.bus.node import StopFlag
+
 SCENARIOS = Path(__file__).resolve().parent / "scenarios"
 DEMO = ("paper.toml", "stream.toml")
 
@@ -37,9 +42,6 @@ def parse_args(argv):
 
 
 def main(argv=None) -> int:
-    from deploy.launcher import ConfigError
-    from deploy.process import StopFlag
-    from deploy.scenario import run_scenario
 
     a = parse_args(sys.argv[1:] if argv is None else argv)
     out = Path(a.out)
@@ -61,7 +63,6 @@ def main(argv=None) -> int:
         rc = rc or code
         done.append((name, code, run_dir))
     if not a.no_ruf and not a.only and not stop.is_set():
-        from deploy.ruf import run_study
 
         print("\n=== jitfleet demo: RUF(n) per arrival rate (offline, planning core; `jitfleet ruf --help`) ===",
               flush=True)

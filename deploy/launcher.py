@@ -31,23 +31,31 @@ Config (every field but `robots` optional; unknown fields are errors):
 
 from __future__ import annotations
 
-from coordinator.state import DEFAULT_SPEED_FACTOR
-
 import argparse
 import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+import tomllib
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from coordinator.state import DEFAULT_SPEED_FACTOR
+from deploy.process import Child, python_module
+from shared.bus.node import StopFlag
+from shared.bus.session import open_client
+from shared.clock import WorldClock
+from shared.errors import ValidationError
+from shared.keys import Keys
 from shared.maps import OccupancyMap, default_map_path
-from shared.model import ValidationError
+from shared.msgs_fleet import StatusQuery, StatusReply, SubmitReply, SubmitTask
+from shared.msgs_world import WorldClock as ClockMsg
+from shared.msgs_world import WorldHold
+from shared.spec import FleetSpec, RobotSpec, SpecError
+from shared.wire import WireError, decode, encode
 
 TOP = {"map", "router", "ns", "world_speed", "speed_factor", "world", "coordinator", "agents", "classes",
        "robots", "tasks", "duration"}
-CLASS_FIELDS = {"speed", "accel", "radius", "skills"}
-ROBOT_FIELDS = {"id", "class", "pose", "mode", "charger", "speed", "accel", "radius", "skills"}
 TASK_FIELDS = {"submit_at", "id", "pickup", "delivery", "delivery_time", "load_time", "unload_time", "skills"}
 EXTRA_FIELDS = {"args"}
 
@@ -56,19 +64,6 @@ class ConfigError(Exception):
     def __init__(self, errors: list[str]) -> None:
         super().__init__("; ".join(errors))
         self.errors = errors
-
-
-@dataclass
-class RobotCfg:
-    id: str
-    pose: tuple[float, float]
-    speed: float = 1.0
-    accel: float = 1.0
-    radius: float = 0.3
-    skills: list[str] = field(default_factory=list)
-    mode: str = "active"
-    charger: tuple[float, float] | None = None
-    cls: str = ""
 
 
 @dataclass
@@ -96,7 +91,18 @@ class FleetConfig:
     world_args: list[str] = field(default_factory=list)
     coordinator_args: list[str] = field(default_factory=list)
     agent_args: list[str] = field(default_factory=list)
-    robots: list[RobotCfg] = field(default_factory=list)
+    fleet: FleetSpec = field(default_factory=lambda: FleetSpec(()))
+    run_dir: Path | None = None  # where the fleet's files go (spec for the agents); default runs/<ns>
+
+    @property
+    def robots(self) -> tuple[RobotSpec, ...]:
+        """The fleet's robots, in config order."""
+        return self.fleet.robots
+
+    @property
+    def state_dir(self) -> Path:
+        """The directory of this fleet's files: run_dir, or runs/<ns>."""
+        return self.run_dir if self.run_dir is not None else Path("runs") / self.ns
     tasks: list[TaskCfg] = field(default_factory=list)
 
 
@@ -148,7 +154,6 @@ def _args(d, what, errors) -> list[str]:
 
 
 def load_config(path: str | Path) -> FleetConfig:
-    import tomllib
 
     path = Path(path)
     try:
@@ -210,80 +215,10 @@ def load_config(path: str | Path) -> FleetConfig:
     cfg.coordinator_args = _args(raw.get("coordinator"), "[coordinator]", errors)
     cfg.agent_args = _args(raw.get("agents"), "[agents]", errors)
 
-    classes = raw.get("classes", {})
-    if not isinstance(classes, dict):
-        errors.append("classes must be a table of named classes, e.g. [classes.std]")
-        classes = {}
-    for name, c in classes.items():
-        if _unknown(c, CLASS_FIELDS, f"classes.{name}", errors):
-            for k in ("speed", "accel", "radius"):
-                if k in c:
-                    _num(c[k], f"classes.{name}.{k}", errors, positive=True)
-            _skills(c.get("skills"), f"classes.{name}.skills", errors)
-
-    robots = raw.get("robots")
-    if not isinstance(robots, list) or not robots:
-        errors.append("robots: at least one [[robots]] entry is needed")
-        robots = []
-    seen: set[str] = set()
-    chargers_taken: set[tuple[float, float]] = set()
-    for i, r in enumerate(robots):
-        what = f"robots[{i}]"
-        if not _unknown(r, ROBOT_FIELDS, what, errors):
-            continue
-        rid = r.get("id")
-        if not isinstance(rid, str) or not rid or any(c in rid for c in "/*$?# "):
-            errors.append(f"{what}: id must be a non-empty name without '/', '*' or spaces, got {rid!r}")
-            continue
-        what = f"robot {rid!r}"
-        if rid in seen:
-            errors.append(f"{what}: duplicate robot id")
-            continue
-        seen.add(rid)
-        base = {}
-        if "class" in r:
-            if r["class"] not in classes:
-                errors.append(f"{what}: unknown class {r['class']!r}; defined: {sorted(classes)}")
-                continue
-            base = dict(classes[r["class"]])
-        base.update({k: v for k, v in r.items() if k in CLASS_FIELDS})
-        rc = RobotCfg(rid, (0.0, 0.0), cls=r.get("class", ""))
-        for k in ("speed", "accel", "radius"):
-            if k in base:
-                v = _num(base[k], f"{what}: {k}", errors, positive=True)
-                if v is not None:
-                    setattr(rc, k, v)
-        rc.skills = _skills(base.get("skills"), f"{what}: skills", errors)
-        mode = r.get("mode", "active")
-        if mode not in ("active", "rest"):
-            errors.append(f"{what}: mode must be 'active' or 'rest', got {mode!r}")
-        rc.mode = mode
-        for k in ("pose", "charger"):
-            if k not in r:
-                continue
-            pt = _point(r[k], omap, f"{what}: {k}", errors)
-            if pt is not None and omap is not None:
-                try:
-                    omap.check_point(pt, f"{what}: {k}", rc.radius)
-                except ValidationError as e:
-                    errors.append(str(e))
-                    pt = None
-            setattr(rc, k, pt)
-        if "pose" not in r:
-            errors.append(f"{what}: missing field 'pose'")
-        cfg.robots.append(rc)
-    # distinct chargers: the nearest free charging station for robots that do not name one
-    if omap is not None:
-        stations = list(omap.station_points("charging").values())
-        for rc in cfg.robots:
-            if rc.charger is not None:
-                chargers_taken.add(rc.charger)
-        for rc in cfg.robots:
-            if rc.charger is None and rc.pose is not None:
-                free = [s for s in stations if s not in chargers_taken]
-                if free:
-                    rc.charger = min(free, key=lambda s: math.hypot(s[0] - rc.pose[0], s[1] - rc.pose[1]))
-                    chargers_taken.add(rc.charger)
+    try:
+        cfg.fleet = FleetSpec.from_tables(raw.get("classes", {}), raw.get("robots"), omap)
+    except SpecError as e:
+        errors += e.errors
 
     tasks = raw.get("tasks", [])
     if not isinstance(tasks, list):
@@ -335,7 +270,7 @@ def _point(v, omap, what, errors):
     if isinstance(v, str):
         if omap is None:
             return None
-        for kind, named in omap.stations.items():
+        for named in omap.stations.values():
             if v in named:
                 return tuple(named[v])
         errors.append(f"{what}: no station named {v!r} on the map")
@@ -355,9 +290,21 @@ def lockstep(cfg: FleetConfig) -> bool:
     return cfg.world_speed == "max" and "--no-lockstep" not in cfg.world_args
 
 
-def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
-    from deploy.process import python_module
+def spec_file(cfg: FleetConfig) -> Path:
+    """Where the launcher writes the resolved fleet spec that every agent reads (`--fleet FILE --id ID`)."""
+    return cfg.state_dir / "fleet.json"
 
+
+def write_spec(cfg: FleetConfig) -> Path:
+    """Write the resolved fleet spec (shared/spec.py) for the agents; returns its path."""
+    path = spec_file(cfg)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cfg.fleet.save(path)
+    return path
+
+
+def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
+    """Every process of the fleet as (name, argv): router, world, coordinator, then one agent per robot."""
     # a lockstep world starts paused: world time does not run while agents warm up; released once they are up
     paused = ["--paused"] if lockstep(cfg) and "--paused" not in cfg.world_args else []
     out = [
@@ -368,14 +315,9 @@ def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
                                       "--map", str(cfg.map), "--speed-factor", f"{cfg.speed_factor:g}",
                                       *cfg.coordinator_args)),
     ]
+    spec = spec_file(cfg)
     for r in cfg.robots:
-        args = ["--id", r.id, "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map),
-                "--pose", f"{r.pose[0]:g},{r.pose[1]:g}", "--speed", f"{r.speed:g}", "--accel", f"{r.accel:g}",
-                "--radius", f"{r.radius:g}", "--mode", r.mode]
-        if r.skills:
-            args += ["--skills", ",".join(r.skills)]
-        if r.charger is not None:
-            args += ["--charger", f"{r.charger[0]:g},{r.charger[1]:g}"]
+        args = ["--fleet", str(spec), "--id", r.id, "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map)]
         out.append((f"agent-{r.id}", python_module("robot_agent.agent", *args, *cfg.agent_args)))
     return out
 
@@ -410,6 +352,7 @@ class Launcher:
         print(line, file=self.out, flush=True)
 
     def start_all(self, stop) -> bool:
+        write_spec(self.cfg)
         cmds = commands(self.cfg)
         # router, world and coordinator one after the other (each needs the previous), agents together
         head, agents = cmds[:3], cmds[3:]
@@ -419,7 +362,6 @@ class Launcher:
         return not stop.is_set() and self._start_wait(agents)
 
     def _start_wait(self, group) -> bool:
-        from deploy.process import Child
 
         started = []
         for name, args in group:
@@ -436,11 +378,6 @@ class Launcher:
         return True
 
     def open_session(self) -> None:
-        from deploy.zsession import open_client
-        from shared.clock import WorldClock
-        from shared.keys import Keys
-        from shared.msgs_world import WorldClock as ClockMsg
-        from shared.wire import WireError, decode
 
         self.keys = Keys(self.cfg.ns)
         self.session = open_client(self.cfg.router)
@@ -458,8 +395,6 @@ class Launcher:
 
     def hold(self, holder: str, until: float, lease: float = 3.0) -> None:
         """Lockstep: hold the world at world time `until` (inf releases); a free-running world ignores it."""
-        from shared.msgs_world import WorldHold
-        from shared.wire import encode
 
         self.pub_hold.put(encode(WorldHold(holder, until, lease)))
 
@@ -469,8 +404,6 @@ class Launcher:
             self.hold("start", math.inf)
 
     def status(self, timeout: float = 2.0):
-        from shared.msgs_fleet import StatusQuery, StatusReply
-        from shared.wire import WireError, decode, encode
 
         for r in self.session.get(self.keys.status, payload=encode(StatusQuery()), timeout=timeout):
             if r.ok is not None:
@@ -481,8 +414,6 @@ class Launcher:
         return None
 
     def submit(self, t: TaskCfg):
-        from shared.msgs_fleet import SubmitReply, SubmitTask
-        from shared.wire import WireError, decode, encode
 
         msg = SubmitTask(t.pickup, t.delivery, t.delivery_time, t.relative, t.load_time, t.unload_time,
                          list(t.skills), t.id)
@@ -575,7 +506,6 @@ class Launcher:
                 st = self.status()
                 data = None
                 if st is not None:
-                    from dataclasses import asdict
 
                     data = asdict(st)
                     data["submitted"] = [{"t": t, **asdict(r)} for t, r in self.submitted]
@@ -627,7 +557,6 @@ def parse_args(argv):
 
 
 def run(a) -> int:
-    from deploy.process import StopFlag
 
     try:
         cfg = load_config(a.config)
@@ -642,6 +571,7 @@ def run(a) -> int:
     if a.world_speed:
         cfg.world_speed = a.world_speed
     if a.check:
+        write_spec(cfg)
         for name, args in commands(cfg):
             print(f"{name}: {' '.join(args)}")
         return 0

@@ -1,7 +1,7 @@
-"""Process plumbing shared by every jitfleet process, the launcher and the integration tests.
+"""Starting and stopping jitfleet processes: the launcher's and the integration tests' side.
 
-- `StopFlag`: SIGTERM and SIGINT set it; a process loop runs `while not stop.is_set()`.
-- `ready(name, **info)`: the one readiness line a process prints on stdout once it can do its job.
+(The processes' own side, the stop flag and the readiness line, is in shared/bus/node.py.)
+
 - `Child`: a subprocess started with `subprocess.Popen` (never fork after opening Zenoh) whose stdout
   is read by a thread, so that callers can wait for its readiness line with a deadline, and which is
   stopped with SIGTERM, then SIGKILL after a grace period.
@@ -12,38 +12,13 @@ from __future__ import annotations
 import os
 import queue
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
 
-READY = "READY"
-
-
-class StopFlag:
-    def __init__(self, install: bool = True) -> None:
-        self._ev = threading.Event()
-        if install and threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, self._handler)
-            signal.signal(signal.SIGINT, self._handler)
-
-    def _handler(self, signum, frame) -> None:
-        self._ev.set()
-
-    def set(self) -> None:
-        self._ev.set()
-
-    def is_set(self) -> bool:
-        return self._ev.is_set()
-
-    def wait(self, timeout: float) -> bool:
-        return self._ev.wait(timeout)
-
-
-def ready(name: str, **info) -> None:
-    """Print `READY <name> key=value ...` on stdout, flushed: the line launchers and tests wait for."""
-    extra = " ".join(f"{k}={v}" for k, v in info.items())
-    print(f"{READY} {name} {extra}".rstrip(), flush=True)
+from shared.bus.node import READY
 
 
 class Child:
@@ -54,7 +29,7 @@ class Child:
         self.name = name
         self.args = args
         self.lines: list[str] = []
-        self._q: "queue.Queue[str | None]" = queue.Queue()
+        self._q: queue.Queue[str | None] = queue.Queue()
         self.echo = echo
         full_env = dict(os.environ)
         full_env.setdefault("PYTHONUNBUFFERED", "1")
@@ -123,12 +98,12 @@ class Child:
 
 
 def python_module(module: str, *args: str) -> list[str]:
+    """The argv that runs `python -m module args...` with this interpreter."""
     return [sys.executable, "-m", module, *args]
 
 
 def free_port() -> int:
-    import socket
-
+    """A TCP port on 127.0.0.1 that was free a moment ago (for a router endpoint)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]

@@ -17,6 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy.report import load_poses, map_axes, tracks
+from shared.maps import OccupancyMap
+
 OUTCOME_COLOR = {"delivered": "tab:green", "late": "tab:orange", "failed": "tab:red", "rejected": "tab:gray",
                  "unfinished": "tab:purple"}
 
@@ -30,8 +33,6 @@ def render(run_dir, out=None, fps: int = 10, speedup: float = 10.0, max_frames: 
     from matplotlib import animation
     from matplotlib.patches import Circle, Rectangle
 
-    from deploy.report import load_poses, map_axes, tracks
-    from shared.maps import OccupancyMap
 
     run_dir = Path(run_dir)
     rep_path = run_dir / "report.json"

@@ -14,12 +14,16 @@ event stream, the submission replies, the status samples the runner polled, and 
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from shared.maps import OccupancyMap
+from shared.paths import oracle_for
 
 OUTCOMES = ("delivered", "late", "failed", "rejected", "unfinished")
 CLOCK_SLACK = 1.0  # world seconds
@@ -126,8 +130,6 @@ def intervals_from_samples(samples: list[dict], t_end: float) -> dict[str, list[
 
 # --- the report ------------------------------------------------------------------------------------
 def build_report(run_dir: str | Path) -> dict:
-    from shared.maps import OccupancyMap
-    from shared.paths import oracle_for
 
     run_dir = Path(run_dir)
     run = json.loads((run_dir / "run.json").read_text())
@@ -360,7 +362,6 @@ def plot_map(report: dict, run_dir: Path, out: Path) -> None:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Rectangle
 
-    from shared.maps import OccupancyMap
 
     plt = _plt()
     omap = OccupancyMap.load(report["map"])
@@ -530,7 +531,6 @@ def summary(rep: dict) -> str:
 
 
 def main(argv=None) -> int:
-    import argparse
 
     ap = argparse.ArgumentParser(prog="python -m deploy.report", description="Rebuild the report of a run directory.")
     ap.add_argument("run", help="run directory (holds run.json and poses.jsonl)")

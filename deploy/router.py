@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from deploy.process import StopFlag, ready
-from deploy.zsession import DEFAULT_ENDPOINT, router_config
+import zenoh
+
+from shared.bus.node import StopFlag, ready
+from shared.bus.session import DEFAULT_ENDPOINT, router_config
 
 
 def parse_args(argv):
@@ -17,7 +19,6 @@ def parse_args(argv):
 
 
 def run(cfg) -> int:
-    import zenoh
 
     stop = StopFlag()
     try:

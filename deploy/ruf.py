@@ -26,18 +26,20 @@ from pathlib import Path
 
 import numpy as np
 
+from coordinator.solver import solve
+from deploy.report import plot_ruf, ruf_from_intervals
+from deploy.scenario import Progress
+from shared.costs import build_problem
+from shared.generate import poisson_times
+from shared.maps import OccupancyMap, default_map_path
+from shared.model import Mode, Robot, Task
+from shared.verify import verify
+
 
 def study(rate: float, duration: float, seed: int, robots: int = 10, speed: float = 1.0, radius: float = 0.3,
           speed_factor: float = 0.8, lead=(60.0, 120.0), omap=None, progress=None) -> dict:
     """One arrival rate. Returns counts, RUF(n) in %, per-robot active seconds and timing."""
-    from coordinator.solver import solve
-    from shared.costs import build_problem
-    from shared.generate import poisson_times
-    from shared.maps import OccupancyMap, default_map_path
-    from shared.model import Mode, Robot, Task
-    from shared.verify import verify
 
-    from deploy.report import ruf_from_intervals
 
     omap = omap or OccupancyMap.load(default_map_path())
     rng = np.random.default_rng(seed)
@@ -146,8 +148,6 @@ def study(rate: float, duration: float, seed: int, robots: int = 10, speed: floa
 
 def run_study(rates, duration, seed, out_dir, robots=10, speed_factor=0.8, lead=(60.0, 120.0), out=sys.stdout,
               plot=True) -> dict:
-    from deploy.report import plot_ruf
-    from deploy.scenario import Progress
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

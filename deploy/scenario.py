@@ -66,8 +66,17 @@ import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from deploy.launcher import ConfigError, FleetConfig, Launcher, _num, _unknown, load_config, lockstep
-from shared.maps import OccupancyMap
+from deploy.process import free_port
+from deploy.report import write_report
+from shared.bus.node import StopFlag
+from shared.generate import poisson_times
+from shared.maps import OccupancyMap, default_map_path
+from shared.msgs_fleet import FleetEvent, SubmitReply, SubmitTask
+from shared.msgs_world import CloseRoad, ControlReply, OpenRoad, StatusRequest, WorldStatus
+from shared.wire import WireError, decode, encode
 
 SCENARIO_FIELDS = {"name", "description", "time_limit", "transform", "tasks", "generator", "events"}
 TASK_FIELDS = {"id", "submit_at", "pickup", "delivery", "delivery_time", "load_time", "unload_time", "skills"}
@@ -207,7 +216,6 @@ def load_scenario(path: str | Path) -> Scenario:
     # path), after the transform and with the map path made absolute.
     fleet_raw = dict(raw)
     if "map" in fleet_raw and isinstance(fleet_raw["map"], str) and not Path(fleet_raw["map"]).is_absolute():
-        from shared.maps import default_map_path
 
         p = Path(fleet_raw["map"])
         cand = [path.parent / p, Path.cwd() / p, default_map_path().parent / p]
@@ -237,7 +245,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
     def point(v, what):
         if isinstance(v, str):
-            for kind, named in omap.stations.items():
+            for named in omap.stations.values():
                 if v in named:
                     return list(named[v]), v
             errors.append(f"{what}: no station named {v!r} on the map")
@@ -341,9 +349,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def _generate(gen: dict, omap: OccupancyMap, errors: list[str], start_index: int = 0) -> list[STask]:
-    import numpy as np
 
-    from shared.generate import poisson_times
 
     rate = _num(gen.get("rate"), "generator.rate", errors, 0.0)
     dur = _num(gen.get("duration"), "generator.duration", errors, 0.0)
@@ -455,7 +461,6 @@ class Progress:
 class Runner:
     def __init__(self, scen: Scenario, run_dir: Path, speed: str | None = None, out=sys.stdout,
                  echo: bool = False) -> None:
-        from deploy.process import free_port
 
         self.scen = scen
         self.dir = run_dir
@@ -465,6 +470,7 @@ class Runner:
         cfg.ns = f"{scen.name}-{uuid.uuid4().hex[:6]}"
         if speed is not None:
             cfg.world_speed = speed
+        cfg.run_dir = run_dir
         self.poses = run_dir / "poses.jsonl"
         cfg.world_args = [a for a in cfg.world_args] + ["--record", str(self.poses)]
         self.progress = Progress(out)
@@ -482,8 +488,6 @@ class Runner:
 
     # the run's own listeners
     def _listen(self) -> None:
-        from shared.msgs_fleet import FleetEvent
-        from shared.wire import WireError, decode
 
         def on_event(s):
             try:
@@ -498,8 +502,6 @@ class Runner:
 
     def submit_async(self, t: STask) -> None:
         """Send the submission and return: the reply (after the plan that decides it) lands in self.replies."""
-        from shared.msgs_fleet import SubmitReply, SubmitTask
-        from shared.wire import WireError, decode, encode
 
         msg = SubmitTask(tuple(t.pickup), tuple(t.delivery), self.t0 + t.delivery_time, False, t.load_time,
                          t.unload_time, list(t.skills), t.id)
@@ -526,8 +528,6 @@ class Runner:
         self.launcher.session.get(self.launcher.keys.tasks, handler=on_reply, payload=encode(msg), timeout=15.0)
 
     def world_control(self, msg) -> dict:
-        from shared.msgs_world import ControlReply
-        from shared.wire import WireError, decode, encode
 
         for r in self.launcher.session.get(self.launcher.keys.world_control, payload=encode(msg), timeout=5.0):
             if r.ok is not None:
@@ -539,8 +539,6 @@ class Runner:
 
     def driving_clear(self, rid: str) -> bool:
         """The robot moves and is at least 1.5 m from every station of the map (the world's own status)."""
-        from shared.msgs_world import StatusRequest, WorldStatus
-        from shared.wire import WireError, decode, encode
 
         if not hasattr(self, "_stations"):
             omap = OccupancyMap.load(self.scen.fleet.map)
@@ -561,7 +559,6 @@ class Runner:
         return False
 
     def perform(self, ev: SEvent, closures: dict) -> None:
-        from shared.msgs_world import CloseRoad, OpenRoad
 
         now = self.launcher.clock.now()
         rec = {"kind": ev.kind, "scheduled": ev.at, "t": now - self.t0, "t_world": now}
@@ -738,7 +735,7 @@ class Runner:
                              "world_speed": cfg.world_speed, "speed_factor": cfg.speed_factor,
                              "map": str(cfg.map)},
                 "robots": [{"id": r.id, "class": r.cls, "pose": list(r.pose), "speed": r.speed, "radius": r.radius,
-                            "skills": r.skills, "mode": r.mode, "charger": list(r.charger) if r.charger else None}
+                            "skills": list(r.skills), "mode": r.mode.value, "charger": list(r.charger) if r.charger else None}
                            for r in cfg.robots],
                 "tasks": [asdict(t) for t in self.scen.tasks],
                 "scripted": [asdict(e) for e in self.scen.events],
@@ -782,8 +779,6 @@ def _status_dict(st) -> dict | None:
 
 def run_scenario(path, out_dir=None, speed=None, out=sys.stdout, stop=None, echo=False, plots=True) -> tuple[int, Path]:
     """Run one scenario file; write RUN/run.json and the report. Returns (exit status, run dir)."""
-    from deploy.process import StopFlag
-    from deploy.report import write_report
 
     scen = load_scenario(path)
     run_dir = Path(out_dir) if out_dir else Path("runs") / scen.name

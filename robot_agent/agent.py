@@ -28,65 +28,128 @@ import queue
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
+
+from robot_agent.avoidance import Neighbour
+from robot_agent.executor import Executor, Phase, default_follower_factory
+from shared.bus.node import Bad, Node, decoder, run_node
+from shared.bus.options import add_bus_arguments, point, positive
+from shared.bus.session import BusConfig
+from shared.clock import WallClock, WorldClock
+from shared.costs import KAPPA, first_row, subsequent_rows, task_legs
+from shared.errors import ValidationError, WireError
+from shared.keys import Keys
 from shared.maps import OccupancyMap, Rect, default_map_path
-from shared.model import Mode, Robot, RobotClass, Task, ValidationError
-from shared.keys import DEFAULT_NS, Keys
-from deploy.cliargs import point, positive
+from shared.model import Mode, Robot, RobotClass, Task
+from shared.msgs_fleet import (
+    AgentReport,
+    AgentStatus,
+    Assignment,
+    Availability,
+    CostRows,
+    Hello,
+    PlanRequest,
+    Register,
+    chain_from_links,
+)
+from shared.msgs_world import (
+    ControlReply,
+    MapChange,
+    RemoveRobot,
+    SpawnRobot,
+    StatusRequest,
+    VelocityCmd,
+    WorldPoses,
+    WorldStatus,
+)
+from shared.msgs_world import WorldClock as ClockMsg
+from shared.paths import oracle_for, warm_fields
+from shared.spec import FleetSpec, RobotSpec
+from shared.wire import decode, encode
 
 log = logging.getLogger("jitfleet.agent")
 
 SENSE = 4.0  # m: neighbours closer than this are passed to local avoidance
+DEFAULT_LEASE_MS = 1000  # an agent's Zenoh lease: a frozen agent is noticed in about a second
 
 
 @dataclass
 class AgentConfig:
-    id: str
-    connect: str = "tcp/127.0.0.1:7447"
-    ns: str = DEFAULT_NS
+    """What one agent process runs with.
+
+    Attributes:
+        spec: the robot (shared/spec.py): id, spawn pose, speed, accel, radius, skills, mode, charger.
+        bus: the router endpoint, namespace and lease.
+        map: the occupancy map YAML every fleet process shares.
+        world: drive a body in the sim2d world (False: integrate a kinematic body, wall clock).
+        control_dt: world seconds between two velocity commands.
+        margin: world seconds: aim to be at the delivery point this early.
+        spawn_timeout: wall seconds to wait for the world to spawn the body / send a clock.
+    """
+
+    spec: RobotSpec
+    bus: BusConfig = BusConfig(lease_ms=DEFAULT_LEASE_MS)
     map: str = str(default_map_path())
-    pose: tuple[float, float] = (2.0, 2.0)
-    speed: float = 1.0
-    accel: float = 1.0
-    radius: float = 0.3
-    skills: list[str] = field(default_factory=list)
-    mode: str = "active"
-    charger: tuple[float, float] | None = None
-    lease_ms: int = 1000
     world: bool = True
-    control_dt: float = 0.1  # world seconds between two velocity commands
-    margin: float = 2.0  # world seconds: aim to be at the delivery point this early
-    spawn_timeout: float = 20.0  # wall seconds to wait for the world to spawn the body / send a clock
+    control_dt: float = 0.1
+    margin: float = 2.0
+    spawn_timeout: float = 20.0
 
 
-def parse_args(argv) -> AgentConfig:
-    ap = argparse.ArgumentParser(prog="jitfleet agent", description="Run one robot agent.")
+OVERRIDES = ("pose", "speed", "accel", "radius", "skills", "mode", "charger")
+
+
+def parse_args(argv: list[str]) -> AgentConfig:
+    """The agent's options: the robot from `--fleet FILE --id ID` (the launcher's resolved fleet spec) or
+    from flags alone; flags given beside `--fleet` override the file's values."""
+    ap = argparse.ArgumentParser(
+        prog="jitfleet agent",
+        description="Run one robot agent: it costs its own rows on its own inflated map, builds its own chain "
+                    "from the coordinator's assignments and drives its body in the sim2d world.")
     ap.add_argument("--id", required=True, help="robot id (unique in the fleet)")
-    ap.add_argument("--connect", default="tcp/127.0.0.1:7447", help="router endpoint")
-    ap.add_argument("--ns", default=DEFAULT_NS, help="fleet namespace (keys under jitfleet/<ns>/)")
+    ap.add_argument("--fleet", default=None,
+                    help="the fleet spec file `jitfleet up` writes (runs/<ns>/fleet.json): the robot's values "
+                         "come from it; the flags below override them")
+    add_bus_arguments(ap)
     ap.add_argument("--map", default=str(default_map_path()), help="occupancy map YAML (default: bundled warehouse)")
     ap.add_argument("--pose", type=point, default=None, help="spawn pose x,y (default: its charger)")
-    ap.add_argument("--speed", type=positive("--speed"), default=1.0, help="maximum speed, m/s")
-    ap.add_argument("--accel", type=positive("--accel"), default=1.0, help="maximum acceleration, m/s^2")
-    ap.add_argument("--radius", type=positive("--radius"), default=0.3, help="footprint radius, m")
-    ap.add_argument("--skills", default="", help="comma-separated skills, e.g. heavy,cold")
-    ap.add_argument("--mode", choices=("active", "rest"), default="active",
-                    help="start active, or at rest (a restarted robot rejoins as rest)")
+    ap.add_argument("--speed", type=positive("--speed"), default=None, help="maximum speed, m/s (default 1)")
+    ap.add_argument("--accel", type=positive("--accel"), default=None, help="maximum acceleration, m/s^2 (default 1)")
+    ap.add_argument("--radius", type=positive("--radius"), default=None, help="footprint radius, m (default 0.3)")
+    ap.add_argument("--skills", default=None, help="comma-separated skills, e.g. heavy,cold")
+    ap.add_argument("--mode", choices=("active", "rest"), default=None,
+                    help="start active (default), or at rest (a restarted robot rejoins as rest)")
     ap.add_argument("--charger", type=point, default=None,
                     help="where it rests, x,y (default: the map's nearest charging station)")
-    ap.add_argument("--lease-ms", type=int, default=1000, help="Zenoh lease announced by this agent")
+    ap.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS,
+                    help=f"Zenoh lease announced by this agent, ms (default {DEFAULT_LEASE_MS})")
     ap.add_argument("--world", dest="world", action="store_true", default=True,
                     help="drive a body in the sim2d world (default)")
     ap.add_argument("--no-world", dest="world", action="store_false",
                     help="no world: integrate a kinematic body and use the wall clock")
     ap.add_argument("--margin", type=float, default=2.0, help="arrive this many world seconds before delivery")
-    ap.add_argument("--control-dt", type=positive("--control-dt"), default=0.1, help="world seconds between velocity commands")
+    ap.add_argument("--control-dt", type=positive("--control-dt"), default=0.1,
+                    help="world seconds between velocity commands")
     a = ap.parse_args(argv)
-    skills = sorted({s.strip() for s in a.skills.split(",") if s.strip()})
-    return AgentConfig(id=a.id, connect=a.connect, ns=a.ns, map=a.map, pose=a.pose, speed=a.speed, accel=a.accel,
-                       radius=a.radius, skills=skills, mode=a.mode, charger=a.charger, lease_ms=a.lease_ms,
-                       world=a.world, control_dt=a.control_dt, margin=a.margin)
+    given: dict[str, Any] = {k: getattr(a, k) for k in OVERRIDES if getattr(a, k) is not None}
+    if "skills" in given:
+        given["skills"] = [s.strip() for s in given["skills"].split(",") if s.strip()]
+    try:
+        base = FleetSpec.load(a.fleet).robot(a.id).to_dict() if a.fleet else {"id": a.id}
+        base.update(given)
+        if "pose" not in base or "charger" not in base:
+            omap = OccupancyMap.load(a.map)
+            if "charger" not in base:
+                base["charger"] = nearest_charger(omap, base.get("pose", (0.0, 0.0))) or base.get("pose", (0.0, 0.0))
+            base.setdefault("pose", base["charger"])
+        spec = RobotSpec.from_dict(base)
+    except ValidationError as e:
+        ap.error(str(e))
+    return AgentConfig(spec=spec, bus=BusConfig(a.connect, a.ns, a.lease_ms), map=a.map, world=a.world,
+                       control_dt=a.control_dt, margin=a.margin)
 
 
 def nearest_charger(omap: OccupancyMap, pose) -> tuple[float, float] | None:
@@ -112,10 +175,6 @@ class TaskCache:
         self.hits = self.misses = 0
 
     def tasks(self, table, oracle, map_version: int):
-        import numpy as np
-
-        from shared.costs import task_legs
-
         if oracle is not self.oracle or map_version != self.map_version:
             self.oracle, self.map_version, self.items = oracle, map_version, {}
         items, new = self.items, {}
@@ -138,36 +197,32 @@ class TaskCache:
         return tasks, legs
 
 
-def cost_rows(cfg: AgentConfig, req, oracle, map_version: int, cache: TaskCache | None = None):
+def cost_rows(spec: RobotSpec, req: PlanRequest, oracle: Any, map_version: int,
+              cache: TaskCache | None = None) -> CostRows | None:
     """This robot's CostRows for a PlanRequest, or None if it is not a candidate of that plan.
 
     `cache` (the agent's TaskCache) saves rebuilding the tasks and their legs on every round."""
-    from shared.costs import KAPPA, first_row, subsequent_rows
-    from shared.msgs_fleet import CostRows
-
     t0 = time.perf_counter()
-    av = req.robots.get(cfg.id)
+    av = req.robots.get(spec.id)
     if av is None:
         return None
     tasks, legs = (cache or TaskCache()).tasks(req.tasks, oracle, map_version)
-    robot = Robot(cfg.id, tuple(av.pose), cfg.speed, cfg.radius, frozenset(cfg.skills),
-                  Mode(av.mode) if av.mode in ("active", "rest") else Mode.ACTIVE, av.time)
+    robot = Robot(spec.id, tuple(av.pose), spec.speed, spec.radius, frozenset(spec.skills),
+                  Mode(av.mode) if av.mode in (Mode.ACTIVE, Mode.REST) else Mode.ACTIVE, av.time)
     fr = first_row(robot, tasks, oracle, req.t_ref, req.speed_factor, KAPPA, legs)
-    shard = [k for k in req.shards.get(cfg.id, []) if 0 <= k < len(tasks)]
+    shard = [k for k in req.shards.get(spec.id, []) if 0 <= k < len(tasks)]
     rows = {}
     if shard:
-        cls = RobotClass(cfg.speed, cfg.radius, tuple(cfg.skills))
+        cls = RobotClass(spec.speed, spec.radius, tuple(spec.skills))
         mat = subsequent_rows(cls, tasks, shard, oracle, req.speed_factor, KAPPA, legs)
         rows = {int(k): mat[i] for i, k in enumerate(shard)}
-    return CostRows(plan_id=req.plan_id, robot=cfg.id, map_version=map_version, first=fr.cost,
+    return CostRows(plan_id=req.plan_id, robot=spec.id, map_version=map_version, first=fr.cost,
                     first_distance=fr.distance, first_late=fr.late, rows=rows, kappa=KAPPA,
                     compute_ms=(time.perf_counter() - t0) * 1e3)
 
 
 def chain_for(robot: str, asg) -> tuple[list[Task], set[str]]:
     """This robot's chain (paper Algorithm 2) and the task ids the assignment gives to other robots."""
-    from shared.msgs_fleet import chain_from_links
-
     index = {tid: j for j, tid in enumerate(asg.tasks.ids)}
     ids = chain_from_links(robot, asg.first, asg.next)
     chain = [asg.tasks.task(index[i]) for i in ids if i in index]
@@ -205,38 +260,35 @@ class KinematicBody:
 # --- the process -------------------------------------------------------------------------------
 class Agent:
     def __init__(self, cfg: AgentConfig, session, stop) -> None:
-        from robot_agent.executor import Executor, default_follower_factory
-        from shared.clock import WallClock, WorldClock
-        from shared.paths import oracle_for
-
         self.cfg = cfg
+        self.spec = cfg.spec
         self.session = session
         self.stop = stop
-        self.keys = Keys(cfg.ns)
+        self.keys = Keys(cfg.bus.ns)
         self.base_map = OccupancyMap.load(cfg.map)
         self.map = self.base_map
-        if cfg.charger is None:
-            cfg.charger = nearest_charger(self.base_map, cfg.pose or (0.0, 0.0)) or (cfg.pose or (0.0, 0.0))
-        if cfg.pose is None:
-            cfg.pose = cfg.charger
-        self.map.check_point(cfg.pose, f"agent {cfg.id}: spawn pose")
-        self.map.check_point(cfg.charger, f"agent {cfg.id}: charger")
-        self.oracle = oracle_for(self.map, cfg.radius)
-        self.make_follower = lambda omap: default_follower_factory(cfg.speed, cfg.accel, cfg.radius, omap,
+        if self.spec.charger is None:
+            self.spec = self.spec.with_(charger=nearest_charger(self.base_map, self.spec.pose) or self.spec.pose)
+        assert self.spec.charger is not None
+        self.map.check_point(self.spec.pose, f"agent {self.spec.id}: spawn pose")
+        self.map.check_point(self.spec.charger, f"agent {self.spec.id}: charger")
+        self.oracle = oracle_for(self.map, self.spec.radius)
+        self.make_follower = lambda omap: default_follower_factory(self.spec.speed, self.spec.accel,
+                                                                   self.spec.radius, omap,
                                                                    dt=cfg.control_dt)
         self.stations = [p for kind in self.base_map.stations.values() for p in kind.values()]
-        self.executor = Executor(cfg.id, self.oracle, cfg.charger, self.make_follower(self.map),
-                                 margin=cfg.margin, pose=cfg.pose, rest=cfg.mode == "rest", speed=cfg.speed,
-                                 accel=cfg.accel, stations=self.stations)
+        self.executor = Executor(self.spec.id, self.oracle, self.spec.charger, self.make_follower(self.map),
+                                 margin=cfg.margin, pose=self.spec.pose, rest=self.spec.mode == Mode.REST,
+                                 speed=self.spec.speed, accel=self.spec.accel, stations=self.stations)
         self.clock = WorldClock() if cfg.world else WallClock(start=time.time())  # Unix seconds, as the coordinator
-        self.q: "queue.Queue[tuple]" = queue.Queue()
+        self.q: queue.Queue[tuple] = queue.Queue()
         self._poses_lock = threading.Lock()
         self._poses = None  # latest WorldPoses
         self._poses_pending = False
-        self.pose = tuple(cfg.pose)
+        self.pose = tuple(self.spec.pose)
         self.velocity = (0.0, 0.0)
         self.neighbours: list = []
-        self.body = None if cfg.world else KinematicBody(cfg.pose, cfg.speed, cfg.accel)
+        self.body = None if cfg.world else KinematicBody(self.spec.pose, self.spec.speed, self.spec.accel)
         self.last_cmd_t = -math.inf
         self.last_cmd = (0.0, 0.0)
         self.poses_seq = -1  # the last world poses message seen (lockstep: every command answers it)
@@ -244,7 +296,7 @@ class Agent:
         self.plans_seen = 0
         self.rows_sent = 0
         self.task_cache = TaskCache()  # tasks and legs costed in earlier rounds (costing thread only)
-        self.plan_q: "queue.Queue" = queue.Queue()  # PlanRequests for the costing thread
+        self.plan_q: queue.Queue = queue.Queue()  # PlanRequests for the costing thread
         self._costing: threading.Thread | None = None
         self.decl = []  # every declared entity, kept alive for the process's life
 
@@ -255,29 +307,20 @@ class Agent:
         without this, several agents computing cold fields at once on a small machine miss the row
         deadline. Returns (fields, wall seconds).
         """
-        from shared.paths import warm_fields
-
         t0 = time.perf_counter()
-        n = warm_fields(self.oracle, self.base_map, [self.cfg.pose], self.stop)
+        n = warm_fields(self.oracle, self.base_map, [self.spec.pose], self.stop)
         return n, time.perf_counter() - t0
 
     # --- callbacks: decode and enqueue only -------------------------------------------------------
-    def _cb(self, tag, *types):
-        from shared.wire import WireError, decode
+    def _put_bad(self, bad: Bad) -> None:
+        self.q.put(("bad", f"{bad.key}: {bad.reason}"))
 
-        def cb(sample):
-            try:
-                self.q.put((tag, decode(sample.payload.to_bytes(), *types)))
-            except WireError as e:
-                self.q.put(("bad", f"{sample.key_expr}: {e}"))
-            except Exception as e:  # never let a callback die silently
-                self.q.put(("bad", f"{sample.key_expr}: {type(e).__name__}: {e}"))
-        return cb
+    def _cb(self, tag: str, *types: type) -> Any:
+        """A decode-and-enqueue callback: (tag, message) into the loop's queue, or ("bad", why)."""
+        return decoder(lambda item: self._put_bad(item) if isinstance(item, Bad) else self.q.put(item), *types,
+                       wrap=lambda key, msg: (tag, msg))
 
     def _on_poses(self, sample):
-        from shared.msgs_world import WorldPoses
-        from shared.wire import WireError, decode
-
         try:
             msg = decode(sample.payload.to_bytes(), WorldPoses)
         except WireError as e:
@@ -290,9 +333,6 @@ class Agent:
             self.q.put(("poses", None))
 
     def _on_clock(self, sample):
-        from shared.msgs_world import WorldClock as ClockMsg
-        from shared.wire import WireError, decode
-
         try:
             m = decode(sample.payload.to_bytes(), ClockMsg)
         except WireError as e:
@@ -300,24 +340,15 @@ class Agent:
             return
         self.clock.update(m.t, m.speed)
 
-    def _on_plan_request(self, sample):
+    def _on_plan_request(self, item: Any) -> None:
         """A plan request goes to the costing thread (rows do not wait for a control step of the loop);
         a Hello to the loop, as every other message."""
-        from shared.msgs_fleet import Hello, PlanRequest
-        from shared.wire import WireError, decode
-
-        try:
-            msg = decode(sample.payload.to_bytes(), PlanRequest, Hello)
-        except WireError as e:
-            self.q.put(("bad", f"{sample.key_expr}: {e}"))
-            return
-        except Exception as e:  # never let a callback die silently
-            self.q.put(("bad", f"{sample.key_expr}: {type(e).__name__}: {e}"))
-            return
-        if isinstance(msg, PlanRequest):
-            self.plan_q.put(msg)
+        if isinstance(item, Bad):
+            self._put_bad(item)
+        elif isinstance(item, PlanRequest):
+            self.plan_q.put(item)
         else:
-            self.q.put(("plan", msg))
+            self.q.put(("plan", item))
 
     def costing(self) -> None:
         """The costing thread: answer plan requests, the newest first (an older queued one is already
@@ -340,23 +371,20 @@ class Agent:
 
     # --- setup ---------------------------------------------------------------------------------
     def declare(self) -> None:
-        from shared.msgs_fleet import Assignment
-        from shared.msgs_world import MapChange
-
         s, k, cfg = self.session, self.keys, self.cfg
-        self.token = s.liveliness().declare_token(k.alive(cfg.id))
-        self.pub_report = s.declare_publisher(k.agent_report(cfg.id))
-        self.pub_rows = s.declare_publisher(k.plan_rows(cfg.id))
-        self.pub_register = s.declare_publisher(k.agent_register(cfg.id))
-        self.pub_cmd = s.declare_publisher(k.world_cmd(cfg.id)) if cfg.world else None
+        self.token = s.liveliness().declare_token(k.alive(self.spec.id))
+        self.pub_report = s.declare_publisher(k.agent_report(self.spec.id))
+        self.pub_rows = s.declare_publisher(k.plan_rows(self.spec.id))
+        self.pub_register = s.declare_publisher(k.agent_register(self.spec.id))
+        self.pub_cmd = s.declare_publisher(k.world_cmd(self.spec.id)) if cfg.world else None
         self.decl += [
             self.token, self.pub_report, self.pub_rows, self.pub_register,
-            s.declare_subscriber(k.plan_request, self._on_plan_request),
+            s.declare_subscriber(k.plan_request, decoder(self._on_plan_request, PlanRequest, Hello)),
             s.declare_subscriber(k.assignment, self._cb("assignment", Assignment)),
-            s.declare_queryable(k.agent_status(cfg.id), lambda q: self.q.put(("status", q))),
+            s.declare_queryable(k.agent_status(self.spec.id), lambda q: self.q.put(("status", q))),
         ]
         if self._costing is None:
-            self._costing = threading.Thread(target=self.costing, name=f"costing-{cfg.id}", daemon=True)
+            self._costing = threading.Thread(target=self.costing, name=f"costing-{self.spec.id}", daemon=True)
             self._costing.start()
         if cfg.world:
             self.decl += [
@@ -367,11 +395,9 @@ class Agent:
 
     def spawn(self) -> None:
         """Ask the world for a body at the spawn pose; a stale body of the same id is replaced."""
-        from shared.msgs_world import ControlReply, RemoveRobot, SpawnRobot
-        from shared.wire import WireError, decode, encode
-
         cfg = self.cfg
-        req = SpawnRobot(cfg.id, cfg.pose[0], cfg.pose[1], cfg.radius, cfg.speed, cfg.accel)
+        sp = self.spec
+        req = SpawnRobot(sp.id, sp.pose[0], sp.pose[1], sp.radius, sp.speed, sp.accel)
         deadline = time.monotonic() + cfg.spawn_timeout
         replaced = False
         last = "no answer from the world's control queryable"
@@ -394,23 +420,20 @@ class Agent:
                     # where the old one stands (the same robot rebooted)
                     replaced = True
                     old = self.world_body()
-                    list(self.session.get(self.keys.world_control, payload=encode(RemoveRobot(cfg.id)), timeout=3.0))
+                    list(self.session.get(self.keys.world_control, payload=encode(RemoveRobot(self.spec.id)), timeout=3.0))
                     if old is not None:
                         req.x, req.y = old.x, old.y
-                        cfg.pose = (old.x, old.y)
-                        self.pose = cfg.pose
-                        self.executor.pose = cfg.pose
-                    log.info("replaced a stale body of %s at (%.2f, %.2f)", cfg.id, req.x, req.y)
+                        self.spec = self.spec.with_(pose=(old.x, old.y))
+                        self.pose = self.spec.pose
+                        self.executor.pose = self.spec.pose
+                    log.info("replaced a stale body of %s at (%.2f, %.2f)", self.spec.id, req.x, req.y)
                     continue
                 raise RuntimeError(last)
             self.stop.wait(0.2)
-        raise RuntimeError(f"agent {cfg.id}: cannot spawn its body: {last}")
+        raise RuntimeError(f"agent {self.spec.id}: cannot spawn its body: {last}")
 
     def world_body(self):
         """This robot's body in the world's status, or None."""
-        from shared.msgs_world import StatusRequest, WorldStatus
-        from shared.wire import WireError, decode, encode
-
         for r in self.session.get(self.keys.world_status, payload=encode(StatusRequest()), timeout=3.0):
             if r.ok is None:
                 continue
@@ -419,41 +442,30 @@ class Agent:
             except WireError:
                 continue
             for b in st.robots:
-                if b.id == self.cfg.id:
+                if b.id == self.spec.id:
                     return b
         return None
 
     def register(self) -> None:
-        from shared.msgs_fleet import Register
-        from shared.wire import encode
-
-        cfg = self.cfg
-        self.pub_register.put(encode(Register(cfg.id, tuple(cfg.pose), cfg.speed, cfg.accel, cfg.radius,
-                                              list(cfg.skills), cfg.mode, tuple(cfg.charger), os.getpid())))
+        """Publish this robot's spec (its Register) for the coordinator."""
+        self.pub_register.put(encode(Register(self.spec, os.getpid())))
 
     # --- reports -------------------------------------------------------------------------------
     def mode(self) -> str:
-        from robot_agent.executor import Phase
-
         ex = self.executor
         if ex.committed is None and not ex.queue and ex.phase in (Phase.TO_REST, Phase.RESTING):
             return "rest"
-        if ex.committed is None and not ex.queue and ex.phase == Phase.IDLE and self.cfg.mode == "rest" \
+        if ex.committed is None and not ex.queue and ex.phase == Phase.IDLE and self.spec.mode == Mode.REST \
                 and ex.plan_id == 0:
             return "rest"
         return "active"
 
     def availability(self):
-        from shared.msgs_fleet import Availability
-
         pose, t, committed = self.executor.availability(self.clock.now())
         return Availability(tuple(pose), float(t), self.mode(), committed)
 
     def report(self, kind: str, task=None, detail: str = "", t: float | None = None) -> None:
-        from shared.msgs_fleet import AgentReport
-        from shared.wire import encode
-
-        rep = AgentReport(self.cfg.id, kind, self.clock.now() if t is None else t, tuple(self.pose), task,
+        rep = AgentReport(self.spec.id, kind, self.clock.now() if t is None else t, tuple(self.pose), task,
                           self.executor.plan_id, self.availability(), detail)
         self.pub_report.put(encode(rep))
         if kind not in ("state",):
@@ -468,32 +480,27 @@ class Agent:
 
     # --- handlers ------------------------------------------------------------------------------
     def on_plan(self, msg) -> None:
-        from shared.msgs_fleet import Hello
-        from shared.wire import encode
-
         if isinstance(msg, Hello):
             self.register()
             return
         self.plans_seen += 1
         oracle = self.oracle  # one reference for the whole request: a map change replaces it, not this one
         version = oracle.map.version if hasattr(oracle, "map") else self.map.version
-        rows = cost_rows(self.cfg, msg, oracle, version, self.task_cache)
+        rows = cost_rows(self.spec, msg, oracle, version, self.task_cache)
         if rows is not None:
             self.pub_rows.put(encode(rows))
             self.rows_sent += 1
 
     def on_assignment(self, asg) -> None:
-        chain, elsewhere = chain_for(self.cfg.id, asg)
-        if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.cfg.id in asg.rest,
+        chain, elsewhere = chain_for(self.spec.id, asg)
+        if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.spec.id in asg.rest,
                                committed=asg.committed):
-            if self.cfg.id in asg.rest and not chain:
+            if self.spec.id in asg.rest and not chain:
                 self.executor.go_rest()
             self.flush_events()
             self.report("state", None, f"plan {asg.plan_id}: chain {self.executor.chain_ids()}")
 
     def on_map(self, m) -> None:
-        from shared.paths import oracle_for
-
         if m.version == self.map.version:
             return
         try:
@@ -502,22 +509,19 @@ class Agent:
             log.warning("bad map change: %s", e)
             return
         self.map = self.base_map.with_closures(rects, m.version)
-        self.oracle = oracle_for(self.map, self.cfg.radius)
+        self.oracle = oracle_for(self.map, self.spec.radius)
         self.executor.set_oracle(self.oracle, self.map, self.make_follower(self.map))
         self.flush_events()
         self.report("state", None, f"map version {m.version}: {len(rects)} closure(s)")
 
     def on_status(self, q) -> None:
-        from robot_agent.messages import AgentStatus
-        from shared.wire import encode
-
         ex = self.executor
-        st = AgentStatus(self.cfg.id, self.mode(), ex.phase.value, self.clock.now(), tuple(self.pose),
+        st = AgentStatus(self.spec.id, self.mode(), ex.phase.value, self.clock.now(), tuple(self.pose),
                          ex.committed.id if ex.committed else None, ex.loaded, ex.chain_ids(), ex.plan_id,
                          self.map.version, self.cfg.world, os.getpid(), len(ex.delivered), self.plans_seen,
                          self.rows_sent)
         try:
-            q.reply(self.keys.agent_status(self.cfg.id), encode(st))
+            q.reply(self.keys.agent_status(self.spec.id), encode(st))
         finally:
             q.drop()
 
@@ -529,14 +533,11 @@ class Agent:
 
     def control(self, t: float) -> None:
         """One control step at world time t: executor -> velocity -> body."""
-        from shared.msgs_world import VelocityCmd
-        from shared.wire import encode
-
         cmd = self.executor.step(self.pose, self.velocity, self.neighbours, t)
         self.last_cmd_t = t
         self.last_cmd = (float(cmd[0]), float(cmd[1]))
         if self.pub_cmd is not None:
-            self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, *self.last_cmd, t, self.poses_seq)))
+            self.pub_cmd.put(encode(VelocityCmd(self.spec.id, *self.last_cmd, t, self.poses_seq)))
         else:
             self.body.apply(cmd, self.cfg.control_dt)
             self.pose = (self.body.x, self.body.y)
@@ -544,20 +545,18 @@ class Agent:
         self.flush_events()
 
     def on_poses(self) -> None:
-        from robot_agent.avoidance import Neighbour
-
         msg = self.take_poses()
         if msg is None:
             return
         me = None
         nbrs = []
         for r in msg.robots:
-            if r.id == self.cfg.id:
+            if r.id == self.spec.id:
                 me = r
         if me is None:
             return
         for r in msg.robots:
-            if r.id != self.cfg.id and (r.x - me.x) ** 2 + (r.y - me.y) ** 2 <= SENSE * SENSE:
+            if r.id != self.spec.id and (r.x - me.x) ** 2 + (r.y - me.y) ** 2 <= SENSE * SENSE:
                 nbrs.append(Neighbour(r.x, r.y, 0.0 if r.failed else r.vx, 0.0 if r.failed else r.vy, r.radius, r.id))
         self.pose = (me.x, me.y)
         self.velocity = (me.vx, me.vy)
@@ -568,10 +567,8 @@ class Agent:
         elif msg.lockstep and self.pub_cmd is not None:
             # the world waits for an answer to every poses message: between two control periods, the last
             # command again (the body keeps it anyway), now answering this message
-            from shared.msgs_world import VelocityCmd
-            from shared.wire import encode
 
-            self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, *self.last_cmd, self.last_cmd_t, msg.seq)))
+            self.pub_cmd.put(encode(VelocityCmd(self.spec.id, *self.last_cmd, self.last_cmd_t, msg.seq)))
 
     def wall_timeout(self) -> float:
         """Wall seconds until the next thing to do without new input (a timed step or a state report)."""
@@ -616,49 +613,44 @@ class Agent:
                 self.report("state")
 
     def halt(self) -> None:
-        from shared.msgs_world import VelocityCmd
-        from shared.wire import encode
-
         if self.pub_cmd is not None:
             try:
-                self.pub_cmd.put(encode(VelocityCmd(self.cfg.id, 0.0, 0.0, self.clock.now())))  # step -1: not an answer
+                self.pub_cmd.put(encode(VelocityCmd(self.spec.id, 0.0, 0.0, self.clock.now())))  # step -1: not an answer
             except Exception:
                 pass
 
 
 def run(cfg: AgentConfig) -> int:
-    from deploy.process import StopFlag, ready
-    from deploy.zsession import open_client
-
+    """Run the agent until SIGTERM/SIGINT: 0 after a clean stop, 1 when the bus or the world cannot be
+    reached, 2 for a bad map or spec."""
+    rid = cfg.spec.id
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format=f"%(asctime)s agent {cfg.id} %(levelname)s %(message)s")
-    stop = StopFlag()
+                        format=f"%(asctime)s agent {rid} %(levelname)s %(message)s")
     try:
         OccupancyMap.load(cfg.map)
     except ValidationError as e:
-        print(f"jitfleet agent {cfg.id}: {e}", file=sys.stderr)
+        print(f"jitfleet agent {rid}: {e}", file=sys.stderr)
+        return 2
+    return run_node("agent", cfg.bus, lambda node: _serve(cfg, node), prog=f"jitfleet agent {rid}")
+
+
+def _serve(cfg: AgentConfig, node: Node) -> int:
+    rid = cfg.spec.id
+    try:
+        agent = Agent(cfg, node.session, node.stop)
+    except ValidationError as e:
+        print(f"jitfleet agent {rid}: {e}", file=sys.stderr)
         return 2
     try:
-        session = open_client(cfg.connect, cfg.lease_ms)
-    except Exception as e:
-        print(f"jitfleet agent {cfg.id}: cannot connect to {cfg.connect}: {e}", file=sys.stderr)
-        return 1
-    agent = None
-    try:
-        try:
-            agent = Agent(cfg, session, stop)
-        except ValidationError as e:
-            print(f"jitfleet agent {cfg.id}: {e}", file=sys.stderr)
-            return 2
         agent.declare()
         if cfg.world:
             try:
                 agent.spawn()
             except RuntimeError as e:
-                print(f"jitfleet agent {cfg.id}: {e}", file=sys.stderr)
+                print(f"jitfleet agent {rid}: {e}", file=sys.stderr)
                 return 1
             if not agent.clock.wait_until_synced(cfg.spawn_timeout):
-                print(f"jitfleet agent {cfg.id}: no world clock on {agent.keys.world_clock}", file=sys.stderr)
+                print(f"jitfleet agent {rid}: no world clock on {agent.keys.world_clock}", file=sys.stderr)
                 return 1
         n, dt = agent.warm_up()
         log.info("warmed %d distance field(s) in %.2f s", n, dt)
@@ -666,20 +658,18 @@ def run(cfg: AgentConfig) -> int:
         # collector, so that a full collection during a plan round is not a 20-80 ms pause (measured).
         gc.collect()
         gc.freeze()
-        if cfg.mode == "rest":
+        if cfg.spec.mode == Mode.REST:
             agent.executor.go_rest()
         agent.register()
-        ready("agent", id=cfg.id, pid=os.getpid(), mode=cfg.mode, world=int(cfg.world))
+        node.ready(id=rid, pid=os.getpid(), mode=cfg.spec.mode.value, world=int(cfg.world))
         agent.flush_events()
         agent.loop()
         return 0
     finally:
-        if agent is not None:
-            agent.halt()
-        session.close()
+        agent.halt()
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     return run(parse_args(sys.argv[1:] if argv is None else argv))
 
 

@@ -36,10 +36,12 @@ the current pose when the map changes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable, Iterable
 
+from robot_agent.follower import Follower, WallField, travel_time
+from robot_agent.waiting import waiting_spot
 from shared.model import Point, Task
 
 
@@ -85,7 +87,6 @@ class _StoppedFollower:
 def default_follower_factory(speed: float, accel: float, radius: float, omap=None, tolerance: float = 0.1,
                              dt: float = 0.1):
     """Followers of robot_agent.follower with wall avoidance on `omap` (None: no wall field)."""
-    from robot_agent.follower import Follower, WallField
 
     walls = WallField(omap) if omap is not None else None
 
@@ -348,7 +349,6 @@ class Executor:
         """Time to drive `length` from rest to rest at full speed (0 without a known speed)."""
         if not self.speed:
             return 0.0
-        from robot_agent.follower import travel_time
 
         return travel_time(length, self.speed, self.accel or self.speed)
 
@@ -376,7 +376,6 @@ class Executor:
         self._move(self.current.delivery, self.current.delivery_time, "delivery point unreachable")
 
     def _waiting_spot(self, task: Task) -> Point | None:
-        from robot_agent.waiting import waiting_spot
 
         st = tuple(task.delivery)
         avoid = [p for p in self.stations if math.hypot(p[0] - st[0], p[1] - st[1]) > 0.05]

@@ -10,7 +10,7 @@ obstacle rather than on the lane centre so that others can pass.
 from __future__ import annotations
 
 import math
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 from scipy import ndimage

@@ -20,13 +20,79 @@ whose links contradict the agent's commitment is answered with a `conflict` repo
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from enum import Enum
+from typing import Any
 
 import numpy as np
 
-from shared.model import Robot, Task
+from shared.model import Mode, Point, Task
+from shared.spec import RobotSpec
 from shared.wire import Floats, message
+
+
+class ReportKind(str, Enum):
+    """What an agent reports (`AgentReport.kind`)."""
+
+    STARTED = "started"  # it set off to a task's pick-up: the task is committed to it
+    PICKED = "picked"  # loaded at the pick-up
+    DELIVERED = "delivered"  # unloaded at the delivery point (detail carries `actual=<world time>`)
+    FAILED = "failed"  # it gave a task up (detail: why)
+    CONFLICT = "conflict"  # an assignment contradicts what it has committed to
+    RELEASED = "released"  # it gave up a started task that the coordinator holds for another robot
+    IDLE = "idle"  # no work
+    RESTING = "resting"  # at (or going to) its charger
+    STATE = "state"  # periodic: pose and availability only
+
+
+class EventKind(str, Enum):
+    """What the coordinator tells the fleet's observers (`FleetEvent.kind`)."""
+
+    TASK_ACCEPTED = "task_accepted"
+    TASK_REJECTED = "task_rejected"
+    TASK_REOPENED = "task_reopened"  # a robot was lost before it loaded the item: planned again
+    TASK_FAILED = "task_failed"
+    PICKED = "picked"
+    DELIVERED = "delivered"
+    LATE = "late"
+    ROBOT_JOINED = "robot_joined"
+    ROBOT_FAILED = "robot_failed"
+    WOKEN = "woken"
+    RESTED = "rested"
+    MAP_CHANGED = "map_changed"
+    PLAN = "plan"
+    BAD_MESSAGE = "bad_message"
+    CONFLICT = "conflict"
+    RELEASED = "released"
+
+
+class ReplyCode(str, Enum):
+    """Why a submission was answered as it was (`SubmitReply.code`), and a task record's outcome code."""
+
+    NONE = ""  # accepted, nothing to add
+    MISSING_SKILL = "missing_skill"  # no robot in the fleet has the skills
+    UNREACHABLE = "unreachable"  # pick-up or delivery cannot be reached by any robot with the skills
+    TOO_LATE = "too_late"  # even the best-placed robot would arrive after the delivery time
+    FLEET_BUSY = "fleet_busy"  # feasible alone, but the robots that could do it are needed elsewhere
+    INFEASIBLE = "infeasible"  # the supplied cost matrices allow no robot to do it
+    NO_ROBOTS = "no_robots"  # no robot is registered and live
+    INVALID = "invalid"  # the submission breaks the task model's rules (the reason names the field)
+    DUPLICATE_ID = "duplicate_id"  # another task holds that id
+    BUSY = "busy"  # no plan could decide it in time: try again
+    NOT_READY = "not_ready"  # the coordinator has no fleet clock yet
+    SHUTDOWN = "shutdown"  # the coordinator is stopping
+    INTERNAL = "internal"  # the planner failed: a bug, logged
+    ROBOT_FAILED = "robot_failed"  # accepted, then its robot failed with the item on board
+    AGENT_FAILED = "agent_failed"  # accepted, then its agent reported that it failed
+    OVERDUE = "overdue"  # accepted, and no delivery report came by its delivery time plus grace
+
+
+def _enum(cls: type[Enum], v: Any, what: str) -> Any:
+    try:
+        return cls(v)
+    except ValueError:
+        raise ValueError(f"{what} {v!r} is not one of {[m.value for m in cls]}") from None
 
 
 @message("task")
@@ -41,7 +107,7 @@ class TaskMsg:
     skills: list[str] = field(default_factory=list)
 
     @classmethod
-    def of(cls, t: Task) -> "TaskMsg":
+    def of(cls, t: Task) -> TaskMsg:
         return cls(t.id, t.pickup, t.delivery, t.delivery_time, t.load_time, t.unload_time, sorted(t.skills))
 
     def task(self) -> Task:
@@ -79,12 +145,12 @@ class TaskTable:
             raise ValueError("load and unload times must be >= 0")
         if len(set(self.ids)) != m or not all(isinstance(i, str) and i for i in self.ids):
             raise ValueError("task ids must be distinct non-empty strings")
-        for k, sk in self.skills.items():
+        for k in self.skills:
             if not 0 <= k < m:
                 raise ValueError(f"skills for row {k}, but there are {m} task(s)")
 
     @classmethod
-    def of(cls, tasks: Iterable) -> "TaskTable":
+    def of(cls, tasks: Iterable) -> TaskTable:
         """From Tasks or TaskMsgs (both have the same field names)."""
         tasks = list(tasks)
         vals = np.array([(t.pickup[0], t.pickup[1], t.delivery[0], t.delivery[1], t.delivery_time, t.load_time,
@@ -120,23 +186,20 @@ def _table(tasks) -> TaskTable:
 @message("register")
 @dataclass(slots=True)
 class Register:
-    """An agent's spec, published when it starts and whenever the coordinator asks (Hello)."""
+    """An agent's spec, published when it starts and whenever the coordinator asks (Hello).
 
-    robot: str
-    pose: tuple[float, float]  # spawn pose
-    speed: float  # maximum speed, m/s
-    accel: float  # maximum acceleration, m/s^2
-    radius: float
-    skills: list[str]
-    mode: str  # active | rest (a restarted agent rejoins as rest)
-    charger: tuple[float, float]  # where it rests
+    Attributes:
+        spec: the robot (shared/spec.py), validated on decode; its pose is the spawn pose.
+        pid: the agent's process id (for the operator's view).
+    """
+
+    spec: RobotSpec
     pid: int = 0
 
-    def robot_spec(self, pose=None, available_at=None, mode=None) -> Robot:
-        from shared.model import Mode
-
-        return Robot(self.robot, tuple(pose or self.pose), self.speed, self.radius, frozenset(self.skills),
-                     Mode(mode or self.mode), available_at)
+    @property
+    def robot(self) -> str:
+        """The robot's id."""
+        return self.spec.id
 
 
 @message("hello")
@@ -151,10 +214,15 @@ class Hello:
 @message("availability")
 @dataclass(slots=True)
 class Availability:
-    pose: tuple[float, float]  # where the robot is free
+    """Where and from when a robot is free (world time), and the task it is committed to, if any."""
+
+    pose: Point  # where the robot is free
     time: float  # from when (world time)
-    mode: str  # active | rest
+    mode: Mode  # active | rest
     committed: str | None = None  # the task it is committed to, if any
+
+    def __post_init__(self) -> None:
+        self.mode = _enum(Mode, self.mode, "mode")
 
 
 @message("plan_request")
@@ -254,16 +322,19 @@ def chain_from_links(robot: str, first: dict[str, str], nxt: dict[str, str]) -> 
 @message("agent_report")
 @dataclass(slots=True)
 class AgentReport:
-    """kind: started | picked | delivered | failed | conflict | released | idle | resting | state."""
+    """What an agent did or is doing (`ReportKind`), at world time `t`, with its availability."""
 
     robot: str
-    kind: str
+    kind: ReportKind
     t: float  # world time
     pose: tuple[float, float]
     task: str | None = None
     plan_id: int = 0  # the assignment the agent is following
     availability: Availability | None = None
     detail: str = ""
+
+    def __post_init__(self) -> None:
+        self.kind = _enum(ReportKind, self.kind, "report kind")
 
 
 @message("submit")
@@ -282,12 +353,18 @@ class SubmitTask:
 @message("submit_reply")
 @dataclass(slots=True)
 class SubmitReply:
+    """The answer to a submission: accepted (with its robot and planned times) or not, with a code and a
+    reason a person understands."""
+
     accepted: bool
     task: str
     reason: str = ""
-    code: str = ""
+    code: ReplyCode = ReplyCode.NONE
     robot: str | None = None
     planned: dict[str, float] = field(default_factory=dict)  # arrive_pickup, arrive_delivery, deliver, free
+
+    def __post_init__(self) -> None:
+        self.code = _enum(ReplyCode, self.code, "reply code")
 
 
 @message("status_query")
@@ -310,10 +387,39 @@ class StatusReply:
 @message("event")
 @dataclass(slots=True)
 class FleetEvent:
+    """Something that happened in the fleet (`EventKind`), at fleet time `t`."""
+
     t: float
-    kind: str  # task_accepted, task_rejected, picked, delivered, late, task_failed, robot_failed,
-    #            robot_joined, woken, rested, map_changed, plan, bad_message, conflict, released
+    kind: EventKind
     robot: str | None = None
     task: str | None = None
     detail: str = ""
     data: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.kind = _enum(EventKind, self.kind, "event kind")
+
+
+@message("agent_status")
+@dataclass(slots=True)
+class AgentStatus:
+    """An agent's own status reply (keys.agent_status(robot))."""
+
+    robot: str
+    mode: Mode  # active | rest
+    phase: str  # what its executor is doing (robot_agent.executor.Phase value)
+    t: float  # world time
+    pose: Point
+    task: str | None = None  # the committed task
+    loaded: bool = False
+    chain: list[str] = field(default_factory=list)  # committed task first, then the planned ones
+    plan_id: int = 0
+    map_version: int = 0
+    world: bool = True  # drives a body in sim2d (False: integrates its own kinematic body)
+    pid: int = 0
+    delivered: int = 0
+    plans_seen: int = 0
+    rows_sent: int = 0
+
+    def __post_init__(self) -> None:
+        self.mode = _enum(Mode, self.mode, "mode")

@@ -20,25 +20,45 @@ that late subscribers synchronise.
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import queue
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+import zenoh
+
+from shared.bus.node import Bad, Node, StopFlag, run_node
+from shared.bus.options import positive
+from shared.bus.session import DEFAULT_ENDPOINT, BusConfig
+from shared.errors import ValidationError, WireError
 from shared.keys import DEFAULT_NS, Keys, robot_from_key
 from shared.maps import OccupancyMap, Rect, default_map_path
-from shared.model import ValidationError
 from shared.msgs_world import (
-    CONTROL_TYPES, CloseRoad, ContactEvent, ControlReply, FailRobot, MapChange, OpenRoad, RemoveRobot, RobotState, SpawnRobot, VelocityCmd, WorldClock, WorldHold, WorldPoses, WorldStatus,
+    CONTROL_TYPES,
+    CloseRoad,
+    ContactEvent,
+    ControlReply,
+    FailRobot,
+    MapChange,
+    OpenRoad,
+    RemoveRobot,
+    RobotState,
+    SpawnRobot,
+    VelocityCmd,
+    WorldClock,
+    WorldHold,
+    WorldPoses,
+    WorldStatus,
 )
-from shared.wire import WireError, decode, encode
+from shared.wire import decode, encode
 from sim2d.lockstep import Barrier, Holds
 from sim2d.world import RobotSpec, World, WorldError
-from deploy.cliargs import positive
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+log = logging.getLogger("jitfleet.sim2d")
 
 
 @dataclass
@@ -219,19 +239,20 @@ class Service:
                 self.last_cmd[rid] = math.inf  # until the next command
 
 
-def run(cfg: Config, stop=None) -> int:
-    import zenoh
-
-    from deploy.process import StopFlag, ready
-    from deploy.zsession import client_config
-
-    if stop is None:
-        stop = StopFlag()
+def run(cfg: Config, stop: StopFlag | None = None) -> int:
+    """Run the world until SIGTERM/SIGINT (or `stop`): 0 after a clean stop, 1 when the router cannot be
+    reached, 2 for a bad map."""
     try:
         omap = OccupancyMap.load(cfg.map_path)
     except ValidationError as e:
-        print(f"sim2d: {e}", file=sys.stderr)
+        log.error("%s", e)
         return 2
+    return run_node("sim2d", BusConfig(cfg.connect, cfg.ns), lambda node: _serve(cfg, omap, node), stop=stop,
+                    prog="sim2d")
+
+
+def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
+    stop, session = node.stop, node.session
     world = World(omap, dt=cfg.dt, substeps=cfg.substeps)
     for c in cfg.closures:
         world.schedule_closure(c.rect, c.t_close, c.t_open)
@@ -241,35 +262,18 @@ def run(cfg: Config, stop=None) -> int:
     if lockstep and cfg.paused:
         service.holds.set("start", -math.inf, math.inf, time.monotonic())
     keys = Keys(cfg.ns)
-    inbox: "queue.Queue[tuple]" = queue.Queue()
+    inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
 
-    def on_cmd(sample) -> None:  # zenoh thread: decode and enqueue only
-        try:
-            rid = robot_from_key(str(sample.key_expr))
-            msg = decode(sample.payload.to_bytes(), VelocityCmd)
-        except (WireError, ValueError) as e:
-            inbox.put(("bad", str(e)))
-            return
-        inbox.put(("cmd", rid, msg))
+    def put(item: Any) -> None:  # zenoh threads: enqueue only
+        inbox.put(("bad", f"{item.key}: {item.reason}") if isinstance(item, Bad) else item)
 
-    def on_hold(sample) -> None:
-        try:
-            inbox.put(("hold", decode(sample.payload.to_bytes(), WorldHold)))
-        except WireError as e:
-            inbox.put(("bad", f"hold: {e}"))
-
-    def on_alive(sample) -> None:
+    def on_alive(sample: zenoh.Sample) -> None:
         try:
             inbox.put(("alive", robot_from_key(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT))
         except ValueError:
             pass
 
     record_fp = None
-    try:
-        session = zenoh.open(client_config(cfg.connect))
-    except Exception as e:  # ZError when no router answers in time
-        print(f"sim2d: cannot connect to the router at {cfg.connect}: {e}", file=sys.stderr)
-        return 1
     try:
         if cfg.record is not None:
             record_fp = open(cfg.record, "w", buffering=1 << 16)
@@ -278,16 +282,15 @@ def run(cfg: Config, stop=None) -> int:
         pub_clock = session.declare_publisher(keys.world_clock)
         pub_contacts = session.declare_publisher(keys.world_contacts)
         pub_map = session.declare_publisher(keys.world_map)
-        subs = [
-            session.declare_subscriber(keys.world_cmd_all, on_cmd),
-            session.declare_queryable(keys.world_status, lambda q: inbox.put(("status", q))),
-            session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))),
-        ]
+        node.keep(pub_poses, pub_clock, pub_contacts, pub_map)
+        node.subscribe(keys.world_cmd_all, put, VelocityCmd, wrap=lambda key, m: ("cmd", robot_from_key(key), m))
+        node.keep(session.declare_queryable(keys.world_status, lambda q: inbox.put(("status", q))),
+                  session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))))
         if lockstep:
-            subs += [session.declare_subscriber(keys.world_hold, on_hold),
-                     session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)]
-        ready("sim2d", ns=cfg.ns, map=omap.name, speed=("max" if cfg.speed == 0 else f"{cfg.speed:g}"),
-              dt=f"{cfg.dt:g}", rate=f"{cfg.rate:g}", lockstep=int(lockstep))
+            node.subscribe(keys.world_hold, put, WorldHold, wrap=lambda key, m: ("hold", m))
+            node.keep(session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True))
+        node.ready(ns=cfg.ns, map=omap.name, speed=("max" if cfg.speed == 0 else f"{cfg.speed:g}"),
+                   dt=f"{cfg.dt:g}", rate=f"{cfg.rate:g}", lockstep=int(lockstep))
 
         def publish_state() -> None:
             pub_poses.put(encode(WorldPoses(world.time, robot_states(world), service.seq, lockstep)))
@@ -323,20 +326,16 @@ def run(cfg: Config, stop=None) -> int:
             elif kind == "alive":
                 service.alive(item[1], item[2])
             elif kind == "bad":
-                print(f"sim2d: ignored a bad command: {item[1]}", file=sys.stderr, flush=True)
+                log.warning("ignored a bad message: %s", item[1])
 
         publish_state()
         if lockstep:
             run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_events, stop)
         else:
             run_scaled(cfg, world, service, inbox, handle, publish_state, publish_events, stop)
-        del subs
     finally:
-        try:
-            session.close()
-        finally:
-            if record_fp is not None:
-                record_fp.close()
+        if record_fp is not None:
+            record_fp.close()
     return 0
 
 
@@ -400,10 +399,9 @@ def run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_even
             late = barrier.close(now)
             if late:
                 service.stop_late(late)
-                print(f"sim2d: lockstep: {', '.join(late)} did not answer poses {barrier.seq} within "
-                      f"{barrier.timeout:g} s: stepped with a zero command, not waited for until it answers "
-                      f"(missed so far: {', '.join(f'{r}={barrier.missed[r]}' for r in late)})",
-                      file=sys.stderr, flush=True)
+                log.warning("lockstep: %s did not answer poses %d within %g s: stepped with a zero command, "
+                            "not waited for until it answers (missed so far: %s)", ", ".join(late), barrier.seq,
+                            barrier.timeout, ", ".join(f"{r}={barrier.missed[r]}" for r in late))
             while world.time + 1e-9 < next_pub:
                 world.step()
             next_pub += pub_period
@@ -438,7 +436,8 @@ def run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_even
             last_pub = time.monotonic()
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO, format="sim2d %(levelname)s %(message)s")
     return run(parse_args(sys.argv[1:] if argv is None else argv))
 
 

@@ -321,7 +321,7 @@ class World:
         out, self._map_events = self._map_events, []
         return out
 
-    def record_to(self, fp: IO[str], rate: float) -> "PoseRecorder":
+    def record_to(self, fp: IO[str], rate: float) -> PoseRecorder:
         rec = PoseRecorder(fp, rate)
         rec.record(self)
         self.recorders.append(rec)

@@ -10,8 +10,8 @@ from robot_agent.avoidance import Neighbour, WallField, orca
 from robot_agent.follower import Follower, cruise_speed, travel_time
 from shared.maps import OccupancyMap, default_map_path
 from shared.paths import GridPaths
-from sim2d.harness import drive_until_done
 from sim2d.world import RobotSpec, World
+from tests.harness import drive_until_done
 
 R = 0.3
 
@@ -94,7 +94,7 @@ def test_followers_crossing_aisles_arrive_without_contact(warehouse, planner, wa
     fs = {rid: make(w, planner, walls, rid, s, g) for rid, (s, g) in cases.items()}
     assert drive_until_done(w, fs, 90.0), {r: (f.done, w.pose(r)) for r, f in fs.items()}
     assert w.counts["robot-robot"] == 0, w.contacts
-    for rid, (s, g) in cases.items():
+    for rid, (_s, g) in cases.items():
         x, y, _, _ = w.pose(rid)
         assert math.hypot(x - g[0], y - g[1]) < 0.1
 
@@ -200,7 +200,7 @@ def test_detour_passes_a_standing_robot_on_the_open_side(warehouse, planner, wal
     ys = []
     t_end = 30.0
     while w.time < t_end and not f.done:
-        from sim2d.harness import control_tick
+        from tests.harness import control_tick
         control_tick(w, {"a": f})
         x, y, _, _ = w.pose("a")
         if 13.0 < x < 15.0:

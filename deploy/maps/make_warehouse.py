@@ -21,7 +21,10 @@ def build() -> OccupancyMap:
     def block(x0, y0, x1, y1):
         occ[int(round(y0 / RES)):int(round(y1 / RES)), int(round(x0 / RES)):int(round(x1 / RES))] = True
 
-    block(0, 0, W, 0.2); block(0, H - 0.2, W, H); block(0, 0, 0.2, H); block(W - 0.2, 0, W, H)
+    block(0, 0, W, 0.2)
+    block(0, H - 0.2, W, H)
+    block(0, 0, 0.2, H)
+    block(W - 0.2, 0, W, H)
     shelf_rows = [5.0, 8.0, 11.0, 14.0, 17.0]
     for y in shelf_rows:
         block(8.0, y, 19.5, y + 1.0)

@@ -43,7 +43,7 @@ class Bus:
     """The benchmark's own client: records when plan requests, assignments, reports and events arrive."""
 
     def __init__(self, endpoint: str, ns: str) -> None:
-        from deploy.zsession import open_client
+        from shared.bus.session import open_client
         from shared.keys import Keys
         from shared.msgs_fleet import AgentReport, Assignment, CostRows, FleetEvent, PlanRequest
         from shared.wire import WireError, decode

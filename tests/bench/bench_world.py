@@ -29,8 +29,8 @@ from robot_agent.avoidance import WallField
 from robot_agent.follower import Follower, travel_time
 from shared.maps import OccupancyMap, default_map_path
 from shared.paths import GridPaths
-from sim2d.harness import control_tick
 from sim2d.world import RobotSpec, World
+from tests.harness import control_tick
 
 RADIUS, VMAX, AMAX = 0.3, 1.0, 1.0
 PLAN_FACTOR = 0.5

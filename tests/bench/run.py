@@ -9,8 +9,8 @@ from __future__ import annotations
 import contextlib
 import importlib
 import io
-import platform
 import os
+import platform
 import sys
 import time
 from pathlib import Path

@@ -8,18 +8,20 @@ from shared.costs import KAPPA, first_row, subsequent_rows
 from shared.model import Mode, Robot
 from shared.msgs_fleet import CostRows, PlanRequest, Register, SubmitTask
 from shared.paths import oracle_for
+from shared.spec import RobotSpec
 
 
 def register(rid, pose=(0.0, 0.0), speed=1.0, radius=0.3, skills=(), mode="active"):
-    return Register(rid, tuple(pose), speed, 1.0, radius, list(skills), mode, tuple(pose))
+    return Register(RobotSpec(rid, tuple(pose), speed, 1.0, radius, tuple(skills), mode, tuple(pose)))
 
 
 def agent_rows(req: PlanRequest, reg: Register, omap=None) -> CostRows:
     """What an agent answers: its own first row at its availability, and its shard of class rows."""
     a = req.robots[reg.robot]
-    robot = Robot(reg.robot, tuple(a.pose), reg.speed, reg.radius, frozenset(reg.skills), Mode(a.mode), a.time)
+    spec = reg.spec
+    robot = Robot(spec.id, tuple(a.pose), spec.speed, spec.radius, frozenset(spec.skills), Mode(a.mode), a.time)
     tasks = req.tasks.tasks()
-    oracle = oracle_for(omap, reg.radius)
+    oracle = oracle_for(omap, spec.radius)
     fr = first_row(robot, tasks, oracle, req.t_ref, req.speed_factor)
     shard = req.shards.get(reg.robot, [])
     rows = subsequent_rows(robot.robot_class, tasks, shard, oracle, req.speed_factor) if shard else np.zeros((0, 0))

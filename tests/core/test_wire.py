@@ -2,8 +2,16 @@ import msgpack
 import numpy as np
 import pytest
 
-from shared.msgs_fleet import (Assignment, Availability, CostRows, PlanRequest, SubmitTask, TaskMsg, TaskTable,
-                               chain_from_links)
+from shared.msgs_fleet import (
+    Assignment,
+    Availability,
+    CostRows,
+    PlanRequest,
+    SubmitTask,
+    TaskMsg,
+    TaskTable,
+    chain_from_links,
+)
 from shared.wire import SCHEMA_VERSION, WireError, decode, encode
 
 

@@ -14,8 +14,8 @@ import pytest
 from PIL import Image
 
 from deploy.demo import SCENARIOS
-from deploy.process import StopFlag
 from deploy.scenario import load_scenario, run_scenario
+from shared.bus.node import StopFlag
 
 pytestmark = pytest.mark.integration
 

@@ -31,7 +31,7 @@ class FleetHarness:
         self._decl = []
         self.reports: list = []  # every AgentReport seen, in arrival order
         self.events: list = []  # every FleetEvent seen
-        self.alive_changes: "queue.Queue[tuple[str, str, float]]" = queue.Queue()
+        self.alive_changes: queue.Queue[tuple[str, str, float]] = queue.Queue()
         self._lock = threading.Lock()
 
     # --- processes ---------------------------------------------------------------------------
@@ -80,7 +80,7 @@ class FleetHarness:
 
     # --- the test's own client session --------------------------------------------------------
     def _open_session(self) -> None:
-        from deploy.zsession import open_client
+        from shared.bus.session import open_client
         from shared.keys import Keys
         from shared.msgs_fleet import AgentReport, FleetEvent
         from shared.wire import WireError, decode

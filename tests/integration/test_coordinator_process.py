@@ -27,20 +27,22 @@ NS = "itest"
 AGENT = r'''
 import json, queue, sys
 import zenoh
-from deploy.zsession import client_config
+from shared.bus.session import client_config
 from shared.costs import KAPPA, first_row, subsequent_rows
 from shared.keys import Keys
 from shared.maps import OccupancyMap
 from shared.model import Mode, Robot
 from shared.msgs_fleet import CostRows, Hello, PlanRequest, Register
 from shared.paths import oracle_for
+from shared.spec import RobotSpec
 from shared.wire import WireError, decode, encode
 
 cfg = json.loads(sys.argv[1])
 rid, keys = cfg["id"], Keys(cfg["ns"])
 omap = OccupancyMap.load(cfg["map"])
 oracle = oracle_for(omap, cfg["radius"])
-reg = Register(rid, tuple(cfg["pose"]), cfg["speed"], 1.0, cfg["radius"], cfg["skills"], "active", tuple(cfg["pose"]))
+reg = Register(RobotSpec(rid, tuple(cfg["pose"]), cfg["speed"], 1.0, cfg["radius"], tuple(cfg["skills"]), "active",
+                         tuple(cfg["pose"])))
 inbox = queue.Queue()
 with zenoh.open(client_config(cfg["endpoint"], lease_ms=1000)) as s:
     token = s.liveliness().declare_token(keys.alive(rid))
@@ -195,7 +197,7 @@ def test_accept_reject_status_and_kill(fleet):
 def test_bad_input_never_crashes_and_duplicates_are_refused(fleet):
     import zenoh
 
-    from deploy.zsession import client_config
+    from shared.bus.session import client_config
     from shared.keys import Keys
     from shared.wire import ErrorReply, decode, encode
 
@@ -238,7 +240,7 @@ def bad_rows_are_refused_with_their_reason(s, keys) -> None:
     from shared.msgs_fleet import CostRows, FleetEvent
     from shared.wire import decode, encode, pack
 
-    got: "queue.Queue[bytes]" = queue.Queue()
+    got: queue.Queue[bytes] = queue.Queue()
     sub = s.declare_subscriber(keys.events, lambda smp: got.put(smp.payload.to_bytes()))
     stale = CostRows(1, "A", 0, [1.0], [1.0], [0.0], {}, KAPPA, 0.1)  # plan 1: long before this coordinator
 

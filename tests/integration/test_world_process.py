@@ -35,7 +35,7 @@ finally:
 def query_status(endpoint: str, ns: str):
     import zenoh
 
-    from deploy.zsession import client_config
+    from shared.bus.session import client_config
     from shared.keys import Keys
     from shared.msgs_world import StatusRequest, WorldStatus
     from shared.wire import decode, encode
@@ -81,7 +81,7 @@ def test_two_followers_cross_aisles_without_contact(fleet):
         "r2": ("20.5,2.0", "20.5,12.5"),
     }
     for rid, (start, goal) in drives.items():
-        d = Child(f"drive-{rid}", python_module("sim2d.drive_demo", "--connect", endpoint, "--ns", ns, "--id", rid,
+        d = Child(f"drive-{rid}", python_module("deploy.drive_demo", "--connect", endpoint, "--ns", ns, "--id", rid,
                                                 "--start", start, "--goal", goal, "--timeout", "25"))
         children.append(d)
     drivers = children[2:]
@@ -106,7 +106,7 @@ def test_two_followers_cross_aisles_without_contact(fleet):
 def test_world_answers_control_and_stops_on_sigterm(fleet):
     import zenoh
 
-    from deploy.zsession import client_config
+    from shared.bus.session import client_config
     from shared.keys import Keys
     from shared.msgs_world import CloseRoad, ControlReply, FailRobot, MapChange, SpawnRobot
     from shared.wire import decode, encode
@@ -115,7 +115,7 @@ def test_world_answers_control_and_stops_on_sigterm(fleet):
     k = Keys(ns)
     import queue
 
-    maps: "queue.Queue[MapChange]" = queue.Queue()
+    maps: queue.Queue[MapChange] = queue.Queue()
     with zenoh.open(client_config(endpoint)) as s:
         sub = s.declare_subscriber(k.world_map, lambda smp: maps.put(decode(smp.payload.to_bytes(), MapChange)))
 

@@ -14,9 +14,10 @@ import pytest
 from robot_agent.agent import AgentConfig, chain_for, cost_rows, nearest_charger, parse_args
 from shared.costs import KAPPA, first_row, subsequent_rows
 from shared.maps import OccupancyMap, default_map_path
-from shared.model import Robot, RobotClass
+from shared.model import Mode, Robot, RobotClass
 from shared.msgs_fleet import Assignment, Availability, PlanRequest, TaskMsg
 from shared.paths import oracle_for
+from shared.spec import RobotSpec
 
 MAP = OccupancyMap.load(default_map_path())
 ST = MAP.station_points("pickup")
@@ -40,8 +41,9 @@ def request(plan_id=7, shards=None):
 
 def test_parse_args_and_defaults():
     cfg = parse_args(["--id", "r1", "--pose", "3.2,6", "--skills", "cold, heavy", "--mode", "rest", "--no-world"])
-    assert cfg.pose == (3.2, 6.0) and cfg.skills == ["cold", "heavy"] and cfg.mode == "rest" and not cfg.world
-    assert cfg.lease_ms == 1000 and cfg.charger is None
+    sp = cfg.spec
+    assert sp.pose == (3.2, 6.0) and sp.skills == ("cold", "heavy") and sp.mode == Mode.REST and not cfg.world
+    assert cfg.bus.lease_ms == 1000 and sp.charger == nearest_charger(MAP, (3.2, 6.0))
     with pytest.raises(SystemExit):
         parse_args(["--id", "r1", "--pose", "3"])
     with pytest.raises(SystemExit):
@@ -50,7 +52,7 @@ def test_parse_args_and_defaults():
 
 
 def test_cost_rows_match_the_planning_core():
-    cfg = AgentConfig("r1", speed=1.0, radius=0.3, skills=["cold"])
+    cfg = RobotSpec("r1", (1.2, 3.0), speed=1.0, radius=0.3, skills=("cold",))
     oracle = oracle_for(MAP, 0.3)
     rows = cost_rows(cfg, request(), oracle, 0)
     ts = [m.task() for m in tasks()]
@@ -63,10 +65,10 @@ def test_cost_rows_match_the_planning_core():
     np.testing.assert_allclose(rows.rows[0], sub[0])
     np.testing.assert_allclose(rows.rows[2], sub[1])
     # a robot without the skill: kappa for the cold task in its first row
-    rows2 = cost_rows(AgentConfig("r2"), request(), oracle, 0)
+    rows2 = cost_rows(RobotSpec("r2", (1.2, 6.0)), request(), oracle, 0)
     assert rows2.first[2] == KAPPA and rows2.first[0] < KAPPA and sorted(rows2.rows) == [1, 3]
     # not a candidate of this plan: no rows
-    assert cost_rows(AgentConfig("r9"), request(), oracle, 0) is None
+    assert cost_rows(RobotSpec("r9", (1.2, 6.0)), request(), oracle, 0) is None
 
 
 def test_chain_for_builds_algorithm_2_chains():
@@ -81,7 +83,7 @@ def test_chain_for_builds_algorithm_2_chains():
 @pytest.fixture
 def fleet_bus():
     from deploy.process import Child, free_port, python_module
-    from deploy.zsession import open_client
+    from shared.bus.session import open_client
 
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -116,15 +118,14 @@ def _recv(q, pred, timeout):
 @pytest.mark.integration
 def test_agent_process_rows_chain_status_and_clean_stop(fleet_bus):
     from deploy.process import Child, python_module
-    from robot_agent.messages import AgentStatus
     from shared.keys import Keys
-    from shared.msgs_fleet import AgentReport, CostRows, Register
+    from shared.msgs_fleet import AgentReport, AgentStatus, CostRows, Register
     from shared.wire import decode, encode
 
     ep, s, procs = fleet_bus
     k = Keys("t1")
-    got: "queue.Queue" = queue.Queue()
-    alive: "queue.Queue" = queue.Queue()
+    got: queue.Queue = queue.Queue()
+    alive: queue.Queue = queue.Queue()
     subs = [
         s.declare_subscriber(k.plan_rows_all, lambda x: got.put(decode(x.payload.to_bytes()))),
         s.declare_subscriber(k.agent_report_all, lambda x: got.put(decode(x.payload.to_bytes()))),
@@ -178,12 +179,12 @@ def test_warm_up_computes_every_station_field_before_the_first_round():
     from robot_agent.agent import Agent
     from shared.paths import FieldCache, GridPaths
 
-    cfg = AgentConfig(id="w1", pose=(1.2, 3.0), radius=0.3, world=False)
+    cfg = AgentConfig(RobotSpec("w1", (1.2, 3.0), radius=0.3), world=False)
     agent = Agent(cfg, None, threading.Event())
-    agent.oracle = GridPaths(agent.map, cfg.radius, cache=FieldCache())  # a private, cold cache
+    agent.oracle = GridPaths(agent.map, cfg.spec.radius, cache=FieldCache())  # a private, cold cache
     omap = agent.map
-    pts = [cfg.pose] + [p for k in ("pickup", "packing", "charging") for p in omap.station_points(k).values()]
-    key = (omap.name, omap.version, round(cfg.radius, 6))
+    pts = [cfg.spec.pose] + [p for k in ("pickup", "packing", "charging") for p in omap.station_points(k).values()]
+    key = (omap.name, omap.version, round(cfg.spec.radius, 6))
     assert not any(agent.oracle.cache.get(key + (agent.oracle.node_of(p),)) is not None for p in pts)
     n, secs = agent.warm_up()
     assert n == len(pts) and secs >= 0.0

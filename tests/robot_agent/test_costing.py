@@ -7,11 +7,12 @@ import threading
 
 import numpy as np
 
-from deploy.process import StopFlag
 from robot_agent.agent import Agent, AgentConfig, TaskCache, cost_rows
+from shared.bus.node import StopFlag
 from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import Availability, CostRows, PlanRequest, TaskMsg, TaskTable
 from shared.paths import oracle_for
+from shared.spec import RobotSpec
 from shared.wire import decode
 
 MAP = OccupancyMap.load(default_map_path())
@@ -31,7 +32,7 @@ def tasks(n=3, due=100.0):
 
 def test_the_task_cache_reuses_unchanged_tasks_and_recomputes_changed_ones():
     oracle = oracle_for(MAP, 0.3)
-    cfg, cache = AgentConfig("r1"), TaskCache()
+    cfg, cache = RobotSpec("r1", (1.2, 3.0)), TaskCache()
     first = cost_rows(cfg, request(1, tasks()), oracle, 0, cache)
     assert cache.misses == 3 and cache.hits == 0
     again = cost_rows(cfg, request(2, tasks()), oracle, 0, cache)
@@ -56,7 +57,7 @@ class _Pub:
 
 
 def test_the_costing_thread_answers_the_newest_request_while_the_loop_is_busy():
-    agent = Agent(AgentConfig("r1", world=False, pose=(1.2, 3.0)), None, StopFlag(install=False))
+    agent = Agent(AgentConfig(RobotSpec("r1", (1.2, 3.0)), world=False), None, StopFlag(install=False))
     agent.pub_rows = _Pub()
     agent.plan_q.put(request(5, tasks()))
     agent.plan_q.put(request(6, tasks(4)))  # queued behind: 5 is superseded before it is costed

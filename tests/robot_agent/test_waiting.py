@@ -11,8 +11,8 @@ from robot_agent.waiting import waiting_spot
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Task
 from shared.paths import oracle_for
-from sim2d.harness import neighbours_of
 from sim2d.world import RobotSpec, World
+from tests.harness import neighbours_of
 
 
 @pytest.fixture(scope="module")

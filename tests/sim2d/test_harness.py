@@ -9,8 +9,8 @@ import pytest
 
 from robot_agent.follower import Follower
 from shared.maps import OccupancyMap, default_map_path
-from sim2d.harness import control_tick, neighbours_of
 from sim2d.world import RobotSpec, World
+from tests.harness import control_tick, neighbours_of
 
 
 @pytest.fixture(scope="module")

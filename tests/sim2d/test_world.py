@@ -6,13 +6,11 @@ import io
 import json
 import math
 
+import numpy as np
 import pytest
 
-from shared.maps import OccupancyMap, Rect, default_map_path
-from shared.maps import merge_rects
+from shared.maps import OccupancyMap, Rect, default_map_path, merge_rects
 from sim2d.world import RobotSpec, World, WorldError
-
-import numpy as np
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,12 @@ import queue
 import sys
 import time
 
+import zenoh
+
 from robot_agent.avoidance import Neighbour, WallField
 from robot_agent.follower import Follower
+from shared.bus.node import StopFlag, ready
+from shared.bus.session import client_config
 from shared.keys import DEFAULT_NS, Keys
 from shared.maps import OccupancyMap, Rect, default_map_path
 from shared.msgs_world import ControlReply, MapChange, RemoveRobot, SpawnRobot, VelocityCmd, WorldPoses
@@ -50,15 +54,12 @@ def parse_args(argv):
 
 
 def run(cfg) -> int:
-    import zenoh
 
-    from deploy.process import StopFlag, ready
-    from deploy.zsession import client_config
 
     stop = StopFlag()
     keys = Keys(cfg.ns)
     omap = OccupancyMap.load(cfg.map_path)
-    inbox: "queue.Queue" = queue.Queue()
+    inbox: queue.Queue = queue.Queue()
 
     def on_poses(sample):
         try:
@@ -74,8 +75,8 @@ def run(cfg) -> int:
 
     session = zenoh.open(client_config(cfg.connect))
     try:
-        subs = [session.declare_subscriber(keys.world_poses, on_poses),
-                session.declare_subscriber(keys.world_map, on_map)]
+        _subs = [session.declare_subscriber(keys.world_poses, on_poses),  # held until the session closes
+                 session.declare_subscriber(keys.world_map, on_map)]
         pub = session.declare_publisher(keys.world_cmd(cfg.id))
         spawn = SpawnRobot(cfg.id, cfg.start[0], cfg.start[1], cfg.radius, cfg.max_speed, cfg.max_accel)
         reply = None
