@@ -16,7 +16,7 @@ Config (every field but `robots` optional; unknown fields are errors):
     world_speed = 10                     # simulated seconds per wall second, or "max": lockstep (the world
                                          #   waits for every agent's command each step; it starts paused
                                          #   and holds at each scripted submission; sim2d/README.md)
-    speed_factor = 0.7                   # planning speed factor (DESIGN §1); default: the coordinator's
+    speed_factor = 0.7                   # planning speed factor (docs/design.md §1); default: the coordinator's
     [world]        args = ["--rate", "20"]      # extra arguments, passed through
     [coordinator]  args = []
     [agents]       args = []                    # extra arguments for every agent

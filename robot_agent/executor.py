@@ -19,7 +19,7 @@ and the delivery leg when still going to the pick-up, is later than that) is rep
 reason a person understands (path blocked when the robot made no progress, else by how much it would be
 late), and the robot moves on to its next task.
 
-Commitment (DESIGN §1, shared.msgs_fleet): the current task is committed from the moment the robot starts
+Commitment (docs/design.md §1, shared.msgs_fleet): the current task is committed from the moment the robot starts
 moving to its pick-up until it has unloaded. An assignment never takes it away: if the assignment gives
 the committed task to another robot, the robot keeps it and emits a `conflict`; otherwise the committed
 task stays first and the assignment's chain follows. The one exception is a race: two robots started the

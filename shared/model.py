@@ -1,4 +1,4 @@
-"""PJITD domain types: tasks, robots, robot classes (DESIGN §1). Pure: no transport, physics or storage."""
+"""PJITD domain types: tasks, robots, robot classes (docs/design.md §1). Pure: no transport, physics or storage."""
 
 from __future__ import annotations
 
@@ -122,7 +122,7 @@ class Task:
 
 @dataclass(frozen=True, slots=True, order=True)
 class RobotClass:
-    """Robots of one class share speed, radius and skills, hence subsequent-task costs (DESIGN §1)."""
+    """Robots of one class share speed, radius and skills, hence subsequent-task costs (docs/design.md §1)."""
 
     speed: float
     radius: float

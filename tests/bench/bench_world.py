@@ -11,7 +11,7 @@
    (pick-up point P, delivery point D, delivery time tD), drives to P, loads for `LOAD` s, drives to D
    aiming to arrive `MARGIN` s early, waits, delivers at the first control tick at or after tD, unloads for
    `UNLOAD` s. tD = departure from P + d(P, D) / (PLAN_FACTOR * V) + a random slack in [0, 10] s, i.e. the
-   planning speed is a fraction of the robot's maximum (DESIGN §1). A delivery is on time if the robot
+   planning speed is a fraction of the robot's maximum (docs/design.md §1). A delivery is on time if the robot
    arrived before tD and delivered within 0.5 s of it. A station serves one robot at a time (a robot
    only heads for a station no other robot is using or heading to).
 """
