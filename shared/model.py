@@ -5,7 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
-from typing import Iterable
+from collections.abc import Iterable
+from typing import Any
 
 from shared.errors import ValidationError
 
@@ -18,7 +19,7 @@ class Mode(str, Enum):
     FAILED = "failed"
 
 
-def _point(value, what: str) -> Point:
+def _point(value: Any, what: str) -> Point:
     try:
         x, y = value
         x, y = float(x), float(y)
@@ -29,7 +30,7 @@ def _point(value, what: str) -> Point:
     return (x, y)
 
 
-def _number(value, what: str, *, minimum: float | None = 0.0, positive: bool = False) -> float:
+def _number(value: Any, what: str, *, minimum: float | None = 0.0, positive: bool = False) -> float:
     if isinstance(value, bool):
         raise ValidationError(f"{what} must be a number, got {value!r}")
     try:
@@ -45,7 +46,7 @@ def _number(value, what: str, *, minimum: float | None = 0.0, positive: bool = F
     return v
 
 
-def _skills(value, what: str) -> frozenset[str]:
+def _skills(value: Any, what: str) -> frozenset[str]:
     if value is None:
         return frozenset()
     if isinstance(value, str) or not isinstance(value, Iterable):
@@ -58,7 +59,7 @@ def _skills(value, what: str) -> frozenset[str]:
     return frozenset(out)
 
 
-def _check_keys(data: dict, allowed: set[str], required: set[str], what: str) -> None:
+def _check_keys(data: Any, allowed: set[str], required: set[str], what: str) -> None:
     if not isinstance(data, dict):
         raise ValidationError(f"{what} must be a table/object, got {type(data).__name__}")
     unknown = set(data) - allowed
@@ -88,7 +89,8 @@ class Task:
     FIELDS = ("id", "pickup", "delivery", "delivery_time", "load_time", "unload_time", "skills")
 
     @classmethod
-    def from_dict(cls, d: dict, *, now: float | None = None) -> "Task":
+    def from_dict(cls, d: dict[str, Any], *, now: float | None = None) -> Task:
+        """A validated task from its dict form; with `now`, its delivery time must be after it."""
         what = f"task {d.get('id', '?')!r}" if isinstance(d, dict) else "task"
         _check_keys(d, set(cls.FIELDS), {"id", "pickup", "delivery", "delivery_time"}, what)
         if not isinstance(d["id"], str) or not d["id"]:
@@ -108,7 +110,8 @@ class Task:
             )
         return t
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
+        """The task as plain data (`from_dict` reads it back)."""
         return {
             "id": self.id,
             "pickup": list(self.pickup),
@@ -161,21 +164,23 @@ class Robot:
     def available(self, now: float) -> float:
         return now if self.available_at is None else max(now, self.available_at)
 
-    def with_(self, **changes) -> "Robot":
+    def with_(self, **changes: Any) -> Robot:
+        """A copy with some fields changed."""
         return replace(self, **changes)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Robot":
+    def from_dict(cls, d: dict[str, Any]) -> Robot:
+        """A validated robot from its dict form."""
         what = f"robot {d.get('id', '?')!r}" if isinstance(d, dict) else "robot"
         _check_keys(d, set(cls.FIELDS), {"id", "pose", "speed"}, what)
         if not isinstance(d["id"], str) or not d["id"]:
             raise ValidationError(f"{what}: id must be a non-empty string")
-        mode = d.get("mode", "active")
+        raw_mode = d.get("mode", "active")
         try:
-            mode = Mode(mode)
+            mode = Mode(raw_mode)
         except ValueError:
             raise ValidationError(
-                f"{what}: mode must be one of {[m.value for m in Mode]}, got {mode!r}"
+                f"{what}: mode must be one of {[m.value for m in Mode]}, got {raw_mode!r}"
             ) from None
         avail = d.get("available_at")
         return cls(
@@ -188,8 +193,9 @@ class Robot:
             available_at=None if avail is None else _number(avail, f"{what}: available_at", minimum=None),
         )
 
-    def to_dict(self) -> dict:
-        d = {
+    def to_dict(self) -> dict[str, Any]:
+        """The robot as plain data (`from_dict` reads it back)."""
+        d: dict[str, Any] = {
             "id": self.id,
             "pose": list(self.pose),
             "speed": self.speed,
@@ -202,7 +208,8 @@ class Robot:
         return d
 
 
-def unique_ids(items, what: str) -> None:
+def unique_ids(items: Iterable[Task | Robot], what: str) -> None:
+    """ValidationError naming the first id that appears twice."""
     seen: set[str] = set()
     for it in items:
         if it.id in seen:

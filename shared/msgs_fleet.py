@@ -98,6 +98,8 @@ def _enum(cls: type[Enum], v: Any, what: str) -> Any:
 @message("task")
 @dataclass(slots=True)
 class TaskMsg:
+    """One task as a message (a submission's or a scenario's); `TaskTable` packs many."""
+
     id: str
     pickup: tuple[float, float]
     delivery: tuple[float, float]
@@ -108,11 +110,13 @@ class TaskMsg:
 
     @classmethod
     def of(cls, t: Task) -> TaskMsg:
+        """The message form of a Task."""
         return cls(t.id, t.pickup, t.delivery, t.delivery_time, t.load_time, t.unload_time, sorted(t.skills))
 
     def task(self) -> Task:
-        return Task(self.id, tuple(self.pickup), tuple(self.delivery), self.delivery_time, self.load_time,
-                    self.unload_time, frozenset(self.skills))
+        """The Task it describes."""
+        return Task(self.id, (self.pickup[0], self.pickup[1]), (self.delivery[0], self.delivery[1]),
+                    self.delivery_time, self.load_time, self.unload_time, frozenset(self.skills))
 
 
 TASK_COLUMNS = ("pickup_x", "pickup_y", "delivery_x", "delivery_y", "delivery_time", "load_time", "unload_time")
@@ -150,7 +154,7 @@ class TaskTable:
                 raise ValueError(f"skills for row {k}, but there are {m} task(s)")
 
     @classmethod
-    def of(cls, tasks: Iterable) -> TaskTable:
+    def of(cls, tasks: Iterable[Task | TaskMsg]) -> TaskTable:
         """From Tasks or TaskMsgs (both have the same field names)."""
         tasks = list(tasks)
         vals = np.array([(t.pickup[0], t.pickup[1], t.delivery[0], t.delivery[1], t.delivery_time, t.load_time,
@@ -160,26 +164,28 @@ class TaskTable:
     def __len__(self) -> int:
         return len(self.ids)
 
-    def __eq__(self, other) -> bool:
+    def __eq__(self, other: object) -> bool:
         return (isinstance(other, TaskTable) and self.ids == other.ids and self.skills == other.skills
                 and np.array_equal(self.values, other.values))
 
     def task(self, j: int) -> Task:
+        """Task j of the table."""
         px, py, dx, dy, td, tl, tu = self.values[j].tolist()
         return Task(self.ids[j], (px, py), (dx, dy), td, tl, tu, frozenset(self.skills.get(j, ())))
 
     def tasks(self) -> list[Task]:
+        """Every task of the table, in row order."""
         rows = self.values.tolist()
         sk = self.skills
         return [Task(i, (r[0], r[1]), (r[2], r[3]), r[4], r[5], r[6], frozenset(sk[j]) if j in sk else frozenset())
                 for j, (i, r) in enumerate(zip(self.ids, rows))]
 
-    def key(self, j: int) -> tuple:
+    def key(self, j: int) -> tuple[Any, ...]:
         """What makes task j the same task for costing: its row and its skills."""
         return (self.ids[j], *self.values[j].tolist(), tuple(self.skills.get(j, ())))
 
 
-def _table(tasks) -> TaskTable:
+def _table(tasks: TaskTable | Iterable[Task | TaskMsg]) -> TaskTable:
     return tasks if isinstance(tasks, TaskTable) else TaskTable.of(tasks)
 
 

@@ -16,10 +16,12 @@ import dataclasses
 import functools
 import types
 import typing
-from typing import Any, TypeVar
+from collections.abc import Callable
+from typing import Annotated, Any, TypeVar
 
 import msgpack
 import numpy as np
+import numpy.typing as npt
 
 from shared.errors import WireError
 
@@ -27,23 +29,25 @@ SCHEMA_VERSION = 1
 
 _REGISTRY: dict[str, type] = {}
 M = TypeVar("M")
+C = TypeVar("C", bound=type)
+Checker = Callable[[Any, str], Any]  # (raw value, where) -> validated value, or WireError
 
 
-def message(kind: str):
-    """Register a dataclass as a wire message of `kind`."""
+def message(kind: str) -> Callable[[C], C]:
+    """Register a dataclass as a wire message of `kind` (its `KIND` attribute)."""
 
-    def wrap(cls):
+    def wrap(cls: C) -> C:
         if kind in _REGISTRY and _REGISTRY[kind] is not cls:
             raise RuntimeError(f"message kind {kind!r} registered twice")
-        cls.KIND = kind
+        setattr(cls, "KIND", kind)  # noqa: B010 (C is any class: mypy cannot see a KIND attribute)
         _REGISTRY[kind] = cls
         return cls
 
     return wrap
 
 
-class Floats:
-    """Annotation of a packed float array field; the decoded value is a float64 numpy array.
+class PackedFloats:
+    """The marker of a packed float array field (see `Floats`); its limits.
 
     On the wire: {"dtype": "<f8" or "<f4", "shape": [n, ...], "data": n*... little-endian items}. Decoding
     checks the dtype, that the shape is a list of non-negative ints (at most MAX_DIMS) and that the byte count
@@ -51,10 +55,19 @@ class Floats:
     """
 
     MAX_DIMS = 2
-    DTYPES = {"<f8": np.dtype("<f8"), "<f4": np.dtype("<f4")}
+    DTYPES: dict[str, np.dtype[np.floating[Any]]] = {"<f8": np.dtype("<f8"), "<f4": np.dtype("<f4")}
 
 
-def pack(a) -> dict:
+PACKED = PackedFloats()
+# The annotation of a packed float array field: a float64 array in Python, packed bytes on the wire.
+Floats = Annotated[npt.NDArray[np.float64], PACKED]
+
+
+def _is_floats(tp: Any) -> bool:
+    return typing.get_origin(tp) is Annotated and any(m is PACKED for m in tp.__metadata__)
+
+
+def pack(a: Any) -> dict[str, Any]:
     """The wire form of a float array (float64, or float32 kept as float32)."""
     a = np.asarray(a)
     if a.dtype.kind != "f":
@@ -63,24 +76,25 @@ def pack(a) -> dict:
     return {"dtype": dt, "shape": list(a.shape), "data": np.ascontiguousarray(a, dtype=dt).tobytes()}
 
 
-def _unpack(v: Any, where: str) -> np.ndarray:
+def _unpack(v: Any, where: str) -> npt.NDArray[np.float64]:
     if not isinstance(v, dict):
         raise WireError(f"{where}: expected a packed float array, got {type(v).__name__}")
     dt, shape, data = v.get("dtype"), v.get("shape"), v.get("data")
-    if dt not in Floats.DTYPES:
-        raise WireError(f"{where}: dtype {dt!r} is not one of {', '.join(Floats.DTYPES)}")
-    if (not isinstance(shape, list) or len(shape) > Floats.MAX_DIMS
+    if dt not in PackedFloats.DTYPES:
+        raise WireError(f"{where}: dtype {dt!r} is not one of {', '.join(PackedFloats.DTYPES)}")
+    if (not isinstance(shape, list) or len(shape) > PackedFloats.MAX_DIMS
             or not all(type(n) is int and n >= 0 for n in shape)):
-        raise WireError(f"{where}: shape must be a list of at most {Floats.MAX_DIMS} non-negative ints, got {shape!r}")
+        raise WireError(f"{where}: shape must be a list of at most {PackedFloats.MAX_DIMS} non-negative ints, got {shape!r}")
     if not isinstance(data, bytes):
         raise WireError(f"{where}: data must be bytes, got {type(data).__name__}")
-    dtype = Floats.DTYPES[dt]
+    dtype = PackedFloats.DTYPES[dt]
     n = 1
     for d in shape:
         n *= d
     if len(data) != n * dtype.itemsize:
         raise WireError(f"{where}: {len(data)} bytes do not hold shape {shape} of {dt} ({n * dtype.itemsize} needed)")
-    return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)  # a writable native copy
+    out: npt.NDArray[np.float64] = np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)
+    return out  # a writable native copy
 
 
 def _plain(v: Any) -> Any:
@@ -99,22 +113,24 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def encode(msg) -> bytes:
+def encode(msg: Any) -> bytes:
+    """The wire form of a registered message: msgpack bytes of {v, kind, body}."""
     kind = getattr(type(msg), "KIND", None)
     if kind is None:
         raise TypeError(f"{type(msg).__name__} is not a registered wire message")
     body = {f.name: _plain(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
-    return msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, "body": body}, use_bin_type=True)
+    out: bytes = msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, "body": body}, use_bin_type=True)
+    return out
 
 
 _PRIMS = {int: (int,), float: (int, float), str: (str,), bool: (bool,), bytes: (bytes,)}
 
 
 @functools.lru_cache(maxsize=None)
-def _checker(tp: Any):
+def _checker(tp: Any) -> Checker:
     """A validating converter for one annotation, built once per type (decoding is on hot paths)."""
     origin = typing.get_origin(tp)
-    if tp is Floats:
+    if _is_floats(tp):
         return _unpack
     if tp is Any or tp is object:
         return lambda v, where: v
@@ -123,7 +139,7 @@ def _checker(tp: Any):
         optional = type(None) in args
         subs = [_checker(a) for a in args if a is not type(None)]
 
-        def union(v, where):
+        def union(v: Any, where: str) -> Any:
             if v is None and optional:
                 return None
             first = None
@@ -137,7 +153,7 @@ def _checker(tp: Any):
     if tp in _PRIMS:
         ok, name, is_float = _PRIMS[tp], tp.__name__, tp is float
 
-        def prim(v, where):
+        def prim(v: Any, where: str) -> Any:
             if isinstance(v, bool) and tp is not bool or not isinstance(v, ok):
                 raise WireError(f"{where}: expected {name}, got {type(v).__name__}")
             return float(v) if is_float else v
@@ -148,7 +164,7 @@ def _checker(tp: Any):
             subs = [_checker(a) for a in args]
             n = len(subs)
 
-            def fixed(v, where):
+            def fixed(v: Any, where: str) -> Any:
                 if not isinstance(v, (list, tuple)):
                     raise WireError(f"{where}: expected a list, got {type(v).__name__}")
                 if len(v) != n:
@@ -158,7 +174,7 @@ def _checker(tp: Any):
         inner = args[0] if args else Any
         make = tuple if origin is tuple else list
         if inner is float:  # the bulk of cost rows: one pass, no call per item
-            def floats(v, where):
+            def floats(v: Any, where: str) -> Any:
                 if not isinstance(v, (list, tuple)):
                     raise WireError(f"{where}: expected a list, got {type(v).__name__}")
                 if all(type(x) is float for x in v):
@@ -171,7 +187,7 @@ def _checker(tp: Any):
         sub = _checker(inner)
         exact = inner if inner in (str, int) else None  # ids, indices: one type test per item, no call
 
-        def seq(v, where):
+        def seq(v: Any, where: str) -> Any:
             if not isinstance(v, (list, tuple)):
                 raise WireError(f"{where}: expected a list, got {type(v).__name__}")
             if exact is not None and all(type(x) is exact for x in v):
@@ -183,7 +199,7 @@ def _checker(tp: Any):
         kc, vc = _checker(kt), _checker(vt)
         exact = (kt, vt) if kt in (str, int) and vt in (str, int, float) else None  # e.g. an assignment's links
 
-        def mapping(v, where):
+        def mapping(v: Any, where: str) -> Any:
             if not isinstance(v, dict):
                 raise WireError(f"{where}: expected a map, got {type(v).__name__}")
             if exact is not None and all(type(k) is exact[0] and type(x) is exact[1] for k, x in v.items()):
@@ -191,31 +207,32 @@ def _checker(tp: Any):
             return {kc(k, where): vc(x, where) for k, x in v.items()}
         return mapping
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        def nested(v, where):
+        def nested(v: Any, where: str) -> Any:
             if not isinstance(v, dict):
                 raise WireError(f"{where}: expected a map, got {type(v).__name__}")
             return _build(tp, v, where)
         return nested
     if isinstance(tp, type) and hasattr(tp, "__members__"):  # Enum
-        def enum(v, where):
+        def enum(v: Any, where: str) -> Any:
             try:
                 return tp(v)
             except ValueError:
-                raise WireError(f"{where}: {v!r} is not one of {[m.value for m in tp]}") from None
+                raise WireError(f"{where}: {v!r} is not one of {[m.value for m in tp.__members__.values()]}") \
+                    from None
         return enum
     return lambda v, where: v
 
 
 @functools.lru_cache(maxsize=None)
-def _fields(cls) -> tuple:
-    hints = typing.get_type_hints(cls)
+def _fields(cls: type) -> tuple[tuple[str, Checker, bool], ...]:
+    hints = typing.get_type_hints(cls, include_extras=True)
     return tuple((f.name, _checker(hints.get(f.name, Any)),
                   f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
                  for f in dataclasses.fields(cls))
 
 
-def _build(cls, body: dict, where: str):
-    kwargs = {}
+def _build(cls: type, body: dict[Any, Any], where: str) -> Any:
+    kwargs: dict[str, Any] = {}
     for name, check, required in _fields(cls):
         if name in body:
             kwargs[name] = check(body[name], where + "." + name)
@@ -241,18 +258,22 @@ def decode(data: bytes, *expected: type[M]) -> M:
     if cls is None:
         raise WireError(f"unknown message kind {raw['kind']!r}")
     if expected and cls not in expected:
-        names = ", ".join(t.KIND for t in expected)
+        names = ", ".join(getattr(t, "KIND", t.__name__) for t in expected)
         raise WireError(f"expected {names}, got {raw['kind']!r}")
     if not isinstance(raw["body"], dict):
         raise WireError(f"{raw['kind']}: body must be a map")
-    return _build(cls, raw["body"], raw["kind"])
+    out: M = _build(cls, raw["body"], raw["kind"])
+    return out
 
 
 def error_payload(reason: str) -> bytes:
+    """An ErrorReply's bytes: the payload of a query's error reply."""
     return encode(ErrorReply(reason))
 
 
 @message("error")
 @dataclasses.dataclass(slots=True)
 class ErrorReply:
+    """A query refused: the reason, in one line."""
+
     reason: str

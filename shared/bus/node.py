@@ -85,7 +85,7 @@ def decoder(put: Callable[[Any], None], *types: type,
     def cb(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = decode(sample.payload.to_bytes(), *types)
+            msg: Any = decode(sample.payload.to_bytes(), *types)
             item = msg if wrap is None else wrap(key, msg)
         except (WireError, ValueError) as e:
             put(Bad(key, str(e)))
@@ -139,7 +139,7 @@ class Node:
             except Exception:  # already undeclared, or the session is gone
                 pass
         self.declared.clear()
-        self.session.close()
+        self.session.close()  # type: ignore[no-untyped-call]  # zenoh's stub leaves close() unannotated
 
 
 def run_node(name: str, bus: BusConfig, body: Callable[[Node], int], *, stop: StopFlag | None = None,
