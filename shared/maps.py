@@ -8,13 +8,21 @@ image; images are flipped on load), col 0 at the origin's x. A world point (x, y
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
+import yaml
+from PIL import Image
 from scipy import ndimage
 
-from shared.model import Point, ValidationError
+from shared.errors import ValidationError
+from shared.model import Point
+
+BoolGrid = npt.NDArray[np.bool_]
 
 
 @dataclass(frozen=True, slots=True)
@@ -31,13 +39,16 @@ class Rect:
             raise ValidationError(f"rectangle needs x1 > x0 and y1 > y0, got {self}")
 
     def contains(self, p: Point) -> bool:
+        """True if p lies inside the rectangle or on its border."""
         return self.x0 <= p[0] <= self.x1 and self.y0 <= p[1] <= self.y1
 
     def to_list(self) -> list[float]:
+        """[x0, y0, x1, y1] in metres, the form messages and files carry."""
         return [self.x0, self.y0, self.x1, self.y1]
 
     @classmethod
-    def from_list(cls, v) -> "Rect":
+    def from_list(cls, v: Any) -> Rect:
+        """Parse [x0, y0, x1, y1] (metres) from unvalidated input; ValidationError if it is not one."""
         try:
             x0, y0, x1, y1 = (float(a) for a in v)
         except (TypeError, ValueError):
@@ -47,16 +58,26 @@ class Rect:
 
 @dataclass(frozen=True, eq=False)
 class OccupancyMap:
-    """A static occupancy grid plus temporary closures. `version` changes whenever what is blocked does."""
+    """A static occupancy grid plus temporary closures. `version` changes whenever what is blocked does.
 
-    occupied: np.ndarray  # bool [rows, cols]
+    Attributes:
+        occupied: bool [rows, cols], the static obstacles (grid convention in the module docstring).
+        resolution: cell side in metres.
+        origin: world coordinates (metres) of the corner of cell (0, 0).
+        stations: kind ("pickup", "packing", "charging") -> {name: (x, y) in metres}.
+        closures: rectangles currently closed (e.g. a blocked road), blocked on top of `occupied`.
+        version: changes whenever what is blocked does; distance caches are keyed by it.
+        name: the map's name (its file stem when loaded), also part of the cache keys.
+    """
+
+    occupied: BoolGrid  # bool [rows, cols]
     resolution: float
     origin: Point = (0.0, 0.0)
-    stations: dict = field(default_factory=dict)  # kind -> {name: (x, y)}
+    stations: dict[str, dict[str, Point]] = field(default_factory=dict)  # kind -> {name: (x, y)}
     closures: tuple[Rect, ...] = ()
     version: int = 0
     name: str = "map"
-    _blocked: np.ndarray = field(init=False, repr=False)
+    _blocked: BoolGrid = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         occ = np.asarray(self.occupied, dtype=bool)
@@ -73,46 +94,58 @@ class OccupancyMap:
     # --- geometry -------------------------------------------------------------------------------
     @property
     def shape(self) -> tuple[int, int]:
-        return self.occupied.shape
+        """(rows, cols) of the grid."""
+        rows, cols = self.occupied.shape
+        return rows, cols
 
     @property
     def width(self) -> float:
-        return self.occupied.shape[1] * self.resolution
+        """Extent along x in metres."""
+        cols: int = self.occupied.shape[1]
+        return cols * self.resolution
 
     @property
     def height(self) -> float:
-        return self.occupied.shape[0] * self.resolution
+        """Extent along y in metres."""
+        rows: int = self.occupied.shape[0]
+        return rows * self.resolution
 
     @property
-    def blocked(self) -> np.ndarray:
+    def blocked(self) -> BoolGrid:
         """Occupied cells and closed rectangles (read-only view)."""
         v = self._blocked.view()
         v.flags.writeable = False
         return v
 
     def bounds(self) -> tuple[float, float, float, float]:
+        """(x0, y0, x1, y1) of the whole grid in world coordinates (metres)."""
         ox, oy = self.origin
         return ox, oy, ox + self.width, oy + self.height
 
     def cell_of(self, p: Point) -> tuple[int, int]:
+        """(row, col) of the cell holding world point p; may be outside the grid."""
         ox, oy = self.origin
         return (int(math.floor((p[1] - oy) / self.resolution)), int(math.floor((p[0] - ox) / self.resolution)))
 
-    def cells_of(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
-        rows = np.floor((pts[:, 1] - self.origin[1]) / self.resolution).astype(np.int64)
-        cols = np.floor((pts[:, 0] - self.origin[0]) / self.resolution).astype(np.int64)
+    def cells_of(self, pts: npt.ArrayLike) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """Rows and cols of the cells holding points [K, 2] (metres); may be outside the grid."""
+        xy = np.asarray(pts, dtype=float).reshape(-1, 2)
+        rows = np.floor((xy[:, 1] - self.origin[1]) / self.resolution).astype(np.int64)
+        cols = np.floor((xy[:, 0] - self.origin[0]) / self.resolution).astype(np.int64)
         return rows, cols
 
     def center_of(self, row: int, col: int) -> Point:
+        """World coordinates (metres) of the centre of cell (row, col)."""
         ox, oy = self.origin
         return (ox + (col + 0.5) * self.resolution, oy + (row + 0.5) * self.resolution)
 
     def in_bounds(self, p: Point) -> bool:
+        """True if p lies on the grid."""
         r, c = self.cell_of(p)
         return 0 <= r < self.shape[0] and 0 <= c < self.shape[1]
 
     def is_free(self, p: Point, radius: float = 0.0) -> bool:
+        """True if a disc of `radius` metres centred at p overlaps nothing blocked and stays on the map."""
         if not self.in_bounds(p):
             return False
         r, c = self.cell_of(p)
@@ -133,10 +166,10 @@ class OccupancyMap:
             )
 
     # --- inflation ------------------------------------------------------------------------------
-    def inflated(self, radius: float) -> np.ndarray:
-        """Cells a disc of `radius` centred there would overlap (blocked or off the map). Cached."""
+    def inflated(self, radius: float) -> BoolGrid:
+        """Cells a disc of `radius` metres centred there would overlap (blocked or off the map). Cached."""
         key = round(float(radius), 6)
-        cache = self.__dict__.setdefault("_inflated_cache", {})
+        cache: dict[float, BoolGrid] = self.__dict__.setdefault("_inflated_cache", {})
         grid = cache.get(key)
         if grid is None:
             if key <= 0:
@@ -152,11 +185,10 @@ class OccupancyMap:
         return grid
 
     # --- changes ----------------------------------------------------------------------------------
-    def with_closures(self, closures, version: int | None = None) -> "OccupancyMap":
+    def with_closures(self, closures: Iterable[Rect], version: int | None = None) -> OccupancyMap:
         """The same static map with `closures` (the full current set) blocked, under a new version."""
-        closures = tuple(closures)
         return OccupancyMap(
-            self.occupied, self.resolution, self.origin, self.stations, closures,
+            self.occupied, self.resolution, self.origin, self.stations, tuple(closures),
             self.version + 1 if version is None else version, self.name,
         )
 
@@ -170,8 +202,13 @@ class OccupancyMap:
 
     # --- formats --------------------------------------------------------------------------------
     @classmethod
-    def from_ascii(cls, text: str, resolution: float = 1.0, origin: Point = (0.0, 0.0), name: str = "ascii") -> "OccupancyMap":
-        """'#' is occupied, anything else free; the first line is the top row (largest y)."""
+    def from_ascii(
+        cls, text: str, resolution: float = 1.0, origin: Point = (0.0, 0.0), name: str = "ascii"
+    ) -> OccupancyMap:
+        """A map from text: '#' is occupied, anything else free; the first line is the top row (largest y).
+
+        Short lines are padded with '#'; `resolution` is the cell side in metres.
+        """
         lines = [ln for ln in text.strip("\n").splitlines() if ln.strip()]
         if not lines:
             raise ValidationError("ASCII map is empty")
@@ -180,14 +217,14 @@ class OccupancyMap:
         return cls(grid[::-1].copy(), resolution, origin, name=name)
 
     @classmethod
-    def load(cls, yaml_path: str | Path) -> "OccupancyMap":
-        """Load a ROS map_server map (map.yaml plus its PGM/PNG image), including jitfleet `stations`."""
-        import yaml
-        from PIL import Image
+    def load(cls, yaml_path: str | Path) -> OccupancyMap:
+        """Load a ROS map_server map (map.yaml plus its PGM/PNG image), including jitfleet `stations`.
 
+        Every problem with the files is a ValidationError naming the file.
+        """
         yaml_path = Path(yaml_path)
         try:
-            meta = yaml.safe_load(yaml_path.read_text())
+            meta: Any = yaml.safe_load(yaml_path.read_text())
         except OSError as e:
             raise ValidationError(f"cannot read map file {yaml_path}: {e.strerror}") from None
         except yaml.YAMLError as e:
@@ -199,7 +236,7 @@ class OccupancyMap:
                 raise ValidationError(f"map file {yaml_path}: missing '{key}'")
         image_path = (yaml_path.parent / meta["image"]).resolve()
         try:
-            img = Image.open(image_path)
+            img: Image.Image = Image.open(image_path)
             img.load()
         except (OSError, ValueError) as e:
             raise ValidationError(f"map image {image_path}: {e}") from None
@@ -223,14 +260,11 @@ class OccupancyMap:
 
     def save(self, yaml_path: str | Path) -> None:
         """Write map.yaml + PGM in the ROS map_server format (static occupancy only, not closures)."""
-        import yaml
-        from PIL import Image
-
         yaml_path = Path(yaml_path)
         pgm = yaml_path.with_suffix(".pgm")
         img = np.where(self.occupied[::-1], 0, 254).astype(np.uint8)
         Image.fromarray(img, mode="L").save(pgm)
-        meta = {
+        meta: dict[str, Any] = {
             "image": pgm.name,
             "resolution": self.resolution,
             "origin": [self.origin[0], self.origin[1], 0.0],
@@ -244,15 +278,15 @@ class OccupancyMap:
         yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))
 
     def station_points(self, kind: str) -> dict[str, Point]:
+        """{name: (x, y) in metres} of the stations of `kind` (a copy; empty if there are none)."""
         return dict(self.stations.get(kind, {}))
 
 
-def merge_rects(occ: np.ndarray) -> list[tuple[int, int, int, int]]:
+def merge_rects(occ: npt.ArrayLike) -> list[tuple[int, int, int, int]]:
     """Greedy merge of True cells into rectangles (c0, r0, c1, r1), half-open, covering occ exactly."""
-    occ = np.asarray(occ, dtype=bool)
-    todo = occ.copy()
+    todo = np.array(occ, dtype=bool)
     H, W = todo.shape
-    out = []
+    out: list[tuple[int, int, int, int]] = []
     for r in range(H):
         row = todo[r]
         if not row.any():
@@ -275,4 +309,5 @@ def merge_rects(occ: np.ndarray) -> list[tuple[int, int, int, int]]:
 
 
 def default_map_path() -> Path:
+    """The bundled warehouse map, deploy/maps/warehouse.yaml."""
     return Path(__file__).resolve().parent.parent / "deploy" / "maps" / "warehouse.yaml"
