@@ -5,7 +5,10 @@ the verifier and the agents:
 
     distances(source, targets) -> np.ndarray   # inf where unreachable
     distance(a, b) -> float
+    matrix(sources, targets) -> np.ndarray     # [len(sources), len(targets)]
     path(a, b) -> list[Point] | None             # smoothed, from a to b
+
+Every distance is in metres.
 
 Grid graph: 8-connected over the free cells of the map inflated by the robot radius, diagonal moves only
 where both orthogonal neighbours are free (no corner cutting). Distance fields are computed with
@@ -19,9 +22,11 @@ from __future__ import annotations
 import math
 import threading
 from collections import OrderedDict
-from typing import Protocol
+from collections.abc import Iterable, Sequence
+from typing import Any, Protocol, cast
 
 import numpy as np
+import numpy.typing as npt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -30,31 +35,58 @@ from shared.model import Point
 
 SQRT2 = math.sqrt(2.0)
 
+Distances = npt.NDArray[np.float64]
+Field = npt.NDArray[np.float32]
+FieldKey = tuple[str, int, float, int]  # (map name, map version, radius rounded to 1e-6 m, source node)
+
+
+def _as_point(p: Point) -> Point:
+    # tuple() of a Point is a Point; mypy types it tuple[float, ...]. Callers also pass numpy rows.
+    return cast(Point, tuple(p))
+
 
 class DistanceOracle(Protocol):
-    def distances(self, source: Point, targets) -> np.ndarray: ...
-    def distance(self, a: Point, b: Point) -> float: ...
-    def matrix(self, sources, targets) -> np.ndarray: ...
-    def path(self, a: Point, b: Point) -> list[Point] | None: ...
+    """Distances (metres) and paths for one robot footprint: `Euclidean` or `GridPaths`."""
+
+    def distances(self, source: Point, targets: npt.ArrayLike) -> Distances:
+        """Distance from `source` to each of `targets` [K, 2]; inf where unreachable."""
+        ...
+
+    def distance(self, a: Point, b: Point) -> float:
+        """Distance from a to b; inf where unreachable."""
+        ...
+
+    def matrix(self, sources: npt.ArrayLike, targets: npt.ArrayLike) -> Distances:
+        """Distances [len(sources), len(targets)]; inf where unreachable."""
+        ...
+
+    def path(self, a: Point, b: Point) -> list[Point] | None:
+        """A polyline from a to b, or None if b is unreachable from a."""
+        ...
 
 
 class Euclidean:
     """The open plane: straight-line distances and paths."""
 
-    def distances(self, source: Point, targets) -> np.ndarray:
+    def distances(self, source: Point, targets: npt.ArrayLike) -> Distances:
+        """Straight-line distance from `source` to each of `targets` [K, 2]."""
         t = np.asarray(targets, dtype=float).reshape(-1, 2)
         return np.hypot(t[:, 0] - source[0], t[:, 1] - source[1])
 
     def distance(self, a: Point, b: Point) -> float:
+        """Straight-line distance from a to b."""
         return math.hypot(a[0] - b[0], a[1] - b[1])
 
-    def matrix(self, sources, targets) -> np.ndarray:
+    def matrix(self, sources: npt.ArrayLike, targets: npt.ArrayLike) -> Distances:
+        """Straight-line distances [len(sources), len(targets)]."""
         s = np.asarray(sources, dtype=float).reshape(-1, 2)
         t = np.asarray(targets, dtype=float).reshape(-1, 2)
-        return np.hypot(s[:, None, 0] - t[None, :, 0], s[:, None, 1] - t[None, :, 1])
+        d: Distances = np.hypot(s[:, None, 0] - t[None, :, 0], s[:, None, 1] - t[None, :, 1])  # [S, T]
+        return d
 
     def path(self, a: Point, b: Point) -> list[Point]:
-        return [tuple(a), tuple(b)]
+        """The segment [a, b]."""
+        return [_as_point(a), _as_point(b)]
 
 
 class FieldCache:
@@ -62,13 +94,14 @@ class FieldCache:
 
     def __init__(self, max_bytes: int = 512 * 2**20) -> None:
         self.max_bytes = max_bytes
-        self._d: OrderedDict = OrderedDict()
+        self._d: OrderedDict[FieldKey, Field] = OrderedDict()
         self._bytes = 0
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
 
-    def get(self, key):
+    def get(self, key: FieldKey) -> Field | None:
+        """The cached field for `key` (and mark it recently used), or None; counted as a hit or a miss."""
         with self._lock:
             v = self._d.get(key)
             if v is not None:
@@ -78,7 +111,9 @@ class FieldCache:
                 self.misses += 1
             return v
 
-    def put(self, key, value: np.ndarray) -> None:
+    def put(self, key: FieldKey, value: Field) -> None:
+        """Cache `value` under `key` (a key already present keeps its field), evicting the least recently
+        used fields while over `max_bytes` (the newest one always stays)."""
         with self._lock:
             if key in self._d:
                 return
@@ -94,7 +129,7 @@ class FieldCache:
             for k in [k for k in self._d if k[0] == name and k[1] != keep_version]:
                 self._bytes -= self._d.pop(k).nbytes
 
-    def __contains__(self, key) -> bool:  # a probe: not counted as a hit or a miss
+    def __contains__(self, key: object) -> bool:  # a probe: not counted as a hit or a miss
         with self._lock:
             return key in self._d
 
@@ -109,22 +144,24 @@ class GridPaths:
     """Distances and paths for one robot footprint on one map version."""
 
     def __init__(self, omap: OccupancyMap, radius: float, cache: FieldCache = FIELDS) -> None:
+        """Build the grid graph of `omap` inflated by `radius` metres; fields go to and from `cache`."""
         self.map = omap
         self.radius = float(radius)
         self.cache = cache
         self.blocked = omap.inflated(radius)
         free = ~self.blocked
-        rows, cols = free.shape
-        self.node = np.full(free.shape, -1, dtype=np.int64)
+        self.node: npt.NDArray[np.int64] = np.full(free.shape, -1, dtype=np.int64)
         self.node[free] = np.arange(int(free.sum()))
         self.n_nodes = int(free.sum())
         self._flat = np.flatnonzero(free.ravel())  # node index -> flat cell index
         self.graph = self._build_graph(free)
         cache.drop_map(omap.name, omap.version)
 
-    def _build_graph(self, free: np.ndarray):
+    def _build_graph(self, free: npt.NDArray[np.bool_]) -> Any:  # a scipy CSR matrix (scipy has no stubs)
         res = self.map.resolution
-        src, dst, w = [], [], []
+        srcs: list[npt.NDArray[np.int64]] = []
+        dsts: list[npt.NDArray[np.int64]] = []
+        ws: list[npt.NDArray[np.float64]] = []
         H, W = free.shape
         # Four directions suffice for an undirected graph: E, N, NE, NW.
         for dr, dc, cost in ((0, 1, res), (1, 0, res), (1, 1, res * SQRT2), (1, -1, res * SQRT2)):
@@ -136,10 +173,10 @@ class GridPaths:
             if dr and dc:  # no corner cutting: both orthogonal neighbours must be free
                 ok &= free[r0 + dr:r1 + dr, c0:c1] & free[r0:r1, c0 + dc:c1 + dc]
             rr, cc = np.nonzero(ok)
-            src.append(self.node[rr + r0, cc + c0])
-            dst.append(self.node[rr + r0 + dr, cc + c0 + dc])
-            w.append(np.full(rr.size, cost))
-        src, dst, w = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
+            srcs.append(self.node[rr + r0, cc + c0])
+            dsts.append(self.node[rr + r0 + dr, cc + c0 + dc])
+            ws.append(np.full(rr.size, cost))
+        src, dst, w = np.concatenate(srcs), np.concatenate(dsts), np.concatenate(ws)
         # Stored symmetric (both directions), so that each field is a directed search: scipy's
         # undirected mode would symmetrise the graph again on every call (about 1.5 ms on 100k nodes).
         g = coo_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
@@ -164,26 +201,28 @@ class GridPaths:
                         best, best_d = int(self.node[rr, cc]), d
         return best
 
-    def nodes_of(self, pts) -> np.ndarray:
-        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
-        rows, cols = self.map.cells_of(pts)
+    def nodes_of(self, pts: npt.ArrayLike) -> npt.NDArray[np.int64]:
+        """`node_of` for each of the points [K, 2] (metres)."""
+        xy = np.asarray(pts, dtype=float).reshape(-1, 2)
+        rows, cols = self.map.cells_of(xy)
         H, W = self.node.shape
         inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
-        out = np.full(len(pts), -1, dtype=np.int64)
+        out = np.full(len(xy), -1, dtype=np.int64)
         out[inside] = self.node[rows[inside], cols[inside]]
         for i in np.nonzero(out < 0)[0]:
-            out[i] = self.node_of(tuple(pts[i]))
+            out[i] = self.node_of(_as_point(xy[i]))
         return out
 
     # --- distances -----------------------------------------------------------------------------
-    def field(self, source: Point) -> np.ndarray | None:
+    def field(self, source: Point) -> Field | None:
         """Distance from `source` to every free node (float32, inf = unreachable); None if off-graph."""
         s = self.node_of(source)
         if s < 0:
             return None
         return self.field_of_node(s)
 
-    def field_of_node(self, s: int) -> np.ndarray:
+    def field_of_node(self, s: int) -> Field:
+        """Distance from node `s` to every free node (float32, inf = unreachable), cached in `cache`."""
         key = (self.map.name, self.map.version, round(self.radius, 6), s)
         f = self.cache.get(key)
         if f is None:
@@ -192,7 +231,8 @@ class GridPaths:
             self.cache.put(key, f)
         return f
 
-    def distances(self, source: Point, targets) -> np.ndarray:
+    def distances(self, source: Point, targets: npt.ArrayLike) -> Distances:
+        """Shortest-path distance from `source` to each of `targets` [K, 2]; inf where unreachable."""
         tn = self.nodes_of(targets)
         out = np.full(len(tn), np.inf)
         f = self.field(source)
@@ -212,13 +252,13 @@ class GridPaths:
             return float(self.field_of_node(sb)[sa])
         return float(self.field_of_node(sa)[sb])
 
-    def matrix(self, sources, targets) -> np.ndarray:
+    def matrix(self, sources: npt.ArrayLike, targets: npt.ArrayLike) -> Distances:
         """Distances from each source to each target: one (cached) field per distinct source cell."""
         tn = self.nodes_of(targets)
         sn = self.nodes_of(sources)
         out = np.full((len(sn), len(tn)), np.inf)
         ok = tn >= 0
-        rows_of: dict[int, np.ndarray] = {}
+        rows_of: dict[int, Distances] = {}
         for i, s in enumerate(sn):
             if s < 0:
                 continue
@@ -237,7 +277,7 @@ class GridPaths:
         if sa < 0 or sb < 0:
             return None
         if sa == sb:
-            return [tuple(a), tuple(b)]
+            return [_as_point(a), _as_point(b)]
         # Descend whichever endpoint's field is cached (the graph is undirected): a robot that starts a
         # move usually has its own pose's field from costing its rows, and a new goal's would cost a search.
         key = (self.map.name, self.map.version, round(self.radius, 6))
@@ -252,14 +292,14 @@ class GridPaths:
                 return None
             cells = self._descend(f, sa, sb)
         W = self.node.shape[1]
-        pts = [tuple(a)]
+        pts = [_as_point(a)]
         for n in cells[1:-1]:
             rc = self._flat[n]
             pts.append(self.map.center_of(int(rc // W), int(rc % W)))
-        pts.append(tuple(b))
+        pts.append(_as_point(b))
         return self.smooth(pts)
 
-    def _descend(self, f: np.ndarray, start: int, goal: int) -> list[int]:
+    def _descend(self, f: Field, start: int, goal: int) -> list[int]:
         """Walk from start to goal along decreasing distance (the field is from goal)."""
         Gt = self.graph  # symmetric: row n lists n's neighbours
         out = [start]
@@ -299,11 +339,13 @@ class GridPaths:
         return out
 
 
-def path_length(pts) -> float:
-    return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(pts, pts[1:])))
+def path_length(pts: Sequence[Point]) -> float:
+    """Length of the polyline `pts` in metres (0 for fewer than two points)."""
+    return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(pts, pts[1:], strict=False)))
 
 
-_PLANNERS: "OrderedDict[tuple, GridPaths]" = OrderedDict()
+# (id(map), map name, map version, radius rounded to 1e-6 m) -> planner; the 16 most recent.
+_PLANNERS: OrderedDict[tuple[int, str, int, float], GridPaths] = OrderedDict()
 _PLANNERS_LOCK = threading.Lock()
 
 
@@ -325,14 +367,23 @@ def oracle_for(omap: OccupancyMap | None, radius: float) -> DistanceOracle:
 STATION_KINDS = ("pickup", "packing", "charging")
 
 
-def warm_fields(oracle: DistanceOracle, omap: OccupancyMap | None, points=(), stop=None) -> int:
+class StopFlag(Protocol):
+    """An Event-like flag (e.g. `threading.Event`)."""
+
+    def is_set(self) -> bool:
+        """True once the caller wants the work to stop."""
+        ...
+
+
+def warm_fields(oracle: DistanceOracle, omap: OccupancyMap | None, points: Iterable[Point] = (),
+                stop: StopFlag | None = None) -> int:
     """Compute (and cache) the distance field of every station of `omap` and of `points`, so that the
     first plan rounds read fields instead of computing them (about 10 ms each on the bundled map).
     `stop`: an Event-like flag that ends it early. Returns the fields it has; 0 for the open plane."""
     field = getattr(oracle, "field", None)
     if field is None or omap is None:
         return 0
-    pts = [tuple(p) for p in points]
+    pts = [_as_point(p) for p in points]
     for kind in STATION_KINDS:
         pts += list(omap.station_points(kind).values())
     n = 0
