@@ -10,9 +10,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from shared.errors import PlanRejected
 from shared.model import Mode
+
+if TYPE_CHECKING:  # annotations only: at run time the verifier needs neither numpy nor the cost builder
+    from shared.costs import Problem
+    from shared.plan import Plan
+
+# PlanRejected lives in shared.errors; it is re-exported here for the callers that import it with verify.
+__all__ = ["EPS_D", "EPS_T", "PlanRejected", "TaskTimes", "Verdict", "verify"]
 
 EPS_T = 1e-6  # seconds
 EPS_D = 1e-3  # relative distance tolerance for the reported total
@@ -20,6 +28,8 @@ EPS_D = 1e-3  # relative distance tolerance for the reported total
 
 @dataclass(frozen=True, slots=True)
 class TaskTimes:
+    """When the verifier's walk does each step of one task: world time in seconds, distance in metres."""
+
     robot: str
     depart: float  # leaves the previous delivery (or its availability point)
     arrive_pickup: float
@@ -29,24 +39,33 @@ class TaskTimes:
     free: float  # delivery_time + unload_time
     distance: float  # to the pick-up and on to the delivery
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
+        """Every field, floats rounded to 3 decimals."""
         return {k: round(getattr(self, k), 3) if isinstance(getattr(self, k), float) else getattr(self, k)
                 for k in self.__slots__}
 
 
 @dataclass(slots=True)
 class Verdict:
+    """The verifier's findings: every error (empty = valid), each task's times, the walked distance (m)."""
+
     errors: list[str] = field(default_factory=list)
     times: dict[str, TaskTimes] = field(default_factory=dict)
     distance: float = 0.0
 
     @property
     def ok(self) -> bool:
+        """True if the plan has no error."""
         return not self.errors
 
 
-def verify(plan, problem) -> Verdict:
-    """Check coverage, robots, skills, timing and the reported distance of `plan` for `problem`."""
+def verify(plan: Plan, problem: Problem) -> Verdict:
+    """Check coverage, robots, skills, timing and the reported distance of `plan` for `problem`.
+
+    Timing uses each robot's speed times `problem.speed_factor` (m/s) from its availability in world time;
+    a delivery more than EPS_T late is an error. Never raises for a bad plan: the caller decides (e.g.
+    raises `PlanRejected`).
+    """
     v = Verdict()
     err = v.errors.append
     tasks = {t.id: t for t in problem.tasks}
