@@ -18,30 +18,36 @@ import json
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from shared.costs import KAPPA, Problem, build_problem
+from shared.errors import ValidationError
 from shared.maps import OccupancyMap
-from shared.model import Fleet, Mode, Robot, Task, ValidationError, _check_keys, _number, unique_ids
+from shared.model import Fleet, Mode, Robot, Task, _check_keys, _number, unique_ids
 
 TOP_FIELDS = {"map", "now", "speed_factor", "robots", "tasks", "costs", "name", "description"}
 
 
 @dataclass(slots=True)
 class Instance:
+    """A validated offline planning instance (`now` in world seconds; see the module docstring)."""
+
     robots: list[Robot]
     tasks: list[Task]
     now: float = 0.0
     speed_factor: float = 1.0
     map: OccupancyMap | None = None
-    costs: dict | None = None
+    costs: dict[str, Any] | None = None  # the file's [costs] table, checked by parse_instance
     name: str = "instance"
 
     def problem(self) -> Problem:
+        """The assignment problem: path distances on `map` (or the open plane), or the explicit `costs`."""
         if self.costs is None:
             return build_problem(self.robots, self.tasks, self.now, self.map, self.speed_factor)
-        return _explicit_problem(self)
+        return _explicit_problem(self, self.costs)
 
 
 def load_instance(path: str | Path, speed_factor: float | None = None) -> Instance:
@@ -61,8 +67,12 @@ def load_instance(path: str | Path, speed_factor: float | None = None) -> Instan
     return parse_instance(data, base=path.parent, name=path.stem, speed_factor=speed_factor)
 
 
-def parse_instance(data: dict, base: Path = Path("."), name: str = "instance",
+def parse_instance(data: dict[str, Any], base: Path = Path("."), name: str = "instance",
                    speed_factor: float | None = None) -> Instance:
+    """Validate decoded instance data (JSON/TOML, not yet checked); a relative `map` is read from `base`.
+
+    `speed_factor` overrides the file's. Every error is a ValidationError with one clear line.
+    """
     _check_keys(data, TOP_FIELDS, {"robots", "tasks"}, "instance")
     now = _number(data.get("now", 0.0), "now", minimum=None)
     sf = _number(data.get("speed_factor", 1.0) if speed_factor is None else speed_factor,
@@ -88,11 +98,11 @@ def parse_instance(data: dict, base: Path = Path("."), name: str = "instance",
             omap.check_point(t.delivery, f"task {t.id}: delivery")
     inst = Instance(robots, tasks, now, sf, omap, data.get("costs"), name)
     if inst.costs is not None:
-        _explicit_problem(inst)  # validate now, so that errors surface at load time
+        _explicit_problem(inst, inst.costs)  # validate now, so that errors surface at load time
     return inst
 
 
-def _matrix(value, shape, what: str) -> np.ndarray:
+def _matrix(value: Any, shape: tuple[int, int], what: str) -> npt.NDArray[np.float64]:
     if not isinstance(value, list) or len(value) != shape[0]:
         raise ValidationError(f"costs.{what} must have {shape[0]} rows, got "
                               f"{len(value) if isinstance(value, list) else type(value).__name__}")
@@ -105,8 +115,7 @@ def _matrix(value, shape, what: str) -> np.ndarray:
     return out
 
 
-def _explicit_problem(inst: Instance) -> Problem:
-    costs = inst.costs
+def _explicit_problem(inst: Instance, costs: dict[str, Any]) -> Problem:
     _check_keys(costs, {"kappa", "first", "subsequent"}, {"first", "subsequent"}, "costs")
     kappa = _number(costs.get("kappa", KAPPA), "costs.kappa", positive=True)
     robots = [r for r in inst.robots if r.mode != Mode.FAILED]
