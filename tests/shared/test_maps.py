@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
+from shared.errors import ValidationError
 from shared.maps import OccupancyMap, Rect, default_map_path
-from shared.model import ValidationError
 from shared.paths import FieldCache, GridPaths, path_length
 
 CORRIDOR = """
@@ -73,7 +73,7 @@ def test_distances_follow_the_walls_and_paths_are_free():
     assert d == pytest.approx(7.0)
     p = g.path(a, far)
     assert p[0] == a and p[-1] == far
-    assert all(g.segment_free(u, v) for u, v in zip(p, p[1:]))
+    assert all(g.segment_free(u, v) for u, v in zip(p, p[1:], strict=False))
     assert path_length(p) <= g.distance(a, far) + 1e-9
 
 
@@ -89,7 +89,7 @@ def test_a_path_reuses_the_start_field_when_only_that_one_is_cached():
     p = g.path(a, b)
     assert len(cache) == 1, "the path computed a new field for its goal"
     assert p[0] == a and p[-1] == b
-    assert all(g.segment_free(u, v) for u, v in zip(p, p[1:]))
+    assert all(g.segment_free(u, v) for u, v in zip(p, p[1:], strict=False))
     # the same length, within smoothing, as the path descended from the goal's own field
     q = GridPaths(m, 0.3, FieldCache()).path(a, b)
     assert path_length(p) == pytest.approx(path_length(q), rel=0.02)

@@ -1,6 +1,7 @@
 import pytest
 
-from shared.model import Mode, Robot, Task, ValidationError
+from shared.errors import ValidationError
+from shared.model import Mode, Robot, Task
 
 
 def task(**kw):
