@@ -26,15 +26,15 @@ from shared.paths import DistanceOracle, oracle_for
 
 KAPPA = 1.0e6  # the finite "infeasible" cost; any entry >= kappa is infeasible
 
-Floats = npt.NDArray[np.float64]
-# A class's subsequent costs: a dense Floats [M, M], or for large instances a scipy.sparse CSR array of
+FloatArray = npt.NDArray[np.float64]
+# A class's subsequent costs: a dense FloatArray [M, M], or for large instances a scipy.sparse CSR array of
 # candidate edges (`sparse_subsequent`). scipy has no type stubs, so the union can only be spelled Any.
 SubsequentMatrix: TypeAlias = Any
 
 _G = TypeVar("_G", bound=np.generic)
 
 
-def _task_arrays(tasks: list[Task]) -> tuple[Floats, Floats, Floats, Floats, Floats]:
+def _task_arrays(tasks: list[Task]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
     P = np.array([t.pickup for t in tasks], dtype=float).reshape(-1, 2)
     D = np.array([t.delivery for t in tasks], dtype=float).reshape(-1, 2)
     tD = np.array([t.delivery_time for t in tasks], dtype=float)
@@ -43,7 +43,7 @@ def _task_arrays(tasks: list[Task]) -> tuple[Floats, Floats, Floats, Floats, Flo
     return P, D, tD, tl, tu
 
 
-def task_legs(tasks: list[Task], oracle: DistanceOracle) -> Floats:
+def task_legs(tasks: list[Task], oracle: DistanceOracle) -> FloatArray:
     """d(P_j, D_j) in metres for every task, read from D_j's field when neither end's is cached (the graph is
     undirected): the subsequent rows need D_j's field anyway, so a task with two new points costs one
     field, not two."""
@@ -60,13 +60,13 @@ def skills_mask(skills: Iterable[str], tasks: list[Task]) -> npt.NDArray[np.bool
 class FirstRow:
     """One robot's first-task row over the M tasks (see `first_row`)."""
 
-    cost: Floats  # [M] d1, or kappa
-    distance: Floats  # [M] raw d1 in metres (inf = unreachable)
-    late: Floats  # [M] seconds by which the robot would miss tD_j going there first (<= 0: on time)
+    cost: FloatArray  # [M] d1, or kappa
+    distance: FloatArray  # [M] raw d1 in metres (inf = unreachable)
+    late: FloatArray  # [M] seconds by which the robot would miss tD_j going there first (<= 0: on time)
 
 
 def first_row(robot: Robot, tasks: list[Task], oracle: DistanceOracle, now: float,
-              speed_factor: float = 1.0, kappa: float = KAPPA, legs: Floats | None = None) -> FirstRow:
+              speed_factor: float = 1.0, kappa: float = KAPPA, legs: FloatArray | None = None) -> FirstRow:
     """Robot i's first-task row: d1 = d(p_i, P_j) + d(P_j, D_j); kappa if late or missing skills.
 
     Late means robot.available(now) + d1 / (speed * speed_factor) + tl_j > tD_j (world time, seconds;
@@ -87,7 +87,7 @@ def first_row(robot: Robot, tasks: list[Task], oracle: DistanceOracle, now: floa
 
 def subsequent_rows(cls: RobotClass, tasks: list[Task], rows: Iterable[int], oracle: DistanceOracle,
                     speed_factor: float = 1.0, kappa: float = KAPPA,
-                    legs: Floats | None = None) -> Floats:
+                    legs: FloatArray | None = None) -> FloatArray:
     """Class rows C^s[k, :] for k in `rows`: d2 = d(D_k, P_j) + d(P_j, D_j).
 
     inf where slack = tD_j - (tD_k + tu_k + tl_j) <= 0 or the class cannot do T_k at all (the row can
@@ -127,13 +127,13 @@ class Problem:
 
     robots: list[Robot]  # candidates: active and rest robots (failed ones are left out)
     tasks: list[Task]
-    first: Floats  # [N, M]
+    first: FloatArray  # [N, M]
     subsequent: list[SubsequentMatrix]  # per class: [M, M], dense or sparse candidates
     kappa: float = KAPPA
     now: float = 0.0
     speed_factor: float = 1.0  # the planning fraction of each robot's maximum speed
-    first_distance: Floats | None = None  # raw d1 for explanations (None when costs were given)
-    first_late: Floats | None = None  # seconds late going first (None when costs were given)
+    first_distance: FloatArray | None = None  # raw d1 for explanations (None when costs were given)
+    first_late: FloatArray | None = None  # seconds late going first (None when costs were given)
     oracles: list[DistanceOracle] | None = None  # per class, for the verifier (None: verify against the matrices)
     fleet: Fleet = field(init=False)
     _class_index: npt.NDArray[np.int64] | None = field(init=False, default=None, repr=False, compare=False)
@@ -219,7 +219,7 @@ def build_problem(robots: list[Robot], tasks: list[Task], now: float = 0.0,
 
 def sparse_subsequent(cls: RobotClass, tasks: list[Task], oracle: DistanceOracle, speed_factor: float = 1.0,
                       kappa: float = KAPPA, k: int = 24, window: int | None = None, block: int = 512,
-                      legs: Floats | None = None) -> SubsequentMatrix:
+                      legs: FloatArray | None = None) -> SubsequentMatrix:
     """Candidate subsequent costs for large instances, without the M x M matrix (rolling horizon).
 
     For every task j, among the `window` tasks due last before it (default 8k), keep the feasible
@@ -236,7 +236,7 @@ def sparse_subsequent(cls: RobotClass, tasks: list[Task], oracle: DistanceOracle
     v = cls.speed * speed_factor
     rows: list[npt.NDArray[np.int64]] = []
     cols: list[npt.NDArray[np.int64]] = []
-    vals: list[Floats] = []
+    vals: list[FloatArray] = []
     for j0 in range(0, M, block):
         j1 = min(M, j0 + block)
         k0 = max(0, j0 - window)
