@@ -19,7 +19,8 @@ import time
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from coordinator.solver import HORIZON_ABOVE, HORIZON_BLOCK, coverage_bound, literal_orphans, solve
+from coordinator.solver import coverage_bound, literal_orphans, solve
+from coordinator.solver.horizon import HORIZON_ABOVE, HORIZON_BLOCK
 from shared.costs import DENSE_LIMIT, build_problem, task_legs
 from shared.generate import heterogeneous, random_tasks
 from shared.maps import OccupancyMap

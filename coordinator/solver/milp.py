@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import Bounds, LinearConstraint, milp
 
-from coordinator.solver import ClassSolution, _valid
+from coordinator.solver.assignment import ClassSolution, _valid
 from shared.costs import Problem
 
 

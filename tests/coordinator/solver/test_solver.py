@@ -15,7 +15,7 @@ from shared.model import Mode, Robot, Task
 from shared.plan import RejectCode
 from shared.verify import verify
 
-EXAMPLES = Path(__file__).resolve().parents[2] / "deploy" / "examples"
+EXAMPLES = Path(__file__).resolve().parents[3] / "deploy" / "examples"
 SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -235,7 +235,7 @@ def test_plan_on_a_map_instance(tmp_path, capsys):
 @SETTINGS
 @given(tasks_strategy(max_tasks=20), st.floats(0.5, 2.0))
 def test_class_cover_is_the_minimum_path_cover(raw, speed):
-    from coordinator.solver import _Classes
+    from coordinator.solver.classsolve import _Classes
 
     tasks = make_tasks(raw)
     robots = [Robot(f"R{i}", (10.0, 10.0), speed) for i in range(len(tasks))]
@@ -268,7 +268,8 @@ def test_cover_matchings_are_each_class_optimum(seed):
     its price, a task only this class can do may not be left out. Small enough that nothing is pruned."""
     from scipy.optimize import linear_sum_assignment
 
-    from coordinator.solver import DISTANCE_PRED, DISTANCE_ROBOTS, _CoverMatchings, _eligible
+    from coordinator.solver.heterogeneous import _eligible
+    from coordinator.solver.lagrangians import DISTANCE_PRED, DISTANCE_ROBOTS, _CoverMatchings
 
     robots, tasks = heterogeneous(DISTANCE_PRED, DISTANCE_ROBOTS * 3, seed, rate=0.3)
     problem = build_problem(robots, tasks, 0.0)

@@ -1,0 +1,46 @@
+"""PJITD solvers: pure functions over a `Problem`'s matrices (no transport, physics or storage).
+
+Methods
+- `lexicographic` (default): one assignment per robot class with an activation weight on every robot
+  row (and a larger one on rest robots): fewest rejections, then fewest robots, then fewest woken
+  robots, then least distance.
+- `dream`: the paper's Algorithm 1: solve with the active robots, count the kappa assignments, wake that
+  many rest robots nearest to those pick-ups, solve again, rest the robots left without work.
+- `milp`: the exact integer program with per-class flow conservation (scipy.optimize.milp / HiGHS), in
+  two stages (robots, then distance): the certificate for heterogeneous fleets.
+
+Heterogeneous fleets. The paper's literal rows, one subsequent row per (class, task) in one assignment,
+let a class-B row follow a task that a class-A robot executes, which orphans tasks
+(`literal_orphans` measures it). Here every chain is built inside one class: tasks are labelled with a
+class, each class is solved exactly on its own tasks (one assignment), and the labels are searched:
+- starts: simple packings, the flow-Lagrangian labels (small instances) and the coverage Lagrangian
+  (`_coverage_lagrangian`: a price per flexible task decouples the classes into exact assignments;
+  labels recovered by class priority orders and ranked by class covers, i.e. minimum path covers
+  from maximum matchings, ~20x cheaper than an assignment); it also gives a lower bound
+  (`coverage_bound`);
+- at the fleet found, the distance Lagrangian (`_distance_lagrangian`): coverage and the fleet size
+  priced in distance units, the classes decoupled into sparse matchings; its labels close most of
+  what the moves below leave (at 400 tasks 3-5 % above the MILP before it, 0.4-0.6 % with it);
+- cheap moves priced from the matrices and confirmed by exact class solves: fleet-reducing moves and
+  ejections on the covers, relocation by cheapest insertion, and tail exchanges between chains of
+  different classes (2-opt* across classes, which also merges two chains);
+- an exact descent (moves ranked by their priced change) and a seeded iterated local search, within
+  a budget of class solves, so the plan is deterministic.
+
+Modules, in import order: `params` (shared constants), `assignment` (one class's exact assignment,
+`ClassSolution`), `horizon` (rolling horizon), `classsolve` (`solve_class`, memoised per-class solves),
+`labelsearch`, `lagrangians`, `heterogeneous` (starts, search schedule, `coverage_bound`),
+`explanations`, `literal` (`literal_orphans`), `milp` (the exact integer program), `planner` (`solve`).
+"""
+
+from coordinator.errors import SolveError
+from coordinator.solver.assignment import ClassSolution
+from coordinator.solver.classsolve import solve_class
+from coordinator.solver.explanations import explain
+from coordinator.solver.heterogeneous import coverage_bound
+from coordinator.solver.horizon import solve_class_horizon
+from coordinator.solver.literal import literal_orphans
+from coordinator.solver.planner import METHODS, solve
+
+__all__ = ["METHODS", "ClassSolution", "SolveError", "coverage_bound", "explain", "literal_orphans", "solve",
+           "solve_class", "solve_class_horizon"]

@@ -1,0 +1,49 @@
+"""Why a task is rejected: the reasons a plan gives for the tasks it leaves out."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from coordinator.solver.assignment import _valid
+from shared.costs import Problem
+from shared.plan import RejectCode, Rejection
+
+
+def explain(problem: Problem, j: int, robot_ok: np.ndarray | None = None) -> Rejection:
+    """Why no robot can do task j even alone: missing skill, unreachable, or too late (by how much)."""
+    task = problem.tasks[j]
+    robots = [r for k, r in enumerate(problem.robots) if robot_ok is None or robot_ok[k]]
+    able = [r for r in robots if r.can_do(task)]
+    if not able:
+        have = sorted({s for r in robots for s in r.skills})
+        return Rejection(task.id, RejectCode.MISSING_SKILL,
+                         f"needs skills {sorted(task.skills)}; no available robot has them "
+                         f"(fleet skills: {have or 'none'})")
+    if problem.first_distance is None:
+        return Rejection(task.id, RejectCode.INFEASIBLE,
+                         "every robot's entry in the given first-task cost matrix is infeasible (kappa)")
+    idx = {r.id: k for k, r in enumerate(problem.robots)}
+    dist = {r.id: problem.first_distance[idx[r.id], j] for r in able}
+    reach = [r for r in able if np.isfinite(dist[r.id])]
+    if not reach:
+        return Rejection(task.id, RejectCode.UNREACHABLE,
+                         f"pick-up {task.pickup} or delivery {task.delivery} cannot be reached by any robot "
+                         f"with the skills ({len(able)} tried, footprints inflated by their radius)")
+    late = {r.id: float(problem.first_late[idx[r.id], j]) for r in reach}
+    best = min(late, key=late.get)
+    robot = problem.robots[idx[best]]
+    busy = (f" (it is busy until t = {robot.available_at:.1f} s)"
+            if robot.available_at is not None and robot.available_at > problem.now + 1e-6 else "")
+    return Rejection(task.id, RejectCode.TOO_LATE,
+                     f"{best}, the best placed robot with the skills{busy}, would arrive {late[best]:.1f} s after "
+                     f"the delivery time {task.delivery_time:g} s", robot=best, short_by=late[best])
+
+
+def _busy(problem: Problem, j: int, robot_ok: np.ndarray) -> Rejection:
+    task = problem.tasks[j]
+    fv = _valid(problem.first[:, j], problem.kappa) & robot_ok
+    names = [problem.robots[i].id for i in np.nonzero(fv)[0]]
+    shown = ", ".join(names[:4]) + (" ..." if len(names) > 4 else "")
+    return Rejection(task.id, RejectCode.FLEET_BUSY,
+                     f"only {len(names)} robot(s) could reach it in time ({shown}) and each is needed for "
+                     f"other tasks at that time", robot=names[0] if names else None)

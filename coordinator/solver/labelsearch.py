@@ -1,0 +1,492 @@
+"""The heterogeneous label search: task-to-class labels improved by priced moves and exact class solves."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from coordinator.solver.assignment import ClassSolution
+from coordinator.solver.classsolve import _Classes, _entry_cost, _rejected_set
+from shared.costs import Problem
+
+SWAP_WINDOW = 6  # swap partners tried per task, nearest in delivery time
+EXCHANGE_ROUNDS = 3  # passes of the tail exchange over all pairs of chains of different classes
+RELOCATE_REPEAT = 30  # relocations, each followed by exact solves of the changed classes
+RELOCATE_ROUNDS = 2  # passes of the cheap relocation over the flexible tasks
+COVER_SCREEN_MIN = 100  # flexible tasks above which chain dissolves are screened by covers (below, a solve is cheaper)
+FLEET_WINDOW = 8  # ejection partners tried per task in the fleet phase, each side in delivery time
+
+
+class _ArcCosts:
+    """Subsequent costs S[rows, cols] by index (arrays broadcast), for the label search's move pricing,
+    of a dense matrix or a sparse one, whose absent entries (infeasible or pruned) read as inf."""
+
+    def __init__(self, S) -> None:
+        self.dense = None if sp.issparse(S) else S
+        if self.dense is None:
+            G = sp.csr_array(S)
+            G.sort_indices()
+            self.n = G.shape[1]
+            self.keys = np.repeat(np.arange(G.shape[0], dtype=np.int64), np.diff(G.indptr)) * self.n + G.indices
+            self.data = G.data
+
+    def __getitem__(self, idx):
+        rows, cols = idx
+        if self.dense is not None:
+            return self.dense[rows, cols]
+        rows, cols = np.broadcast_arrays(np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64))
+        want = rows * self.n + cols
+        if len(self.keys) == 0:
+            out = np.full(want.shape, np.inf)
+        else:
+            pos = np.minimum(np.searchsorted(self.keys, want), len(self.keys) - 1)
+            out = np.where(self.keys[pos] == want, self.data[pos], np.inf)
+        return out if out.ndim else float(out)
+
+
+class _LabelSearch:
+    """Task-to-class labels and their exact per-class solutions, improved by moves that keep only
+    changes that improve the lexicographic score (rejections, robots, woken robots, distance)."""
+
+    def __init__(self, problem: Problem, K: "_Classes", elig: np.ndarray, tasks: np.ndarray,
+                 robot_ok: np.ndarray, sets: list) -> None:
+        self.p, self.K, self.elig, self.robot_ok = problem, K, elig, robot_ok
+        self.L = len(problem.classes)
+        self.sets = [set(x) for x in sets]
+        self.cls_of = {j: c for c in range(self.L) for j in self.sets[c]}
+        self.sols = [K.solve(c, frozenset(self.sets[c])) for c in range(self.L)]
+        self.score = K.score(self.sols)
+        self.flexible = [int(j) for j in tasks if elig[:, j].sum() > 1]
+        self.S = [_ArcCosts(x) for x in problem.subsequent]
+        self.by_time = sorted(self.flexible, key=lambda j: problem.tasks[j].delivery_time)
+
+    def snapshot(self):
+        return ([set(x) for x in self.sets], dict(self.cls_of), list(self.sols), self.score)
+
+    def restore(self, saved) -> None:
+        self.sets, self.cls_of, self.sols, self.score = saved[0], saved[1], saved[2], saved[3]
+
+    def commit_if_better(self, classes, saved) -> bool:
+        """Solve `classes` exactly on the current labels; keep them if the score beats the snapshot
+        `saved`, else restore it. Returns whether they were kept."""
+        for c in classes:
+            self.sols[c] = self.K.solve(c, frozenset(self.sets[c]))
+        self.score = self.K.score(self.sols)
+        if self.score < saved[3]:
+            return True
+        self.restore(saved)
+        return False
+
+    def others(self, j: int, c: int) -> list[int]:
+        return [int(d) for d in np.nonzero(self.elig[:, j])[0] if d != c]
+
+    def assign(self, changes: dict[int, int], keep_if_better: bool = True) -> bool:
+        """Give each task in `changes` its new class; keep the change if the score improves (always,
+        with keep_if_better=False)."""
+        changes = {j: d for j, d in changes.items() if self.cls_of[j] != d}
+        if not changes:
+            return False
+        new_sets: dict[int, set] = {}
+        for j, d in changes.items():
+            for c in (self.cls_of[j], d):
+                new_sets.setdefault(c, set(self.sets[c]))
+            new_sets[self.cls_of[j]].discard(j)
+            new_sets[d].add(j)
+        trial = list(self.sols)
+        for c, ts in new_sets.items():
+            trial[c] = self.K.solve(c, frozenset(ts))
+        score = self.K.score(trial)
+        if keep_if_better and not score < self.score:
+            return False
+        for c, ts in new_sets.items():
+            self.sets[c] = ts
+        self.cls_of.update(changes)
+        self.sols, self.score = trial, score
+        return True
+
+    def relabel(self, changes: dict[int, int]) -> None:
+        """Give tasks new classes without solving (the fleet phase works on covers only)."""
+        for j, d in changes.items():
+            self.sets[self.cls_of[j]].discard(j)
+            self.sets[d].add(j)
+            self.cls_of[j] = d
+
+    def reduce_fleet(self, max_covers: int, window: int = FLEET_WINDOW) -> bool:
+        """Fleet-reducing moves on the class covers (cheap maximum matchings, no assignment solves): a task
+        whose removal frees a chain of its class moves to another class that absorbs it without a new
+        chain; if none does, a task of that class due close to it in time is ejected to a third class
+        that absorbs it (or back to the first one, keeping the freed chain). Then the classes are solved
+        exactly and the labels are kept only if the exact score improves. Returns whether it did."""
+        K, L = self.K, self.L
+        saved = self.snapshot()
+        cv = [K.cover(c, frozenset(self.sets[c])) for c in range(L)]
+        start = K.cover_solves
+        pos = {j: i for i, j in enumerate(self.by_time)}
+        changed, improved = False, True
+        while improved and K.cover_solves - start < max_covers:
+            improved = False
+            for j in self.by_time:
+                if K.cover_solves - start >= max_covers:
+                    break
+                c = self.cls_of[j]
+                minus = frozenset(self.sets[c]) - {j}
+                if K.cover(c, minus) >= cv[c]:
+                    continue  # j shares a chain in every minimum cover of its class: moving it frees nothing
+                move = None
+                for d in self.others(j, c):
+                    if K.cover(d, frozenset(self.sets[d] | {j})) <= cv[d]:
+                        move = {j: d}
+                        break
+                if move is None:
+                    i = pos[j]
+                    near = [m for m in self.by_time[max(0, i - window):i + window + 1] if m != j]
+                    for d in self.others(j, c):
+                        plus = frozenset(self.sets[d] | {j})
+                        for m in near:
+                            if self.cls_of[m] != d:
+                                continue
+                            for e in self.others(m, d):
+                                base = minus if e == c else frozenset(self.sets[e])
+                                want = cv[c] - 1 if e == c else cv[e]
+                                if K.cover(d, plus - {m}) <= cv[d] and K.cover(e, base | {m}) <= want:
+                                    move = {j: d, m: e}
+                                    break
+                            if move:
+                                break
+                        if move:
+                            break
+                if move:
+                    self.relabel(move)
+                    cv = [K.cover(c2, frozenset(self.sets[c2])) for c2 in range(L)]
+                    improved = changed = True
+        return changed and self.commit_if_better(range(L), saved)
+
+    def relocate(self, rounds: int = RELOCATE_ROUNDS) -> bool:
+        """Move single tasks between classes by cheapest insertion, priced from the matrices (no solve):
+        take task j out of its chain (its neighbours join up, or its robot is freed when j was alone),
+        put it where it costs least in another class's chains (before a chain's first task, between two
+        tasks, or after the last), if that lowers (robots, woken robots, distance). Each such move is a
+        feasible plan, so the exact class solves afterwards are at least as good; kept if they improve
+        the score. Dense subsequent matrices only. Returns whether the score improved."""
+        p, K, L = self.p, self.K, self.L
+        if any(sp.issparse(x) for x in p.subsequent) or not self.flexible:
+            return False
+        kappa, first, rest = p.kappa, p.first, p.is_rest()
+        ok = lambda v: np.isfinite(v) & (v < kappa)
+        saved = self.snapshot()
+        nxt = [dict(x.next_of) for x in self.sols]
+        prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
+        robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]  # chain head -> robot
+        in_chain = [set(x.first_of.values()) | set(x.next_of.values()) for x in self.sols]
+        changed = set()
+        for _ in range(rounds):
+            moved = False
+            for j in self.by_time:
+                c = self.cls_of[j]
+                if j not in in_chain[c]:
+                    continue  # rejected: the exact moves handle it
+                Sc = self.S[c]
+                a, b = prv[c].get(j), nxt[c].get(j)
+                i = robot_of[c].get(j)
+                enter = float(Sc[a, j]) if a is not None else float(first[i, j])
+                if a is None and b is None:
+                    gain = (-1, -int(rest[i]), -enter)
+                else:
+                    if b is None:
+                        link = 0.0
+                    else:
+                        link = float(Sc[a, b]) if a is not None else float(first[i, b])
+                        if not ok(link):
+                            continue
+                    gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
+                best = None
+                for d in self.others(j, c):
+                    cost, where = _cheapest_insertion(p, self.S[d], j, nxt[d], robot_of[d], in_chain[d])
+                    if np.isfinite(cost) and (best is None or cost < best[0]):
+                        best = (cost, d, where)
+                if best is None:
+                    continue
+                delta = (gain[0], gain[1], gain[2] + best[0])
+                if not delta < (0, 0, -1e-9):
+                    continue
+                # apply: out of c ...
+                if a is not None:
+                    del nxt[c][a]
+                    del prv[c][j]
+                else:
+                    del robot_of[c][j]
+                if b is not None:
+                    del nxt[c][j]
+                    del prv[c][b]
+                    if a is not None:
+                        nxt[c][a], prv[c][b] = b, a
+                    else:
+                        robot_of[c][b] = i
+                in_chain[c].discard(j)
+                # ... into d
+                d, (kind, u, v) = best[1], best[2]
+                if kind == "mid":
+                    nxt[d][u], prv[d][j], nxt[d][j], prv[d][v] = j, u, v, j
+                elif kind == "head":
+                    del robot_of[d][v]
+                    robot_of[d][j] = u
+                    nxt[d][j], prv[d][v] = v, j
+                else:
+                    nxt[d][u], prv[d][j] = j, u
+                in_chain[d].add(j)
+                self.relabel({j: d})
+                changed |= {c, d}
+                moved = True
+            if not moved:
+                break
+        return bool(changed) and self.commit_if_better(changed, saved)
+
+    def exchange(self, rounds: int = EXCHANGE_ROUNDS) -> bool:
+        """Tail exchange between chains of different classes (2-opt* across classes), priced from the
+        matrices: chains A (class c, robot a) and B (class d, robot b) become A[:p] + B[q:] and
+        B[:q] + A[p:], every cut pair (p, q) at once; the moved tails take the other class, which must be
+        able to do them, with its own costs and feasibility. A chain left empty frees its robot, so this
+        also merges two chains into one. Best exchange per pair of chains if it lowers (robots, woken,
+        distance); then exact solves of the changed classes, kept if the score improves."""
+        p, K, L = self.p, self.K, self.L
+        if any(sp.issparse(x) for x in p.subsequent) or L < 2:
+            return False
+        kappa, first, rest, elig = p.kappa, p.first, p.is_rest(), self.elig
+        ok = lambda v: np.isfinite(v) & (v < kappa)
+        saved = self.snapshot()
+        chains = [[(i, _chain(x, h)) for i, h in x.first_of.items()] for x in self.sols]
+
+        def parts(i, X, own, other):
+            """Prefix costs in `own` (with robot i's first task) and suffix costs/feasibility in `other`."""
+            X = np.asarray(X, dtype=np.int64)
+            n = len(X)
+            arc_own = p.subsequent[own][X[:-1], X[1:]]
+            pre = np.zeros(n + 1)
+            pre[1:] = first[i, X[0]] + np.concatenate([[0.0], np.cumsum(arc_own)])
+            arc = p.subsequent[other][X[:-1], X[1:]]
+            good = ok(arc)
+            suf = np.zeros(n + 1)
+            suf[:n - 1] = np.cumsum(np.where(good, arc, 0.0)[::-1])[::-1]
+            bad = np.zeros(n + 1, dtype=bool)  # X[q:] not doable by `other`
+            bad_arc = np.concatenate([~good, [False, False]])
+            bad_task = np.concatenate([~elig[other, X], [False]])
+            bad[:] = np.logical_or.accumulate((bad_arc | bad_task)[::-1])[::-1]
+            return X, pre, suf, bad
+
+        changed = set()
+        for _ in range(rounds):
+            moved = False
+            for c in range(L):
+                for d in range(c + 1, L):
+                    for ai in range(len(chains[c])):
+                        for bi in range(len(chains[d])):
+                            a, A = chains[c][ai]
+                            b, B = chains[d][bi]
+                            if not A or not B:
+                                continue  # emptied by an earlier exchange: its robot is free
+                            A_, preA, sufA_d, badA = parts(a, A, c, d)
+                            B_, preB, sufB_c, badB = parts(b, B, d, c)
+                            nA, nB = len(A_), len(B_)
+                            # new A' = A[:p] + B[q:] in class c; B' = B[:q] + A[p:] in class d
+                            Sc, Sd = p.subsequent[c], p.subsequent[d]
+                            linkA = np.zeros((nA + 1, nB + 1))  # into B[q] after A[p-1] (or robot a)
+                            linkA[1:, :nB] = Sc[np.ix_(A_, B_)]
+                            linkA[0, :nB] = first[a, B_]
+                            linkB = np.zeros((nB + 1, nA + 1))
+                            linkB[1:, :nA] = Sd[np.ix_(B_, A_)]
+                            linkB[0, :nA] = first[b, A_]
+                            linkB = linkB.T  # [p, q]
+                            costA = preA[:, None] + np.where(ok(linkA), linkA, np.inf) + sufB_c[None, :]
+                            costA[:, nB] = preA  # nothing of B moves over
+                            costA[badB[None, :].repeat(nA + 1, 0)] = np.inf
+                            costA[:, nB] = preA
+                            costB = preB[None, :] + np.where(ok(linkB), linkB, np.inf) + sufA_d[:, None]
+                            costB[nA, :] = preB
+                            costB[badA[:, None].repeat(nB + 1, 1)] = np.inf
+                            costB[nA, :] = preB
+                            emptyA = np.zeros((nA + 1, nB + 1), dtype=bool)
+                            emptyA[0, nB] = True
+                            emptyB = np.zeros((nA + 1, nB + 1), dtype=bool)
+                            emptyB[nA, 0] = True
+                            costA[emptyA] = 0.0
+                            costB[emptyB] = 0.0
+                            d_rob = -(emptyA.astype(int) + emptyB.astype(int))
+                            d_wok = -(emptyA * int(rest[a]) + emptyB * int(rest[b]))
+                            d_dist = costA + costB - preA[nA] - preB[nB]
+                            key = d_rob * 1e15 + d_wok * 1e12 + d_dist
+                            key[nA, nB] = np.inf  # no change
+                            key[0, 0] = np.inf  # whole chains swap robots: not a change of labels
+                            k = int(np.argmin(key))
+                            pp, qq = divmod(k, nB + 1)
+                            if not key[pp, qq] < -1e-9:
+                                continue
+                            newA = A[:pp] + B[qq:]
+                            newB = B[:qq] + A[pp:]
+                            self.relabel({j: c for j in B[qq:]} | {j: d for j in A[pp:]})
+                            chains[c][ai] = (a, newA)
+                            chains[d][bi] = (b, newB)
+                            changed |= {c, d}
+                            moved = True
+                    chains[c] = [x for x in chains[c] if x[1]]
+                    chains[d] = [x for x in chains[d] if x[1]]
+            if not moved:
+                break
+        return bool(changed) and self.commit_if_better(changed, saved)
+
+    def covers_drop(self, changes: dict[int, int]) -> bool:
+        """Whether relabelling `changes` lowers the sum of class covers (a lower bound on robots); always
+        True while tasks are rejected, where covers do not tell what a move is worth."""
+        if _rejected_set(self.sols):
+            return True
+        new = {}
+        for j, d in changes.items():
+            for c in (self.cls_of[j], d):
+                new.setdefault(c, set(self.sets[c]))
+            new[self.cls_of[j]].discard(j)
+            new[d].add(j)
+        K = self.K
+        return sum(K.cover(c, frozenset(ts)) for c, ts in new.items()) < sum(
+            K.cover(c, frozenset(self.sets[c])) for c in new)
+
+    def priced_moves(self) -> list[tuple[tuple, int, int]]:
+        """Every single move (task j to class d) of a task in a chain, with its estimated change of
+        (robots, woken, distance) by removal and cheapest insertion (an upper bound on what the exact
+        solves give), best first."""
+        p, first, rest = self.p, self.p.first, self.p.is_rest()
+        ok = lambda v: np.isfinite(v) & (v < p.kappa)
+        nxt = [x.next_of for x in self.sols]
+        prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
+        robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]
+        in_chain = [set(x.first_of.values()) | set(x.next_of.values()) for x in self.sols]
+        out = []
+        for j in self.by_time:
+            c = self.cls_of[j]
+            if j not in in_chain[c]:
+                continue
+            Sc = self.S[c]
+            a, b, i = prv[c].get(j), nxt[c].get(j), robot_of[c].get(j)
+            enter = float(Sc[a, j]) if a is not None else float(first[i, j])
+            if a is None and b is None:
+                gain = (-1, -int(rest[i]), -enter)
+            else:
+                link = 0.0 if b is None else float(Sc[a, b]) if a is not None else float(first[i, b])
+                if not ok(link):
+                    continue
+                gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
+            for d in self.others(j, c):
+                cost, _ = _cheapest_insertion(p, self.S[d], j, nxt[d], robot_of[d], in_chain[d])
+                est = (gain[0], gain[1], gain[2] + cost) if np.isfinite(cost) else (gain[0] + 1, gain[1], gain[2])
+                out.append((est, j, d))
+        out.sort(key=lambda m: (m[0], m[1], m[2]))
+        return out
+
+    def polish(self, repeat: int = RELOCATE_REPEAT) -> bool:
+        """Tail exchanges and relocations on the chains of the exact solves, again while they help."""
+        improved = False
+        for _ in range(repeat):
+            if not (self.exchange() | self.relocate()):
+                break
+            improved = True
+        return improved
+
+    def perturb(self, rng: np.random.Generator, n: int) -> None:
+        picks = rng.choice(len(self.flexible), size=n, replace=False)
+        changes = {}
+        for i in picks:
+            j = self.flexible[int(i)]
+            opts = self.others(j, self.cls_of[j])
+            changes[j] = opts[int(rng.integers(len(opts)))]
+        self.assign(changes, keep_if_better=False)
+
+    def descend(self, budget: int) -> None:
+        K, p, L = self.K, self.p, self.L
+        improved = True
+        while improved and K.solves < budget:  # ends: every kept move strictly improves the score
+            improved = False
+            # 1. Dissolve chains, shortest first: each movable task goes to the other class whose
+            #    cheapest feasible predecessor for it is nearest (saves a robot when it works).
+            for c in range(L):
+                for head in sorted(self.sols[c].first_of.values(), key=lambda h: _chain_len(self.sols[c], h)):
+                    if K.solves >= budget:
+                        break
+                    if self.cls_of.get(head) != c:
+                        continue
+                    chain = [j for j in _chain(self.sols[c], head) if self.others(j, c)]
+                    move = {j: min(self.others(j, c), key=lambda d: _entry_cost(
+                        p, d, j, self.sets[d], self.robot_ok, K.cls)) for j in chain}
+                    if len(self.flexible) > COVER_SCREEN_MIN and not self.covers_drop(move):
+                        continue  # the class covers say no robot is saved: not worth three solves
+                    improved |= self.assign(move)
+            # 2. Single tasks: rejected ones first, to every other class that can do them; then the
+            #    others in the order of their priced change (removal + cheapest insertion), skipping
+            #    moves priced to need a new robot while nothing is rejected.
+            rejected = _rejected_set(self.sols)
+            for j in sorted(j for j in self.flexible if j in rejected):
+                if K.solves >= budget:
+                    break
+                if any(self.assign({j: d}) for d in self.others(j, self.cls_of[j])):
+                    improved = True
+            for est, j, d in self.priced_moves():
+                if K.solves >= budget:
+                    break
+                if est[0] > 0 and not _rejected_set(self.sols):
+                    break
+                if self.cls_of[j] != d and self.assign({j: d}):
+                    improved = True
+            if improved:
+                continue
+            # 3. Pairs due close together in time: swap their classes, or move both into a class where
+            #    one can follow the other (a new two-task chain, or two tasks joining one chain).
+            for a_i, j in enumerate(self.by_time):
+                if K.solves >= budget:
+                    break
+                for m in self.by_time[a_i + 1:a_i + 1 + SWAP_WINDOW]:
+                    c, d = self.cls_of[j], self.cls_of[m]
+                    if c != d and self.elig[d, j] and self.elig[c, m] and self.assign({j: d, m: c}):
+                        improved = True
+                        break
+                    if any(self.elig[e, j] and self.elig[e, m]
+                           and self.S[e][j, m] < p.kappa and self.assign({j: e, m: e})
+                           for e in range(L)):
+                        improved = True
+                        break
+
+
+def _cheapest_insertion(p: Problem, Sd: "_ArcCosts", j: int, nxt: dict, robot_of: dict, in_chain: set):
+    """Cheapest place for task j in a class's chains (its subsequent costs `Sd`, next-task map `nxt`,
+    chain head -> robot `robot_of`): before a chain's first task, between two tasks, or after the
+    last; (cost, where)."""
+    if not in_chain:
+        return np.inf, None
+    kappa, first = p.kappa, p.first
+    ok = lambda v: np.isfinite(v) & (v < kappa)
+    opts = []
+    ks = np.fromiter(nxt.keys(), dtype=np.int64, count=len(nxt))
+    if len(ks):
+        vs = np.fromiter(nxt.values(), dtype=np.int64, count=len(ks))
+        x, y = Sd[ks, j], Sd[j, vs]
+        val = np.where(ok(x) & ok(y), x + y - Sd[ks, vs], np.inf)
+        k = int(np.argmin(val))
+        opts.append((float(val[k]), ("mid", int(ks[k]), int(vs[k]))))
+    hs = np.fromiter(robot_of.keys(), dtype=np.int64, count=len(robot_of))
+    rs = np.fromiter(robot_of.values(), dtype=np.int64, count=len(hs))
+    x, y = first[rs, j], Sd[j, hs]
+    val = np.where(ok(x) & ok(y), x + y - first[rs, hs], np.inf)
+    k = int(np.argmin(val))
+    opts.append((float(val[k]), ("head", int(rs[k]), int(hs[k]))))
+    tails = np.fromiter(in_chain - nxt.keys(), dtype=np.int64)
+    x = Sd[tails, j]
+    val = np.where(ok(x), x, np.inf)
+    k = int(np.argmin(val))
+    opts.append((float(val[k]), ("tail", int(tails[k]), -1)))
+    return min(opts, key=lambda o: o[0])
+
+def _chain(sol: ClassSolution, head: int) -> list[int]:
+    out = [head]
+    while out[-1] in sol.next_of:
+        out.append(sol.next_of[out[-1]])
+    return out
+
+
+def _chain_len(sol: ClassSolution, head: int) -> int:
+    return len(_chain(sol, head))
