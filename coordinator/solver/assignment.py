@@ -3,17 +3,29 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Literal, TypeAlias, overload
 
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 
 from coordinator.solver.params import SPARSE_ABOVE
 
+FloatArray: TypeAlias = npt.NDArray[np.float64]
+IntArray: TypeAlias = npt.NDArray[np.integer[Any]]  # indices (np.nonzero gives intp, most code int64)
+BoolArray: TypeAlias = npt.NDArray[np.bool_]
+Matrix: TypeAlias = Any  # a dense FloatArray or a scipy sparse array (scipy has no type stubs)
+# (pred, distance) or, with col_costs=True, (pred, distance, per-column distance)
+ClassSolve: TypeAlias = tuple[IntArray, float] | tuple[IntArray, float, FloatArray]
+
 
 @dataclass(slots=True)
 class ClassSolution:
+    """One class's chains: each used robot's first task, each task's successor, the rejected tasks, and
+    the distance of the used entries (cost-matrix units, metres on the demo maps)."""
+
     first_of: dict[int, int]  # robot row (problem index) -> first task (problem index)
     next_of: dict[int, int]  # task -> following task
     rejected: list[int]
@@ -21,14 +33,15 @@ class ClassSolution:
 
     @property
     def robots(self) -> int:
+        """Robots used (chains)."""
         return len(self.first_of)
 
 
-def _valid(a: np.ndarray, kappa: float) -> np.ndarray:
+def _valid(a: FloatArray, kappa: float) -> BoolArray:
     return np.isfinite(a) & (a < kappa)
 
 
-def _dense(sub) -> np.ndarray:
+def _dense(sub: Matrix) -> FloatArray:
     """A dense copy; a sparse matrix's absent entries (infeasible or pruned) become inf."""
     if not sp.issparse(sub):
         return np.array(sub, dtype=float)
@@ -38,7 +51,7 @@ def _dense(sub) -> np.ndarray:
     return out
 
 
-def _pred_lists(sub, M: int):
+def _pred_lists(sub: Matrix, M: int) -> tuple[IntArray, IntArray, IntArray, FloatArray, IntArray]:
     """A sparse `sub` [K, M] as per-task predecessor lists: a canonical CSC (column j holds task j's
     candidate rows k, sorted) without the k (mod M) == j entries. Returns (indptr, lengths, rows, data,
     task of each entry)."""
@@ -62,7 +75,8 @@ def _pred_lists(sub, M: int):
     return ptr, ns, k, sd, js
 
 
-def _task_graph(first, fv, w, reject, ptr, ns, k, sd, js, K):
+def _task_graph(first: FloatArray, fv: BoolArray, w: FloatArray, reject: float, ptr: IntArray, ns: IntArray,
+                k: IntArray, sd: FloatArray, js: IntArray, K: int) -> Matrix:
     """The sparse solve's graph as a canonical CSR, built without a COO sort: row j = task j, columns
     = robots 0..R-1 then task rows R + k, weights +1 (a sparse graph has no zero weights). Each row is
     laid out in a padded [M, R + 1 + max predecessors] block in column order (its robots, then its
@@ -84,7 +98,7 @@ def _task_graph(first, fv, w, reject, ptr, ns, k, sd, js, K):
     if np.any(k[last] > js[last]):
         after = k > js
         slot += after
-        before = ns - np.bincount(js[after], minlength=M)
+        before: IntArray = ns - np.bincount(js[after], minlength=M)
     else:
         before = ns
     vf, cf, uf = vals.reshape(-1), cols.reshape(-1), used.reshape(-1)
@@ -100,7 +114,7 @@ def _task_graph(first, fv, w, reject, ptr, ns, k, sd, js, K):
     return sp.csr_array((vals[used], cols[used], indptr), shape=(M, R + K))
 
 
-def _take(sub, idx: np.ndarray):
+def _take(sub: Matrix, idx: IntArray) -> Matrix:
     """sub[idx][:, idx] for a dense matrix or a sparse one (whose stored entries are the feasible ones)."""
     if len(idx) == sub.shape[0] and np.array_equal(idx, np.arange(len(idx))):
         return sub  # every task: nothing to take
@@ -109,7 +123,21 @@ def _take(sub, idx: np.ndarray):
     return sub[np.ix_(idx, idx)]
 
 
-def _solve_assignment(first, sub, kappa, robot_weight, candidates=None, order=None, col_costs=False):
+@overload
+def _solve_assignment(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                      candidates: int | None = None, order: FloatArray | None = None,
+                      col_costs: Literal[False] = False) -> tuple[IntArray, float]: ...
+@overload
+def _solve_assignment(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                      candidates: int | None = None, order: FloatArray | None = None, *,
+                      col_costs: Literal[True]) -> tuple[IntArray, float, FloatArray]: ...
+@overload
+def _solve_assignment(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                      candidates: int | None = None, order: FloatArray | None = None,
+                      col_costs: bool = False) -> ClassSolve: ...
+def _solve_assignment(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                      candidates: int | None = None, order: FloatArray | None = None,
+                      col_costs: bool = False) -> ClassSolve:
     """`solve_class` without the rolling horizon: one exact assignment."""
     R, M = first.shape
     if M == 0:
@@ -182,7 +210,8 @@ def _solve_assignment(first, sub, kappa, robot_weight, candidates=None, order=No
         return pred, dist, per_col
     return pred, dist
 
-def _prune(sub: np.ndarray, valid: np.ndarray, k: int, order: np.ndarray | None = None):
+
+def _prune(sub: FloatArray, valid: BoolArray, k: int, order: FloatArray | None = None) -> Matrix:
     """Candidate edges for a sparse solve, per task j: its k cheapest feasible predecessors and its k
     feasible predecessors latest in `order` (delivery time: the ones that keep a robot busiest, which
     is what fleet size depends on). Same rule as shared.costs.sparse_subsequent."""

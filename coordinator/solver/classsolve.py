@@ -3,21 +3,47 @@ and `_Classes`, one Problem's per-class sub-problems solved on demand and memois
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from functools import cached_property
+from typing import Literal, TypeAlias, overload
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import maximum_bipartite_matching
 
-from coordinator.solver.assignment import ClassSolution, _solve_assignment, _take, _valid
+from coordinator.solver.assignment import (
+    BoolArray,
+    ClassSolution,
+    ClassSolve,
+    FloatArray,
+    IntArray,
+    Matrix,
+    _solve_assignment,
+    _take,
+    _valid,
+)
 from coordinator.solver.horizon import HORIZON_ABOVE, solve_class_horizon
 from coordinator.solver.params import SPARSE_ABOVE
 from shared.costs import Problem
 
+Score: TypeAlias = tuple[int, int, int, float]  # rejections, robots, woken robots, distance (rounded)
 
-def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
-                candidates: int | None = None, order: np.ndarray | None = None,
-                col_costs: bool = False):
+
+@overload
+def solve_class(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                candidates: int | None = None, order: FloatArray | None = None,
+                col_costs: Literal[False] = False) -> tuple[IntArray, float]: ...
+@overload
+def solve_class(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                candidates: int | None = None, order: FloatArray | None = None, *,
+                col_costs: Literal[True]) -> tuple[IntArray, float, FloatArray]: ...
+@overload
+def solve_class(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                candidates: int | None = None, order: FloatArray | None = None,
+                col_costs: bool = False) -> ClassSolve: ...
+def solve_class(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                candidates: int | None = None, order: FloatArray | None = None,
+                col_costs: bool = False) -> ClassSolve:
     """Assign each column (task) one predecessor row: a robot (rows 0..R-1) or a task row (R..R+K-1).
 
     `first` is [R, M]; `sub` is [K, M] with K = M (one class), or K = L*M (the paper's literal rows:
@@ -31,7 +57,9 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     than any set of feasible entries. That uses up k's row, so no chain can hang off a rejected task,
     and a full assignment always exists. Robot rows carry `robot_weight` (in units of a bound on the
     total distance), so the optimum minimises rejections, then the weighted robot count, then distance:
-    exact for one robot class.
+    exact for one robot class. `candidates` and `order` (delivery times) prune a dense `sub` above
+    SPARSE_ABOVE tasks (`_prune`); a sparse one-class `sub` above HORIZON_ABOVE tasks, sorted by
+    delivery time, goes to the rolling horizon (`solve_class_horizon`) unless col_costs is asked for.
     """
     M = first.shape[1]
     if sp.issparse(sub) and M > HORIZON_ABOVE and sub.shape[0] == M and not col_costs:
@@ -39,10 +67,13 @@ def solve_class(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
     return _solve_assignment(first, sub, kappa, robot_weight, candidates, order, col_costs)
 
 
-def _class_solution(pred: np.ndarray, robot_rows: np.ndarray, task_cols: np.ndarray, dist: float) -> ClassSolution:
+def _class_solution(pred: IntArray, robot_rows: IntArray, task_cols: IntArray, dist: float) -> ClassSolution:
+    """A solve's predecessor array (over `robot_rows` and the tasks `task_cols`) as chains in problem indices."""
     R = len(robot_rows)
     if len(pred) < 16:  # a loop is cheaper than the masks for a few tasks (the label search's sets)
-        first_of, next_of, rejected = {}, {}, []
+        first_of: dict[int, int] = {}
+        next_of: dict[int, int] = {}
+        rejected: list[int] = []
         for jj, p in enumerate(pred):
             j = int(task_cols[jj])
             if p < 0:
@@ -57,35 +88,36 @@ def _class_solution(pred: np.ndarray, robot_rows: np.ndarray, task_cols: np.ndar
     by_robot = (pred >= 0) & (pred < R)
     by_task = pred >= R
     # dicts in column order, as the loop fills them
-    first_of = dict(zip(np.asarray(robot_rows)[pred[by_robot]].tolist(), task_cols[by_robot].tolist()))
-    next_of = dict(zip(task_cols[pred[by_task] - R].tolist(), task_cols[by_task].tolist()))
+    first_of = dict(zip(np.asarray(robot_rows)[pred[by_robot]].tolist(), task_cols[by_robot].tolist(), strict=False))
+    next_of = dict(zip(task_cols[pred[by_task] - R].tolist(), task_cols[by_task].tolist(), strict=False))
     return ClassSolution(first_of, next_of, task_cols[pred < 0].tolist(), dist)
 
 # --- the lexicographic objective over classes -----------------------------------------------------
 
+
 class _Classes:
     """Per-class sub-problems of one Problem, solved on demand and memoised by task set."""
 
-    def __init__(self, problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, candidates):
+    def __init__(self, problem: Problem, robot_ok: BoolArray, weights: FloatArray, candidates: int | None) -> None:
         self.p = problem
         self.cls = problem.robot_class_index()
         self.robot_ok = robot_ok  # robots that may be used
         self.weights = weights  # per robot: activation weight in units of the distance bound
         self.candidates = candidates
-        self.memo: dict[tuple[int, frozenset], ClassSolution] = {}
+        self.memo: dict[tuple[int, frozenset[int]], ClassSolution] = {}
         self.solves = 0  # LSA solves done
         self.evals = 0  # class solutions asked for (solves + memo hits)
-        self._arcs: dict[int, sp.csr_array] = {}
-        self._dense_arcs: dict[int, np.ndarray] = {}
-        self.cover_memo: dict[tuple[int, frozenset], int] = {}
+        self._arcs: dict[int, Matrix] = {}
+        self._dense_arcs: dict[int, BoolArray] = {}
+        self.cover_memo: dict[tuple[int, frozenset[int]], int] = {}
         self.cover_solves = 0  # maximum matchings done
 
     @cached_property
-    def due(self) -> np.ndarray:
+    def due(self) -> FloatArray:
         """Delivery times per task (the pruning order), built on first use: few solves need them."""
         return np.array([t.delivery_time for t in self.p.tasks], dtype=float)
 
-    def arcs(self, c: int) -> sp.csr_array:
+    def arcs(self, c: int) -> Matrix:
         """Class c's feasible subsequent arcs (k -> j) as a 0/1 matrix over all the problem's tasks."""
         a = self._arcs.get(c)
         if a is None:
@@ -101,7 +133,7 @@ class _Classes:
             self._arcs[c] = a
         return a
 
-    def cover(self, c: int, tasks: frozenset) -> int:
+    def cover(self, c: int, tasks: frozenset[int]) -> int:
         """Fewest class-c chains that cover `tasks`: |tasks| - a maximum matching of the feasible arcs among
         them (the minimum path cover; chains may skip tasks since feasibility is pairwise in time). A lower
         bound on the class's robots in its exact solve, equal when robots are plentiful: a cheap screen."""
@@ -126,7 +158,8 @@ class _Classes:
             self.cover_memo[key] = v
         return v
 
-    def solve(self, c: int, tasks: frozenset) -> ClassSolution:
+    def solve(self, c: int, tasks: frozenset[int]) -> ClassSolution:
+        """Class c's exact solve on `tasks` (problem indices), memoised."""
         self.evals += 1  # memo hits too: the search budget counts evaluations, so it always ends
         key = (c, tasks)
         s = self.memo.get(key)
@@ -135,7 +168,7 @@ class _Classes:
             self.memo[key] = s
         return s
 
-    def _solve(self, c: int, tasks: frozenset) -> ClassSolution:
+    def _solve(self, c: int, tasks: frozenset[int]) -> ClassSolution:
         rows = np.nonzero((self.cls == c) & self.robot_ok)[0]
         cols = np.array(sorted(tasks), dtype=np.int64)
         N, M = self.p.first.shape
@@ -150,23 +183,26 @@ class _Classes:
         self.solves += 1
         return _class_solution(pred, rows, cols, dist)
 
-    def score_sets(self, sets) -> tuple:
+    def score_sets(self, sets: Iterable[Iterable[int]]) -> Score:
+        """The score of task sets per class (solved exactly)."""
         return self.score([self.solve(c, frozenset(ts)) for c, ts in enumerate(sets)])
 
-    def score(self, sols: list[ClassSolution]) -> tuple:
+    def score(self, sols: list[ClassSolution]) -> Score:
+        """The lexicographic score of class solutions: (rejections, robots, woken robots, distance)."""
         rest = self.p.is_rest()
         woken = sum(1 for s in sols for i in s.first_of if rest[i])
         return (sum(len(s.rejected) for s in sols), sum(s.robots for s in sols), woken,
                 round(sum(s.distance for s in sols), 9))
 
-def _rejected_set(sols) -> set:
+
+def _rejected_set(sols: Iterable[ClassSolution]) -> set[int]:
     return {j for s in sols for j in s.rejected}
 
 
-def _entry_cost(problem: Problem, c: int, j: int, members, robot_ok, cls) -> float:
+def _entry_cost(problem: Problem, c: int, j: int, members: Iterable[int], robot_ok: BoolArray, cls: IntArray) -> float:
     """The cheapest feasible way into task j within class c: a class-c robot or a class-c task."""
-    best = problem.first[(cls == c) & robot_ok, j]
-    best = float(best[_valid(best, problem.kappa)].min(initial=np.inf))
+    row = problem.first[(cls == c) & robot_ok, j]
+    best = float(row[_valid(row, problem.kappa)].min(initial=np.inf))
     if members:
         ks = np.fromiter(members, dtype=np.int64)
         sub = problem.subsequent[c]

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
-from coordinator.solver.assignment import _valid
+from coordinator.solver.assignment import BoolArray, FloatArray, _valid
 from shared.costs import Problem
 from shared.plan import RejectCode, Rejection
 
 
-def explain(problem: Problem, j: int, robot_ok: np.ndarray | None = None) -> Rejection:
+def explain(problem: Problem, j: int, robot_ok: BoolArray | None = None) -> Rejection:
     """Why no robot can do task j even alone: missing skill, unreachable, or too late (by how much)."""
     task = problem.tasks[j]
     robots = [r for k, r in enumerate(problem.robots) if robot_ok is None or robot_ok[k]]
@@ -29,8 +31,9 @@ def explain(problem: Problem, j: int, robot_ok: np.ndarray | None = None) -> Rej
         return Rejection(task.id, RejectCode.UNREACHABLE,
                          f"pick-up {task.pickup} or delivery {task.delivery} cannot be reached by any robot "
                          f"with the skills ({len(able)} tried, footprints inflated by their radius)")
-    late = {r.id: float(problem.first_late[idx[r.id], j]) for r in reach}
-    best = min(late, key=late.get)
+    first_late = cast(FloatArray, problem.first_late)  # set whenever first_distance is
+    late = {r.id: float(first_late[idx[r.id], j]) for r in reach}
+    best = min(late, key=lambda r: late[r])
     robot = problem.robots[idx[best]]
     busy = (f" (it is busy until t = {robot.available_at:.1f} s)"
             if robot.available_at is not None and robot.available_at > problem.now + 1e-6 else "")
@@ -39,7 +42,8 @@ def explain(problem: Problem, j: int, robot_ok: np.ndarray | None = None) -> Rej
                      f"the delivery time {task.delivery_time:g} s", robot=best, short_by=late[best])
 
 
-def _busy(problem: Problem, j: int, robot_ok: np.ndarray) -> Rejection:
+def _busy(problem: Problem, j: int, robot_ok: BoolArray) -> Rejection:
+    """Task j is feasible alone but lost to the fleet's other work (FLEET_BUSY)."""
     task = problem.tasks[j]
     fv = _valid(problem.first[:, j], problem.kappa) & robot_ok
     names = [problem.robots[i].id for i in np.nonzero(fv)[0]]

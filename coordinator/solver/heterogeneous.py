@@ -3,9 +3,11 @@ coverage lower bound."""
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
-from coordinator.solver.assignment import ClassSolution, _valid
+from coordinator.solver.assignment import BoolArray, ClassSolution, FloatArray, IntArray, _valid
 from coordinator.solver.classsolve import _Classes
 from coordinator.solver.labelsearch import _LabelSearch
 from coordinator.solver.lagrangians import _coverage_lagrangian, _distance_lagrangian, _lagrangian_sets
@@ -22,7 +24,7 @@ DESCEND_AFTER_DISTANCE = 40  # exact solves the descent may spend after the dist
 DESCEND_WORK = 16000  # ... or this / tasks if more (small instances: solves are cheap, the search helps more)
 
 
-def _eligible(problem: Problem, robot_ok: np.ndarray) -> np.ndarray:
+def _eligible(problem: Problem, robot_ok: BoolArray) -> BoolArray:
     """[L, M]: class c can do task j as someone's first task (hence at all)."""
     cls = problem.robot_class_index()
     L, M = len(problem.classes), len(problem.tasks)
@@ -33,7 +35,7 @@ def _eligible(problem: Problem, robot_ok: np.ndarray) -> np.ndarray:
     return out
 
 
-def _packings(problem: Problem, elig: np.ndarray, tasks: np.ndarray, robot_ok: np.ndarray) -> list[list[set]]:
+def _packings(problem: Problem, elig: BoolArray, tasks: IntArray, robot_ok: BoolArray) -> list[list[set[int]]]:
     """Simple starting labellings: every flexible task to the class with the most tasks it must do
     anyway (pack into few classes), to the fastest class, and to the class with the most robots."""
     L = len(problem.classes)
@@ -47,14 +49,15 @@ def _packings(problem: Problem, elig: np.ndarray, tasks: np.ndarray, robot_ok: n
     speed = np.array([c.speed for c in problem.classes])
     out = []
     for key in (forced + 1e-3 * robots, speed, robots + 1e-3 * speed):
-        sets = [set() for _ in range(L)]
+        sets: list[set[int]] = [set() for _ in range(L)]
         for j in tasks:
             c = np.nonzero(elig[:, j])[0]
             sets[int(c[np.argmax(key[c])])].add(int(j))
         out.append(sets)
     return out
 
-def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, tasks: np.ndarray,
+
+def _solve_consistent(problem: Problem, robot_ok: BoolArray, weights: FloatArray, tasks: IntArray,
                       candidates: int | None, budget: int) -> tuple[list[ClassSolution], int]:
     """Class-consistent chains for `tasks` (problem indices) with the robots in `robot_ok`.
 
@@ -74,10 +77,11 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
     starts = _packings(problem, elig, tasks, robot_ok)
     if len(tasks) <= FLOW_LAGRANGE_MAX:
         lag, _ = _lagrangian_sets(problem, robot_ok, weights, elig, tasks, K)
-        starts.append(lag)
+        starts.append(cast(list[set[int]], lag))  # labels from its first iteration on (LAGRANGE_ITERS >= 1)
     if len(tasks) <= LAGRANGE_MAX_TASKS:
         known = [K.solve(c, frozenset(x)) for c, x in enumerate(min(starts, key=K.score_sets))]
-        starts.append(_coverage_lagrangian(problem, robot_ok, weights, elig, tasks, K, known)[0])
+        cover_labels, _, _ = _coverage_lagrangian(problem, robot_ok, weights, elig, tasks, K, known)
+        starts.append(cast(list[set[int]], cover_labels))  # labels from its first iteration on (10 or more)
     search = _LabelSearch(problem, K, elig, tasks, robot_ok, min(starts, key=K.score_sets))
     search.reduce_fleet(FLEET_COVERS)
     search.polish()  # before the distance Lagrangian too: its tail exchanges merge chains, which frees robots
@@ -99,6 +103,7 @@ def _solve_consistent(problem: Problem, robot_ok: np.ndarray, weights: np.ndarra
         if not search.score < saved[3]:
             search.restore(saved)
     return search.sols, K.solves
+
 
 def coverage_bound(problem: Problem, iters: int = 100) -> tuple[float, float]:
     """A lower bound on the lexicographic plan (all usable robots, activation weights as `solve`'s):

@@ -5,21 +5,22 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from coordinator.solver.assignment import _solve_assignment
+from coordinator.solver.assignment import FloatArray, IntArray, Matrix, _solve_assignment
 
 HORIZON_ABOVE = 1500  # sparse class solves above this many tasks use the rolling horizon
 HORIZON_BLOCK = 1000  # tasks per window of the rolling horizon (sparse, time-sorted problems)
 HORIZON_OVERLAP = 0  # tasks at the end of a window re-solved by the next one
 
 
-def solve_class_horizon(first: np.ndarray, sub, kappa: float, robot_weight: np.ndarray,
-                        block: int = HORIZON_BLOCK, overlap: int = HORIZON_OVERLAP) -> tuple[np.ndarray, float]:
+def solve_class_horizon(first: FloatArray, sub: Matrix, kappa: float, robot_weight: FloatArray,
+                        block: int = HORIZON_BLOCK, overlap: int = HORIZON_OVERLAP) -> tuple[IntArray, float]:
     """Rolling horizon for large sparse problems whose tasks are sorted by delivery time.
 
     Windows of `block` tasks are solved in time order; only the first `block - overlap` tasks of a
     window are committed (the overlap lets them see what comes next). Robots not used yet and the
     chain ends of committed tasks (without a successor, not rejected) stay rows for later windows, so
-    chains grow across windows; each window is an exact assignment of its own columns.
+    chains grow across windows; each window is an exact assignment of its own columns. Arguments and
+    result as `solve_class`'s (`sub` sparse, one class).
     """
     R, M = first.shape
     sub = sub.tocsc() if sub.format == "csr" else sp.csc_array(sub, copy=True)

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import TypeAlias, cast
+
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
 
-from coordinator.solver.assignment import ClassSolution
-from coordinator.solver.classsolve import _Classes, _entry_cost, _rejected_set
+from coordinator.solver.assignment import BoolArray, ClassSolution, FloatArray, IntArray, Matrix
+from coordinator.solver.classsolve import Score, _Classes, _entry_cost, _rejected_set
 from shared.costs import Problem
 
 SWAP_WINDOW = 6  # swap partners tried per task, nearest in delivery time
@@ -16,12 +20,16 @@ RELOCATE_ROUNDS = 2  # passes of the cheap relocation over the flexible tasks
 COVER_SCREEN_MIN = 100  # flexible tasks above which chain dissolves are screened by covers (below, a solve is cheaper)
 FLEET_WINDOW = 8  # ejection partners tried per task in the fleet phase, each side in delivery time
 
+# labels per class, class of each task, class solutions, score: what a move may have to put back
+Snapshot: TypeAlias = tuple[list[set[int]], dict[int, int], list[ClassSolution], Score]
+Where: TypeAlias = tuple[str, int, int]  # an insertion: ("mid", k, next) | ("head", robot, head) | ("tail", k, -1)
+
 
 class _ArcCosts:
     """Subsequent costs S[rows, cols] by index (arrays broadcast), for the label search's move pricing,
     of a dense matrix or a sparse one, whose absent entries (infeasible or pruned) read as inf."""
 
-    def __init__(self, S) -> None:
+    def __init__(self, S: Matrix) -> None:
         self.dense = None if sp.issparse(S) else S
         if self.dense is None:
             G = sp.csr_array(S)
@@ -30,10 +38,11 @@ class _ArcCosts:
             self.keys = np.repeat(np.arange(G.shape[0], dtype=np.int64), np.diff(G.indptr)) * self.n + G.indices
             self.data = G.data
 
-    def __getitem__(self, idx):
+    def __getitem__(self, idx: tuple[IntArray | int, IntArray | int]) -> FloatArray | float:
         rows, cols = idx
         if self.dense is not None:
-            return self.dense[rows, cols]
+            dense: FloatArray | float = self.dense[rows, cols]
+            return dense
         rows, cols = np.broadcast_arrays(np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64))
         want = rows * self.n + cols
         if len(self.keys) == 0:
@@ -48,8 +57,8 @@ class _LabelSearch:
     """Task-to-class labels and their exact per-class solutions, improved by moves that keep only
     changes that improve the lexicographic score (rejections, robots, woken robots, distance)."""
 
-    def __init__(self, problem: Problem, K: "_Classes", elig: np.ndarray, tasks: np.ndarray,
-                 robot_ok: np.ndarray, sets: list) -> None:
+    def __init__(self, problem: Problem, K: _Classes, elig: BoolArray, tasks: IntArray,
+                 robot_ok: BoolArray, sets: Iterable[Iterable[int]]) -> None:
         self.p, self.K, self.elig, self.robot_ok = problem, K, elig, robot_ok
         self.L = len(problem.classes)
         self.sets = [set(x) for x in sets]
@@ -60,13 +69,15 @@ class _LabelSearch:
         self.S = [_ArcCosts(x) for x in problem.subsequent]
         self.by_time = sorted(self.flexible, key=lambda j: problem.tasks[j].delivery_time)
 
-    def snapshot(self):
+    def snapshot(self) -> Snapshot:
+        """A copy of the labels and solutions, for `restore`."""
         return ([set(x) for x in self.sets], dict(self.cls_of), list(self.sols), self.score)
 
-    def restore(self, saved) -> None:
+    def restore(self, saved: Snapshot) -> None:
+        """Put a snapshot back."""
         self.sets, self.cls_of, self.sols, self.score = saved[0], saved[1], saved[2], saved[3]
 
-    def commit_if_better(self, classes, saved) -> bool:
+    def commit_if_better(self, classes: Iterable[int], saved: Snapshot) -> bool:
         """Solve `classes` exactly on the current labels; keep them if the score beats the snapshot
         `saved`, else restore it. Returns whether they were kept."""
         for c in classes:
@@ -78,6 +89,7 @@ class _LabelSearch:
         return False
 
     def others(self, j: int, c: int) -> list[int]:
+        """The classes other than c that can do task j."""
         return [int(d) for d in np.nonzero(self.elig[:, j])[0] if d != c]
 
     def assign(self, changes: dict[int, int], keep_if_better: bool = True) -> bool:
@@ -86,7 +98,7 @@ class _LabelSearch:
         changes = {j: d for j, d in changes.items() if self.cls_of[j] != d}
         if not changes:
             return False
-        new_sets: dict[int, set] = {}
+        new_sets: dict[int, set[int]] = {}
         for j, d in changes.items():
             for c in (self.cls_of[j], d):
                 new_sets.setdefault(c, set(self.sets[c]))
@@ -168,11 +180,13 @@ class _LabelSearch:
         tasks, or after the last), if that lowers (robots, woken robots, distance). Each such move is a
         feasible plan, so the exact class solves afterwards are at least as good; kept if they improve
         the score. Dense subsequent matrices only. Returns whether the score improved."""
-        p, K, L = self.p, self.K, self.L
+        p = self.p
         if any(sp.issparse(x) for x in p.subsequent) or not self.flexible:
             return False
         kappa, first, rest = p.kappa, p.first, p.is_rest()
-        ok = lambda v: np.isfinite(v) & (v < kappa)
+
+        def ok(v: FloatArray | float) -> BoolArray | np.bool_:
+            return np.isfinite(v) & (v < kappa)
         saved = self.snapshot()
         nxt = [dict(x.next_of) for x in self.sols]
         prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
@@ -221,10 +235,10 @@ class _LabelSearch:
                     if a is not None:
                         nxt[c][a], prv[c][b] = b, a
                     else:
-                        robot_of[c][b] = i
+                        robot_of[c][b] = cast(int, i)  # a is None: j heads its chain, so it has a robot
                 in_chain[c].discard(j)
                 # ... into d
-                d, (kind, u, v) = best[1], best[2]
+                d, (kind, u, v) = best[1], cast(Where, best[2])  # a finite cost: a place was found
                 if kind == "mid":
                     nxt[d][u], prv[d][j], nxt[d][j], prv[d][v] = j, u, v, j
                 elif kind == "head":
@@ -248,15 +262,17 @@ class _LabelSearch:
         able to do them, with its own costs and feasibility. A chain left empty frees its robot, so this
         also merges two chains into one. Best exchange per pair of chains if it lowers (robots, woken,
         distance); then exact solves of the changed classes, kept if the score improves."""
-        p, K, L = self.p, self.K, self.L
+        p, L = self.p, self.L
         if any(sp.issparse(x) for x in p.subsequent) or L < 2:
             return False
         kappa, first, rest, elig = p.kappa, p.first, p.is_rest(), self.elig
-        ok = lambda v: np.isfinite(v) & (v < kappa)
+
+        def ok(v: FloatArray | float) -> BoolArray | np.bool_:
+            return np.isfinite(v) & (v < kappa)
         saved = self.snapshot()
         chains = [[(i, _chain(x, h)) for i, h in x.first_of.items()] for x in self.sols]
 
-        def parts(i, X, own, other):
+        def parts(i: int, X: npt.ArrayLike, own: int, other: int) -> tuple[IntArray, FloatArray, FloatArray, BoolArray]:
             """Prefix costs in `own` (with robot i's first task) and suffix costs/feasibility in `other`."""
             X = np.asarray(X, dtype=np.int64)
             n = len(X)
@@ -338,22 +354,24 @@ class _LabelSearch:
         True while tasks are rejected, where covers do not tell what a move is worth."""
         if _rejected_set(self.sols):
             return True
-        new = {}
+        new: dict[int, set[int]] = {}
         for j, d in changes.items():
             for c in (self.cls_of[j], d):
                 new.setdefault(c, set(self.sets[c]))
             new[self.cls_of[j]].discard(j)
             new[d].add(j)
         K = self.K
-        return sum(K.cover(c, frozenset(ts)) for c, ts in new.items()) < sum(
-            K.cover(c, frozenset(self.sets[c])) for c in new)
+        return bool(sum(K.cover(c, frozenset(ts)) for c, ts in new.items()) < sum(
+            K.cover(c, frozenset(self.sets[c])) for c in new))
 
-    def priced_moves(self) -> list[tuple[tuple, int, int]]:
+    def priced_moves(self) -> list[tuple[tuple[int, int, float], int, int]]:
         """Every single move (task j to class d) of a task in a chain, with its estimated change of
         (robots, woken, distance) by removal and cheapest insertion (an upper bound on what the exact
         solves give), best first."""
         p, first, rest = self.p, self.p.first, self.p.is_rest()
-        ok = lambda v: np.isfinite(v) & (v < p.kappa)
+
+        def ok(v: FloatArray | float) -> BoolArray | np.bool_:
+            return np.isfinite(v) & (v < p.kappa)
         nxt = [x.next_of for x in self.sols]
         prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
         robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]
@@ -390,6 +408,7 @@ class _LabelSearch:
         return improved
 
     def perturb(self, rng: np.random.Generator, n: int) -> None:
+        """Give `n` flexible tasks, drawn by `rng`, a random other class (kept whatever the score)."""
         picks = rng.choice(len(self.flexible), size=n, replace=False)
         changes = {}
         for i in picks:
@@ -399,6 +418,8 @@ class _LabelSearch:
         self.assign(changes, keep_if_better=False)
 
     def descend(self, budget: int) -> None:
+        """Exact moves (chain dissolves, single tasks, pairs) kept while they improve the score, until
+        `budget` class solves have been spent in all."""
         K, p, L = self.K, self.p, self.L
         improved = True
         while improved and K.solves < budget:  # ends: every kept move strictly improves the score
@@ -452,15 +473,18 @@ class _LabelSearch:
                         break
 
 
-def _cheapest_insertion(p: Problem, Sd: "_ArcCosts", j: int, nxt: dict, robot_of: dict, in_chain: set):
+def _cheapest_insertion(p: Problem, Sd: _ArcCosts, j: int, nxt: dict[int, int], robot_of: dict[int, int],
+                        in_chain: set[int]) -> tuple[float, Where | None]:
     """Cheapest place for task j in a class's chains (its subsequent costs `Sd`, next-task map `nxt`,
     chain head -> robot `robot_of`): before a chain's first task, between two tasks, or after the
     last; (cost, where)."""
     if not in_chain:
         return np.inf, None
     kappa, first = p.kappa, p.first
-    ok = lambda v: np.isfinite(v) & (v < kappa)
-    opts = []
+
+    def ok(v: FloatArray | float) -> BoolArray | np.bool_:
+        return np.isfinite(v) & (v < kappa)
+    opts: list[tuple[float, Where]] = []
     ks = np.fromiter(nxt.keys(), dtype=np.int64, count=len(nxt))
     if len(ks):
         vs = np.fromiter(nxt.values(), dtype=np.int64, count=len(ks))
@@ -481,7 +505,9 @@ def _cheapest_insertion(p: Problem, Sd: "_ArcCosts", j: int, nxt: dict, robot_of
     opts.append((float(val[k]), ("tail", int(tails[k]), -1)))
     return min(opts, key=lambda o: o[0])
 
+
 def _chain(sol: ClassSolution, head: int) -> list[int]:
+    """The tasks of the chain that starts at `head`, in order."""
     out = [head]
     while out[-1] in sol.next_of:
         out.append(sol.next_of[out[-1]])

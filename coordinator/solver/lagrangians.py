@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import itertools
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 
-from coordinator.solver.assignment import _dense, _prune, _take, _valid
-from coordinator.solver.classsolve import _Classes, _entry_cost, _rejected_set
+from coordinator.solver.assignment import BoolArray, ClassSolution, FloatArray, IntArray, _dense, _prune, _take, _valid
+from coordinator.solver.classsolve import Score, _Classes, _entry_cost, _rejected_set
 from coordinator.solver.labelsearch import _LabelSearch
 from shared.costs import Problem
 
@@ -26,8 +27,9 @@ DISTANCE_ROBOTS = 6  # robots kept per task in its matchings (the nearest)
 DISTANCE_THETA = 1.0  # its first step, in Polyak units (deflected steps and 0.5 measured worse)
 
 
-def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
-                     tasks: np.ndarray, K: "_Classes", iters: int = LAGRANGE_ITERS):
+def _lagrangian_sets(problem: Problem, robot_ok: BoolArray, weights: FloatArray, elig: BoolArray,
+                     tasks: IntArray, K: _Classes,
+                     iters: int = LAGRANGE_ITERS) -> tuple[list[set[int]] | None, Score | None]:
     """Labels from a Lagrangian relaxation of the per-class flow constraints out_c(k) <= in_c(k).
 
     Each iteration solves the paper's literal stacked rows with costs shifted by multipliers mu[c, k]
@@ -62,9 +64,11 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
     row_class = np.concatenate([cls[rows], np.repeat(np.arange(L), M)])
     row_task = np.concatenate([np.full(R, -1), np.tile(np.arange(M), L)])
     mu = np.zeros((L, M))
-    best_sets, best_score, best_value = None, None, np.inf
+    best_sets: list[set[int]] | None = None
+    best_score: Score | None = None
+    best_value = np.inf
     theta = 1.0
-    for it in range(iters):
+    for _ in range(iters):
         C = C0 - mu[row_class]  # entering j as row_class
         blk = row_task >= 0
         C[blk] += mu[row_class[blk], row_task[blk]][:, None]  # leaving k as class c
@@ -72,8 +76,8 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
         lag = float(C[r, cidx].sum())
         labels = row_class[r]
         is_reject = (r >= R) & (r < R + M) & (row_task[r] == cidx)
-        sets = [set() for _ in range(L)]
-        for jj, lab, rj in zip(cidx, labels, is_reject):
+        sets: list[set[int]] = [set() for _ in range(L)]
+        for jj, lab, rj in zip(cidx, labels, is_reject, strict=False):
             j = int(tasks[jj])
             if rj or not elig[lab, j]:
                 cands = np.nonzero(elig[:, j])[0]
@@ -104,12 +108,12 @@ def _lagrangian_sets(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray
     return best_sets, best_score
 
 
-def _class_orders(L: int) -> list[tuple]:
+def _class_orders(L: int) -> list[tuple[int, ...]]:
     """Priority orders of the classes for label recovery: all of them up to 4 classes, else rotations."""
     return list(itertools.permutations(range(L))) if L <= 4 else [tuple(np.roll(np.arange(L), k)) for k in range(L)]
 
 
-def _order_labels(z: np.ndarray, E: np.ndarray, order) -> np.ndarray:
+def _order_labels(z: BoolArray, E: BoolArray, order: tuple[int, ...]) -> IntArray:
     """Labels from a relaxation's cover z [classes, tasks]: a covered task goes to the first class in
     `order` that covers it, an uncovered one to the last class in `order` able to do it (E)."""
     lab = np.full(z.shape[1], -1)
@@ -120,9 +124,9 @@ def _order_labels(z: np.ndarray, E: np.ndarray, order) -> np.ndarray:
     return lab
 
 
-def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
-                         tasks: np.ndarray, K: "_Classes", known: list, iters: int | None = None,
-                         stall: int | None = None):
+def _coverage_lagrangian(problem: Problem, robot_ok: BoolArray, weights: FloatArray, elig: BoolArray,
+                         tasks: IntArray, K: _Classes, known: list[ClassSolution], iters: int | None = None,
+                         stall: int | None = None) -> tuple[list[set[int]] | None, float, float]:
     """Labels and a lower bound from the Lagrangian relaxation of coverage (each flexible task done by
     exactly one class): with a price lam[t] per flexible task, the classes decouple, and each is one
     exact assignment over every task it can do, where leaving t out costs lam[t] (its self-assignment)
@@ -168,7 +172,9 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
     ub = sum(reject * len(x.rejected) + sum(w_all[i] for i in x.first_of) + x.distance for x in known)
     lam = np.where(flex, min(reject, bound * max(1.0, ub / bound) / max(M, 1)), 0.0)
     orders = _class_orders(L)
-    best_lb, best_sets, best_cover, since = -np.inf, None, None, 0
+    best_lb, since = -np.inf, 0
+    best_sets: list[list[frozenset[int]]] | None = None
+    best_cover: int | None = None
     direction = np.zeros(M)
     theta = 1.0
     for _ in range(iters):
@@ -192,7 +198,8 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
             cover = sum(K.cover(c, sets[c]) for c in range(L))
             if best_cover is None or cover < best_cover:
                 best_cover, best_sets = cover, [sets]
-            elif cover == best_cover and len(best_sets) < COVER_CANDIDATES and sets not in best_sets:
+            elif (cover == best_cover and best_sets is not None  # (set with best_cover)
+                  and len(best_sets) < COVER_CANDIDATES and sets not in best_sets):
                 best_sets.append(sets)
         g = np.where(flex, 1.0 - z.sum(axis=0), 0.0)
         direction = g + 0.5 * direction
@@ -209,6 +216,7 @@ def _coverage_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
     best = min(best_sets, key=K.score_sets)  # ties in cover: the exact solves decide (distance)
     return [set(x) for x in best], best_lb, bound
 
+
 class _CoverMatchings:
     """The coverage relaxation with the fleet held, for `_distance_lagrangian`: one sparse matching
     per class over every task it can do (tasks as rows; each task's predecessors are class robots,
@@ -216,10 +224,10 @@ class _CoverMatchings:
     means "left out"). Only robot and self entries change between steps, so each class keeps its
     graph and rewrites those entries in place."""
 
-    def __init__(self, problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
-                 T: np.ndarray, cls: np.ndarray) -> None:
+    def __init__(self, problem: Problem, robot_ok: BoolArray, weights: FloatArray, elig: BoolArray,
+                 T: IntArray, cls: IntArray) -> None:
         due = np.array([t.delivery_time for t in problem.tasks], dtype=float)[T]
-        self.parts = []
+        self.parts: list[dict[str, Any] | None] = []  # per class: its graph's arrays (None: no task)
         self.bound = 1.0
         for c in range(len(problem.classes)):
             cols = np.nonzero(elig[c, T])[0]
@@ -267,7 +275,7 @@ class _CoverMatchings:
                 keys=j.astype(np.int64) * (R + n) + r, rob=rob, rob_w=weights[rows][r[rob]],
                 diag=np.nonzero(kind == 2)[0]))
 
-    def solve(self, lam: np.ndarray, mu: float, leave: np.ndarray):
+    def solve(self, lam: FloatArray, mu: float, leave: BoolArray) -> tuple[BoolArray, float, int]:
         """Each class's optimum where a robot costs its first task + mu * its weight and leaving task t
         out costs lam[t] (`leave`: whether it may be left out at all). Returns (z [classes, tasks]: who
         covers what, the summed optima, robots used)."""
@@ -291,8 +299,8 @@ class _CoverMatchings:
         return z, value, robots
 
 
-def _distance_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.ndarray, elig: np.ndarray,
-                         K: "_Classes", search: "_LabelSearch", iters: int | None = None) -> list[set] | None:
+def _distance_lagrangian(problem: Problem, robot_ok: BoolArray, weights: FloatArray, elig: BoolArray,
+                         K: _Classes, search: _LabelSearch, iters: int | None = None) -> list[set[int]] | None:
     """Labels for less distance at the incumbent's fleet: a Lagrangian relaxation of coverage (each
     flexible task done by exactly one class, price lam[t]) and of the fleet (at most F robots, price mu
     per robot, in distance units, so that no big-M weight blurs the distance). The classes decouple
@@ -344,7 +352,7 @@ def _distance_lagrangian(problem: Problem, robot_ok: np.ndarray, weights: np.nda
             moved = (cover == 1) | ((cover > 1) & ~z[incumbent, np.arange(len(T))])
             lab[moved] = sole[moved]
             labs = [lab] + [_order_labels(z, E, order) for order in orders]
-            trials = []
+            trials: list[tuple[int, list[frozenset[int]], IntArray]] = []
             for lab in labs:
                 sets = [frozenset(T[lab == c].tolist()) | kept[c] for c in range(L)]
                 if all(sets != t[1] for t in trials):

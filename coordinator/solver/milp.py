@@ -13,14 +13,18 @@ woken robots (integer weights), then, with that held, the least distance.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
 from scipy.optimize import Bounds, LinearConstraint, milp
 
-from coordinator.solver.assignment import ClassSolution, _valid
+from coordinator.solver.assignment import BoolArray, ClassSolution, IntArray, _valid
 from shared.costs import Problem
 
 
-def solve_milp(problem: Problem, robot_ok: np.ndarray, tasks: np.ndarray, time_limit: float = 600.0):
+def solve_milp(problem: Problem, robot_ok: BoolArray, tasks: IntArray,
+               time_limit: float = 600.0) -> tuple[list[ClassSolution], int, bool]:
+    """The optimum for `tasks` (problem indices) with the robots in `robot_ok`, each stage limited to
+    `time_limit` seconds: (class solutions, solves = 2, whether both stages were proven optimal)."""
     cls = problem.robot_class_index()
     L, N = len(problem.classes), len(problem.robots)
     T = [int(j) for j in tasks]
@@ -29,28 +33,42 @@ def solve_milp(problem: Problem, robot_ok: np.ndarray, tasks: np.ndarray, time_l
         return [ClassSolution({}, {}, [], 0.0) for _ in range(L)], 0, True
     rest = problem.is_rest()
     # Variables: x edges, y edges, r.
-    xi, xj, xd = [], [], []
+    xi_: list[int] = []
+    xj_: list[int] = []
+    xd: list[float] = []
     for i in np.nonzero(robot_ok)[0]:
         row = problem.first[i, T]
         for a in np.nonzero(_valid(row, problem.kappa))[0]:
-            xi.append(int(i)); xj.append(a); xd.append(float(row[a]))
-    yc, yk, yj, yd = [], [], [], []
+            xi_.append(int(i))
+            xj_.append(int(a))
+            xd.append(float(row[a]))
+    yc_: list[int] = []
+    yk_: list[int] = []
+    yj_: list[int] = []
+    yd: list[float] = []
     for c in range(L):
         sub = problem.subsequent[c][np.ix_(T, T)]
         ks, js = np.nonzero(_valid(sub, problem.kappa))
-        yc += [c] * len(ks); yk += ks.tolist(); yj += js.tolist(); yd += sub[ks, js].tolist()
-    nx, ny = len(xi), len(yk)
+        yc_ += [c] * len(ks)
+        yk_ += ks.tolist()
+        yj_ += js.tolist()
+        yd += sub[ks, js].tolist()
+    nx, ny = len(xi_), len(yk_)
     nv = nx + ny + M
-    xi, xj, yc, yk, yj = (np.asarray(a, dtype=np.int64) for a in (xi, xj, yc, yk, yj))
+    xi, xj, yc, yk, yj = (np.asarray(a, dtype=np.int64) for a in (xi_, xj_, yc_, yk_, yj_))
     dist = np.concatenate([np.asarray(xd), np.asarray(yd), np.zeros(M)])
     w_active, w_rest, w_reject = N + 1, N + 2, (N + 1) ** 2 + N + 2
     stage1 = np.concatenate([np.where(rest[xi], w_rest, w_active),
                              np.zeros(ny), np.full(M, w_reject)]).astype(float)
 
-    rows, cols, vals = [], [], []
+    rows: list[npt.NDArray[np.int64]] = []
+    cols: list[npt.NDArray[np.int64]] = []
+    vals: list[npt.NDArray[np.float64]] = []
 
-    def add(r, c, v):
-        rows.append(np.asarray(r)); cols.append(np.asarray(c)); vals.append(np.asarray(v, dtype=float))
+    def add(r: npt.ArrayLike, c: npt.ArrayLike, v: npt.ArrayLike) -> None:
+        rows.append(np.asarray(r))
+        cols.append(np.asarray(c))
+        vals.append(np.asarray(v, dtype=float))
 
     # (1) coverage, rows 0..M-1
     add(xj, np.arange(nx), np.ones(nx))
@@ -80,7 +98,7 @@ def solve_milp(problem: Problem, robot_ok: np.ndarray, tasks: np.ndarray, time_l
     cons.append(LinearConstraint(sp.csr_array(stage1[None, :]), -np.inf, best1 + 0.5))
     r2 = milp(dist, constraints=cons, integrality=integrality, bounds=bounds,
               options={"time_limit": time_limit, "mip_rel_gap": 1e-9})
-    x = np.round((r2.x if r2.x is not None else r1.x)).astype(bool)
+    x = np.round(r2.x if r2.x is not None else r1.x).astype(bool)
     optimal = r1.status == 0 and r2.status == 0  # 0: optimal; 1: time or iteration limit
     sols = [ClassSolution({}, {}, [], 0.0) for _ in range(L)]
     for a in np.nonzero(x[:nx])[0]:

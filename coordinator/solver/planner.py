@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from coordinator.errors import SolveError
-from coordinator.solver.assignment import ClassSolution, _valid
+from coordinator.solver.assignment import BoolArray, ClassSolution, FloatArray, IntArray, _valid
 from coordinator.solver.explanations import _busy, explain
 from coordinator.solver.heterogeneous import _solve_consistent
 from coordinator.solver.milp import solve_milp
@@ -20,8 +20,9 @@ from shared.verify import PlanRejected, verify
 METHODS = ("lexicographic", "dream", "milp")
 
 
-def _plan_from(problem: Problem, sols: list[ClassSolution], robot_ok: np.ndarray, method: str,
+def _plan_from(problem: Problem, sols: list[ClassSolution], robot_ok: BoolArray, method: str,
                solves: int, t0: float, pre_rejected: list[Rejection]) -> Plan:
+    """The Plan of class solutions (`t0`: perf_counter at the start, for solve_ms)."""
     tasks, robots = problem.tasks, problem.robots
     by_robot: dict[int, list[str]] = {}
     distance = 0.0
@@ -30,8 +31,10 @@ def _plan_from(problem: Problem, sols: list[ClassSolution], robot_ok: np.ndarray
         nxt = s.next_of
         for i, j in s.first_of.items():
             chain = [tasks[j].id]
-            while (j := nxt.get(j)) is not None:
-                chain.append(tasks[j].id)
+            k = nxt.get(j)
+            while k is not None:
+                chain.append(tasks[k].id)
+                k = nxt.get(k)
             by_robot[i] = chain
         distance += s.distance
         rejected += [_busy(problem, j, robot_ok) for j in s.rejected]
@@ -57,7 +60,7 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     if not usable.all():
         fv &= usable[:, None]
     alone = fv.any(axis=0) if N else np.zeros(M, dtype=bool)
-    pre = [explain(problem, j, usable) for j in np.nonzero(~alone)[0]]
+    pre = [explain(problem, int(j), usable) for j in np.nonzero(~alone)[0]]
     tasks = np.nonzero(alone)[0]
 
     if method == "milp":
@@ -79,11 +82,12 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     return plan
 
 
-def _dream(problem: Problem, usable: np.ndarray, tasks: np.ndarray, candidates, budget, t0, pre) -> Plan:
+def _dream(problem: Problem, usable: BoolArray, tasks: IntArray, candidates: int | None, budget: int, t0: float,
+           pre: list[Rejection]) -> Plan:
     """Paper Algorithm 1 with class-consistent inner solves: active robots, then q woken ones."""
     rest = problem.is_rest()
     active = usable & ~rest
-    zero = np.zeros(len(problem.robots))
+    zero: FloatArray = np.zeros(len(problem.robots))
     sols, solves = _solve_consistent(problem, active, zero, tasks, candidates, budget)
     infeasible = [j for s in sols for j in s.rejected]
     if infeasible:
