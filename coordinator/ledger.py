@@ -13,8 +13,11 @@ import sqlite3
 import time
 from pathlib import Path
 
-from coordinator.state import TaskRec, TaskState
+from coordinator.errors import LedgerError
+from coordinator.records import TaskRec, TaskState
 from shared.model import Task
+
+__all__ = ["DEFAULT_PATH", "Ledger", "LedgerError"]
 
 DEFAULT_PATH = Path("runs") / "coordinator-ledger.sqlite"
 
@@ -42,10 +45,6 @@ CREATE TABLE IF NOT EXISTS history (
 );
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
-
-
-class LedgerError(RuntimeError):
-    pass
 
 
 class Ledger:

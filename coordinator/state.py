@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from enum import Enum
 from typing import Any
 
 import numpy as np
 
+from coordinator.records import (COMMITTED, OPEN, TERMINAL, Pending, RobotRec, TaskRec, TaskState, Trigger,
+                                Utilisation)
 from coordinator.solver import solve
 from shared.costs import KAPPA, Problem, build_problem, subsequent_rows
 from shared.maps import OccupancyMap, Rect
@@ -43,103 +44,6 @@ log = logging.getLogger("jitfleet.coordinator")
 # at 10 (0.22 m/s), grid distance / (leg time x top speed) was min 0.687, p10 0.76, median 0.91; at 0.8
 # the slowest leg took 1.16x its planned time, at 0.7 1.02x (acceleration from rest is not in the plan).
 DEFAULT_SPEED_FACTOR = 0.7
-
-
-class TaskState(str, Enum):
-    ACCEPTED = "accepted"  # accepted, waiting for a plan that gives it a robot
-    PLANNED = "planned"  # in the last plan's chain of some robot, not started
-    STARTED = "started"  # the robot is on its way to the pick-up (committed)
-    PICKED = "picked"  # the item is on board (committed)
-    DELIVERED = "delivered"
-    LATE = "late"
-    FAILED = "failed"
-    REJECTED = "rejected"
-
-
-OPEN = frozenset({TaskState.ACCEPTED, TaskState.PLANNED})
-COMMITTED = frozenset({TaskState.STARTED, TaskState.PICKED})
-TERMINAL = frozenset({TaskState.DELIVERED, TaskState.LATE, TaskState.FAILED, TaskState.REJECTED})
-
-
-class Trigger(str, Enum):
-    NEW_TASK = "new_task"
-    ROBOT_LOST = "robot_lost"
-    ROBOT_JOINED = "robot_joined"
-    DELIVERY_OFF_PLAN = "delivery_off_plan"
-    MAP_CHANGE = "map_change"
-    CONFLICT = "conflict"
-    TASK_REOPENED = "task_reopened"
-    RETRY = "retry"
-    STALE_PLAN = "stale_plan"
-    STARTUP = "startup"
-    OVERDUE = "overdue"
-
-
-@dataclass(slots=True)
-class TaskRec:
-    task: Task
-    state: TaskState
-    robot: str | None = None
-    planned: dict[str, float] = field(default_factory=dict)
-    actual: float | None = None  # actual delivery time
-    reason: str = ""
-    code: str = ""
-    accepted_at: float = 0.0
-    plan_id: int = 0
-
-    def status(self) -> dict[str, Any]:
-        return {"state": self.state.value, "robot": self.robot, "delivery_time": self.task.delivery_time,
-                "pickup": list(self.task.pickup), "delivery": list(self.task.delivery),
-                "skills": sorted(self.task.skills), "planned": dict(self.planned), "actual": self.actual,
-                "reason": self.reason, "code": self.code, "plan_id": self.plan_id}
-
-
-@dataclass(slots=True)
-class RobotRec:
-    id: str
-    spec: Register | None = None  # None until the agent registers (e.g. known from the ledger only)
-    mode: Mode = Mode.REST
-    live: bool = False
-    pose: tuple[float, float] = (0.0, 0.0)
-    last_seen: float | None = None  # fleet time of the last message from the agent
-    last_report: str = ""
-    reported: Availability | None = None  # the agent's own availability, if it sent one
-    committed: str | None = None
-    loaded: str | None = None  # task whose item is on board
-    chain: list[str] = field(default_factory=list)  # planned, uncommitted tasks in order
-    failed_reason: str = ""
-    busy_until: float = -float("inf")  # fleet time the unloading of its last delivered task ends
-    refused: str | None = None  # the task this robot last claimed that is committed to another robot
-
-    def active_at(self, t: float) -> bool:
-        """Counted active (RUF): from its first task's start until its last task's unloading ends."""
-        return self.live and self.mode != Mode.FAILED and (self.committed is not None or t < self.busy_until)
-
-    @property
-    def candidate(self) -> bool:
-        return self.live and self.spec is not None and self.mode != Mode.FAILED
-
-    def robot_class(self) -> RobotClass:
-        s = self.spec
-        return RobotClass(s.speed, s.radius, tuple(sorted(s.skills)))
-
-    def status(self) -> dict[str, Any]:
-        s = self.spec
-        return {"mode": self.mode.value, "live": self.live, "pose": list(self.pose),
-                "current": self.committed, "loaded": self.loaded, "chain": list(self.chain),
-                "last_seen": self.last_seen, "last_report": self.last_report,
-                "speed": s.speed if s else None, "radius": s.radius if s else None,
-                "skills": sorted(s.skills) if s else [], "failed_reason": self.failed_reason}
-
-
-@dataclass(slots=True)
-class Pending:
-    """A submission waiting for the plan that decides it."""
-
-    task: Task
-    token: Any  # opaque to the state machine: the service's handle for the reply
-    wall: float  # when it arrived
-    retries: int = 0  # rounds that could not decide it because candidate agents were missing
 
 
 @dataclass(slots=True)
@@ -170,41 +74,6 @@ class RoundResult:
     local_rows: int = 0  # rows the coordinator computed itself
     error: str = ""
     deferred: list[str] = field(default_factory=list)  # submissions kept for the next round (agents missing)
-
-
-class Utilisation:
-    """Time spent with n robots active (for the paper's RUF(n)), and active time per robot."""
-
-    def __init__(self) -> None:
-        self.since: float | None = None
-        self._t: float | None = None
-        self._active: frozenset[str] = frozenset()
-        self.by_n: dict[int, float] = {}
-        self.by_robot: dict[str, float] = {}
-
-    def mark(self, t: float, active) -> None:
-        active = frozenset(active)
-        if self._t is None:
-            self.since = self._t = t
-        elif t > self._t:
-            dt = t - self._t
-            n = len(self._active)
-            self.by_n[n] = self.by_n.get(n, 0.0) + dt
-            for r in self._active:
-                self.by_robot[r] = self.by_robot.get(r, 0.0) + dt
-            self._t = t
-        self._active = active
-
-    def summary(self, now: float) -> dict[str, Any]:
-        self.mark(now, self._active)
-        total = sum(self.by_n.values())
-        mean = sum(n * s for n, s in self.by_n.items()) / total if total > 0 else float(len(self._active))
-        return {"since": self.since, "seconds": total, "active_now": len(self._active),
-                "seconds_by_active": {str(n): round(s, 3) for n, s in sorted(self.by_n.items())},
-                "fraction_by_active": {str(n): round(s / total, 4) for n, s in sorted(self.by_n.items())}
-                if total > 0 else {},
-                "robot_active_seconds": {r: round(s, 3) for r, s in sorted(self.by_robot.items())},
-                "mean_active": round(mean, 4)}
 
 
 class CoordinatorState:
@@ -272,7 +141,7 @@ class CoordinatorState:
 
     def _mark_util(self, now: float) -> None:
         """Bring the utilisation up to `now`, marking each unloading end passed since the last mark."""
-        last = self.util._t
+        last = self.util.last
         if last is not None:
             for end in sorted({r.busy_until for r in self.robots.values() if last < r.busy_until <= now}):
                 self.util.mark(end, self._active(end))
