@@ -18,7 +18,7 @@ __all__ = ["COMMITTED", "OPEN", "TERMINAL", "Pending", "RobotRec", "Settings", "
            "Utilisation", "as_point"]
 
 
-class TaskState(str, Enum):
+class TaskState(str, Enum):  # noqa: UP042 (StrEnum would change str() and format())
     """Where a task is in its life; OPEN ones are planned again each round, COMMITTED ones stay with their robot."""
 
     ACCEPTED = "accepted"  # accepted, waiting for a plan that gives it a robot
@@ -36,7 +36,7 @@ COMMITTED = frozenset({TaskState.STARTED, TaskState.PICKED})
 TERMINAL = frozenset({TaskState.DELIVERED, TaskState.LATE, TaskState.FAILED, TaskState.REJECTED})
 
 
-class Trigger(str, Enum):
+class Trigger(str, Enum):  # noqa: UP042 (as TaskState)
     """Why a planning round is wanted."""
 
     NEW_TASK = "new_task"

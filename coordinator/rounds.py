@@ -1,0 +1,439 @@
+"""Planning rounds (DESIGN §1, shared/msgs_fleet.py): request rows, assemble, solve, verify, apply.
+
+    rnd = rounds.begin_round(now, wall, speed, map_version)   # -> Round with .request, or None
+    rounds.add_rows(cost_rows, wall)                          # per agent; error text for bad rows
+    if rounds.round_ready(wall): res = rounds.finish_round(now, wall, omap)   # -> RoundResult
+
+`now` and `t_ref` are fleet (world) seconds, `wall` monotonic wall seconds: the row deadline and the
+planning delay (`delay_wall`, an EWMA) are wall time; `t_ref` projects the delay into world time at the
+world's speed. A plan never drops an accepted task to admit a new one (`_protect_accepted`), and one that
+no longer fits the task book when it is ready (`_stale`) is discarded and replanned.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, cast
+
+import numpy as np
+
+from coordinator.outbox import Outbox
+from coordinator.records import COMMITTED, OPEN, Pending, Settings, TaskRec, TaskState, Trigger, as_point
+from coordinator.registry import Registry
+from coordinator.solver import solve
+from coordinator.taskbook import TaskBook
+from shared.costs import KAPPA, Problem, build_problem, subsequent_rows
+from shared.maps import OccupancyMap
+from shared.model import Fleet, Mode, Robot, RobotClass, Task
+from shared.msgs_fleet import Assignment, CostRows, PlanRequest, SubmitReply, TaskTable
+from shared.paths import oracle_for
+from shared.plan import Plan, RejectCode, Rejection
+from shared.verify import PlanRejected, TaskTimes, Verdict, verify
+
+__all__ = ["Round", "RoundResult", "Rounds"]
+
+log = logging.getLogger("jitfleet.coordinator")
+
+
+@dataclass(slots=True)
+class Round:
+    """A round in flight: what was requested, and the rows received so far."""
+
+    plan_id: int
+    request: PlanRequest
+    tasks: list[Task]
+    robots: dict[str, Robot]  # candidates as planned: pose and availability at t_ref
+    expected: set[str]
+    rows: dict[str, CostRows]
+    pending: list[Pending]
+    started_wall: float
+    deadline_wall: float
+    triggers: set[Trigger]
+    lost: set[str] = field(default_factory=set)  # candidates that failed during the round
+
+
+@dataclass(slots=True)
+class RoundResult:
+    """A finished round: the assignment to publish (None if none), and the submitters' replies."""
+
+    plan_id: int
+    assignment: Assignment | None
+    plan: Plan | None
+    replies: list[tuple[Any, SubmitReply]]
+    discarded: bool = False
+    missing: list[str] = field(default_factory=list)
+    rows_ms: float = 0.0
+    solve_ms: float = 0.0
+    local_rows: int = 0  # rows the coordinator computed itself
+    error: str = ""
+    deferred: list[str] = field(default_factory=list)  # submissions kept for the next round (agents missing)
+
+
+def _n(v: object) -> int:
+    """len() of a row: `Floats` fields hold a numpy array or a list (the annotation is only a marker)."""
+    return len(cast("list[float]", v))
+
+
+class Rounds:
+    """The round in flight (`round`), plan ids, the planning-delay estimate and the last plan's summary."""
+
+    def __init__(self, cfg: Settings, registry: Registry, book: TaskBook, out: Outbox, first_plan_id: int,
+                 initial_delay: float | None) -> None:
+        self.cfg = cfg
+        self.registry = registry
+        self.book = book
+        self.out = out
+        self.round: Round | None = None
+        self.next_plan_id = first_plan_id
+        self.delay_wall = cfg.row_deadline * 0.5 if initial_delay is None else initial_delay  # EWMA, wall s
+        self.last_plan: dict[str, Any] = {}
+        self.stale_rows = 0
+        self.discarded_rounds = 0
+        self._retries = 0
+        self._verdict: tuple[Plan, Problem, Verdict] | None = None  # of the last _solve
+
+    # --- starting a round ------------------------------------------------------------------------------
+    def t_ref(self, now: float, speed: float) -> float:
+        """The reference time of a plan started now: now + the expected planning delay in world time."""
+        return now + self.delay_wall * (speed if speed > 0 else 1.0)
+
+    @staticmethod
+    def shards(classes: dict[str, RobotClass], m: int) -> dict[str, list[int]]:
+        """Each class's subsequent rows 0..m-1 dealt round-robin among that class's agents (sorted ids)."""
+        by_class: dict[RobotClass, list[str]] = {}
+        for rid in sorted(classes):
+            by_class.setdefault(classes[rid], []).append(rid)
+        out: dict[str, list[int]] = {rid: [] for rid in classes}
+        for agents in by_class.values():
+            for k in range(m):
+                out[agents[k % len(agents)]].append(k)
+        return out
+
+    def wants_round(self) -> bool:
+        """No round in flight, and a trigger or a waiting submission."""
+        return self.round is None and bool(self.out.triggers or self.book.pending)
+
+    def begin_round(self, now: float, wall: float, speed: float, map_version: int) -> Round | None:
+        """Start a round if one is wanted: open tasks and waiting submissions, every candidate robot."""
+        if not self.wants_round():
+            return None
+        t_ref = self.t_ref(now, speed)
+        pending = self.book.take_pending()
+        tasks = self.book.open_tasks() + [p.task for p in pending]
+        cands = self.registry.candidates()
+        avail = {r.id: self.registry.availability(r, t_ref, self.book.task_of(r.committed)) for r in cands}
+        robots = {}
+        for r in cands:
+            s, a = r.spec, avail[r.id]
+            assert s is not None  # candidates have registered
+            robots[r.id] = Robot(r.id, as_point(a.pose), s.speed, s.radius, frozenset(s.skills), Mode(a.mode), a.time)
+        shards = self.shards({r.id: r.robot_class() for r in cands}, len(tasks))
+        pid = self.next_plan_id
+        self.next_plan_id += 1
+        req = PlanRequest(pid, t_ref, self.cfg.row_deadline, map_version, self.cfg.speed_factor,
+                          TaskTable.of(tasks), avail, shards)
+        self.round = Round(pid, req, tasks, robots, set(robots), {}, pending, wall, wall + self.cfg.row_deadline,
+                           set(self.out.triggers))
+        self.out.triggers.clear()
+        return self.round
+
+    # --- rows --------------------------------------------------------------------------------------------
+    def add_rows(self, rows: CostRows, wall: float) -> str | None:
+        """Rows from one agent. Returns an error text for stale, unexpected or malformed rows."""
+        rnd = self.round
+        if rnd is None or rows.plan_id != rnd.plan_id:
+            self.stale_rows += 1
+            cur = rnd.plan_id if rnd else "none"
+            return f"rows from {rows.robot} for stale plan {rows.plan_id} (current {cur})"
+        if rows.robot not in rnd.robots:
+            return f"rows from {rows.robot!r}, which is not a candidate of plan {rnd.plan_id}"
+        if rows.robot in rnd.lost:
+            return f"rows from {rows.robot}, which failed during plan {rnd.plan_id}"
+        m = len(rnd.tasks)
+        if _n(rows.first) != m or _n(rows.first_distance) != m or _n(rows.first_late) != m:
+            return f"rows from {rows.robot} for plan {rnd.plan_id}: first row has {_n(rows.first)} entries, need {m}"
+        want = set(rnd.request.shards.get(rows.robot, []))
+        for k, row in rows.rows.items():
+            if k not in want:
+                return f"rows from {rows.robot} for plan {rnd.plan_id}: row {k} is not in its shard"
+            if _n(row) != m:
+                return f"rows from {rows.robot} for plan {rnd.plan_id}: row {k} has {_n(row)} entries, need {m}"
+        if rows.map_version != rnd.request.map_version:
+            return (f"rows from {rows.robot} for map version {rows.map_version}, plan {rnd.plan_id} is for "
+                    f"{rnd.request.map_version}: left out")
+        rnd.rows[rows.robot] = rows
+        return None
+
+    def robot_lost(self, rid: str) -> None:
+        """A candidate of the round in flight failed: its rows are no longer awaited (or used)."""
+        if self.round is not None and rid in self.round.robots:
+            self.round.lost.add(rid)
+            self.round.expected.discard(rid)
+
+    def round_ready(self, wall: float) -> bool:
+        """Every expected agent answered, or the row deadline (wall seconds) passed."""
+        rnd = self.round
+        return rnd is not None and (rnd.expected <= set(rnd.rows) or wall >= rnd.deadline_wall)
+
+    def assemble(self, rnd: Round, omap: OccupancyMap | None) -> tuple[Problem, list[str], int]:
+        """The Problem from the received rows; agents without rows are left out, missing shard rows local.
+
+        Returns (problem, agents missing, number of rows computed here).
+        """
+        included = [rid for rid in rnd.robots if rid in rnd.rows and rid not in rnd.lost]
+        missing = sorted(rid for rid in rnd.robots if rid not in rnd.rows and rid not in rnd.lost)
+        robots = [rnd.robots[rid] for rid in included]
+        tasks = rnd.tasks
+        m = len(tasks)
+        first = np.empty((len(robots), m))
+        dist = np.empty((len(robots), m))
+        late = np.empty((len(robots), m))
+        for i, rid in enumerate(included):
+            cr = rnd.rows[rid]
+            f = np.asarray(cr.first, dtype=float).reshape(m)
+            first[i] = np.where(f >= cr.kappa, KAPPA, f)
+            dist[i] = np.asarray(cr.first_distance, dtype=float).reshape(m)
+            late[i] = np.asarray(cr.first_late, dtype=float).reshape(m)
+        fleet = Fleet(robots)
+        oracles = [oracle_for(omap, c.radius) for c in fleet.classes]
+        local = 0
+        subs = []
+        for ci, c in enumerate(fleet.classes):
+            sub = np.full((m, m), np.nan)
+            for rid, cr in rnd.rows.items():
+                r = rnd.robots.get(rid)
+                if r is None or r.robot_class != c:
+                    continue
+                for k, row in cr.rows.items():
+                    v = np.asarray(row, dtype=float)
+                    sub[k] = np.where(np.isfinite(v) & (v >= cr.kappa), KAPPA, v)
+            todo = [k for k in range(m) if np.isnan(sub[k, 0])] if m else []
+            if todo:
+                sub[todo] = subsequent_rows(c, tasks, todo, oracles[ci], self.cfg.speed_factor, KAPPA)
+                local += len(todo)
+            subs.append(sub)
+        problem = Problem(robots, tasks, first, subs, KAPPA, rnd.request.t_ref, self.cfg.speed_factor, dist, late,
+                          oracles)
+        return problem, missing, local
+
+    # --- solving -----------------------------------------------------------------------------------------
+    def _solve(self, problem: Problem, rnd: Round, omap: OccupancyMap | None) -> Plan:
+        """Solve and verify once; the verdict (its times) is kept for _apply, which needs the same walk."""
+        try:
+            plan = solve(problem, self.cfg.method, check=False)
+            verdict = verify(plan, problem)
+            if not verdict.ok:
+                raise PlanRejected(verdict)
+            self._verdict = (plan, problem, verdict)
+            return plan
+        except PlanRejected as e:
+            log.warning("plan %d from agents' rows failed verification (%s); recomputing every row locally",
+                        rnd.plan_id, e)
+            local = build_problem(problem.robots, rnd.tasks, rnd.request.t_ref, omap, self.cfg.speed_factor)
+            return solve(local, self.cfg.method)
+
+    def _verified(self, plan: Plan, problem: Problem) -> Verdict:
+        """The verifier's verdict on (plan, problem): the one _solve kept if it is for these, else a new walk."""
+        kept, self._verdict = self._verdict, None
+        if kept is not None and kept[0] is plan and kept[1] is problem:
+            return kept[2]
+        return verify(plan, problem)
+
+    def _stale(self, rnd: Round, plan: Plan) -> str:
+        """Why the plan no longer fits the task book (tasks committed or closed meanwhile), or ''."""
+        pending = {p.task.id for p in rnd.pending}
+        for t in rnd.tasks:
+            if t.id in pending:
+                continue
+            rec = self.book.tasks.get(t.id)
+            if rec is None or rec.state in OPEN:
+                continue
+            if rec.state in COMMITTED and rec.robot is not None:
+                chain = plan.chains.get(rec.robot, [])
+                if chain and chain[0] == t.id:
+                    continue  # the robot started its own first task: splice it off
+            return f"{t.id} became {rec.state.value} ({rec.robot}) during the round"
+        return ""
+
+    def _protect_accepted(self, plan: Plan, problem: Problem, rnd: Round,
+                          omap: OccupancyMap | None) -> tuple[Plan, Problem]:
+        """Never drop an accepted task to admit a new one: if the plan does, admit new ones one by one."""
+        pending = [p.task.id for p in rnd.pending]
+        rejected = {r.task for r in plan.rejected}
+        dropped = rejected - set(pending)
+        if not pending or not dropped or not (set(pending) - rejected):
+            return plan, problem
+        base_cols = [j for j, t in enumerate(problem.tasks) if t.id not in set(pending)]
+        sub = _subproblem(problem, base_cols)
+        best_plan, best_problem = self._solve(sub, rnd, omap), sub
+        floor = {r.task for r in best_plan.rejected}
+        cols = list(base_cols)
+        index = {t.id: j for j, t in enumerate(problem.tasks)}
+        for tid in pending:
+            trial_cols = cols + [index[tid]]
+            trial = _subproblem(problem, trial_cols)
+            tp = self._solve(trial, rnd, omap)
+            if not ({r.task for r in tp.rejected} - {tid}) - floor and tid not in {r.task for r in tp.rejected}:
+                cols, best_plan, best_problem = trial_cols, tp, trial
+        kept = {problem.tasks[j].id for j in cols}
+        extra = [Rejection(tid, RejectCode.FLEET_BUSY,
+                           "accepting it would make already accepted task(s) "
+                           f"{', '.join(sorted(dropped))} impossible") for tid in pending if tid not in kept]
+        best_plan.rejected = list(best_plan.rejected) + extra
+        return best_plan, best_problem
+
+    # --- finishing a round -------------------------------------------------------------------------------
+    def finish_round(self, now: float, wall: float, omap: OccupancyMap | None) -> RoundResult:
+        """Assemble, solve and apply the round in flight; a stale plan is discarded (replanned next)."""
+        rnd = self.round
+        assert rnd is not None
+        rows_ms = (wall - rnd.started_wall) * 1e3
+        result = RoundResult(rnd.plan_id, None, None, [], rows_ms=rows_ms)
+        try:
+            problem, missing, local = self.assemble(rnd, omap)
+            result.missing, result.local_rows = missing, local
+            plan, problem = self._protect_accepted(self._solve(problem, rnd, omap), problem, rnd, omap)
+        except Exception as e:  # a bug or an inconsistent input must not lose the submissions
+            log.exception("plan %d failed", rnd.plan_id)
+            result.error = f"planning failed: {e}"
+            self.round = None
+            for p in rnd.pending:
+                result.replies.append((p.token, SubmitReply(False, p.task.id, f"internal error: {e}", "internal")))
+            self.out.event(now, "plan", detail=result.error, plan_id=rnd.plan_id, error=True)
+            return result
+        result.solve_ms = plan.solve_ms
+        stale = self._stale(rnd, plan)
+        if stale:
+            self.round = None
+            self.discarded_rounds += 1
+            self.book.requeue_first(rnd.pending)  # decided by the next round
+            self.out.trigger(Trigger.STALE_PLAN)
+            result.discarded, result.error = True, f"plan {rnd.plan_id} discarded: {stale}"
+            log.info(result.error)
+            return result
+        result.plan = plan
+        result.assignment = self._apply(plan, problem, rnd, missing, now, result, wall)
+        alpha = self.cfg.alpha
+        elapsed = wall - rnd.started_wall + plan.solve_ms / 1e3
+        self.delay_wall = (1 - alpha) * self.delay_wall + alpha * elapsed
+        self.last_plan = {"id": rnd.plan_id, "t_ref": rnd.request.t_ref, "tasks": len(rnd.tasks),
+                          "robots_used": plan.robots_used, "missing": missing, "solve_ms": round(plan.solve_ms, 3),
+                          "rows_ms": round(rows_ms, 3), "local_rows": local,
+                          "rejected": len([r for r in plan.rejected if r.task not in result.deferred]),
+                          "deferred": list(result.deferred),
+                          "triggers": sorted(t.value for t in rnd.triggers), "method": plan.method,
+                          "candidates": len(rnd.robots), "expected_delay_s": round(self.delay_wall, 4)}
+        self.round = None
+        return result
+
+    def _defer(self, p: Pending, missing: list[str], wall: float | None) -> bool:
+        """Keep an undecided submission for the next round when agents that could serve it were missing."""
+        if not missing or p.retries >= self.cfg.retry_limit:
+            return False
+        if wall is not None and wall - p.wall >= self.cfg.submit_timeout:
+            return False
+        if not any(self.registry.may_serve(rid, p.task) for rid in missing):
+            return False
+        p.retries += 1
+        self.book.requeue(p)
+        self.out.trigger(Trigger.RETRY)
+        log.info("submission %s deferred to the next round (%d/%d): agents %s missing", p.task.id, p.retries,
+                 self.cfg.retry_limit, ", ".join(missing))
+        return True
+
+    def _apply(self, plan: Plan, problem: Problem, rnd: Round, missing: list[str], now: float,
+               result: RoundResult, wall: float | None = None) -> Assignment:
+        """Make the verified plan the book's and the robots' state; the Assignment to publish."""
+        times = self._verified(plan, problem).times
+        self.registry.mark_util(now)
+        deferred = self._decide(plan, problem, rnd, missing, now, result, wall, times)
+        chains = {rid: [x for x in chain if self.book.tasks[x].state in OPEN]  # splice off the committed head
+                  for rid, chain in plan.chains.items()}
+        first, nxt, rest = self.registry.take_plan(chains, plan.rest, rnd.robots, missing, rnd.plan_id, now)
+        named = set(first.values()) | set(nxt) | set(nxt.values())
+        n_rej = len([r for r in plan.rejected if r.task not in deferred])
+        more = f", {len(deferred)} deferred to the next round" if deferred else ""
+        msgs = TaskTable.of([t for t in rnd.tasks if t.id in named])
+        self.out.event(now, "plan", detail=f"plan {rnd.plan_id}: {len(rnd.tasks)} open task(s), "
+                       f"{plan.robots_used} robot(s), {n_rej} rejected{more}, missing {missing or 'none'}",
+                       plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing, deferred=deferred,
+                       solve_ms=round(plan.solve_ms, 3), rows_ms=round(result.rows_ms, 3))
+        return Assignment(rnd.plan_id, rnd.request.t_ref, first, nxt, msgs,
+                          [r for r in plan.activated if r in first], sorted(rest), missing, self.book.held())
+
+    def _decide(self, plan: Plan, problem: Problem, rnd: Round, missing: list[str], now: float,
+                result: RoundResult, wall: float | None, times: dict[str, TaskTimes]) -> list[str]:
+        """Each task of the round: a submission accepted, rejected or deferred (replied to in `result`); an
+        accepted task planned, kept accepted (agents missing, no robot) or failed. Returns the deferred ids."""
+        pending = {p.task.id: p for p in rnd.pending}
+        rej = {r.task: r for r in plan.rejected}
+        robot_of = plan.robot_of()
+        deferred: list[str] = []
+        retry = False  # some accepted task could not be decided because agents were missing
+        for t in rnd.tasks:
+            planned = {k: round(getattr(times[t.id], k), 3) for k in ("arrive_pickup", "arrive_delivery",
+                                                                     "deliver", "free")} if t.id in times else {}
+            if t.id in pending:
+                p = pending[t.id]
+                if t.id not in robot_of and self._defer(p, missing, wall):
+                    deferred.append(t.id)
+                    result.deferred.append(t.id)
+                    continue  # maybe rejected only because agents were missing: decided by the next round
+                if not problem.robots:
+                    why = ("no robot is available (none registered and live)" if not missing else
+                           f"no agent answered in time (missing: {', '.join(missing)})")
+                    self.book.reject(t, Rejection(t.id, RejectCode.INFEASIBLE, why), now, code="no_robots")
+                    result.replies.append((p.token, self.book.reply_for(self.book.tasks[t.id])))
+                    continue
+                if t.id in robot_of:
+                    self.book.accept(t, robot_of[t.id], planned, now, rnd.plan_id)
+                else:
+                    r = rej.get(t.id) or Rejection(t.id, RejectCode.INFEASIBLE, "no plan could include it")
+                    self.book.reject(t, r, now)
+                result.replies.append((p.token, self.book.reply_for(self.book.tasks[t.id])))
+                continue
+            rec = self.book.tasks[t.id]
+            if rec.state in COMMITTED:  # started its own first task meanwhile: spliced off below
+                self.book.change(rec, rec.state, planned=planned or rec.planned)
+                continue
+            if t.id in robot_of:
+                self.book.change(rec, TaskState.PLANNED, robot=robot_of[t.id], planned=planned, plan_id=rnd.plan_id,
+                                 reason="")
+            else:
+                retry = self._undecided(rec, rej.get(t.id), t, problem, missing, now) or retry
+        if retry and self._retries < self.cfg.retry_limit:
+            self._retries += 1  # one retry round per round, however many tasks it kept
+            self.out.trigger(Trigger.RETRY)
+        if not missing:
+            self._retries = 0
+        return deferred
+
+    def _undecided(self, rec: TaskRec, r: Rejection | None, t: Task, problem: Problem, missing: list[str],
+                   now: float) -> bool:
+        """An accepted task the plan left out: kept accepted, or failed. True if kept for a retry."""
+        reason = r.reason if r else "no plan could include it"
+        if missing and (self._retries < self.cfg.retry_limit or
+                        any(self.registry.may_serve(rid, t) for rid in missing)):
+            # Maybe only because agents were missing (late, or their rows were for another map
+            # version; even all of them): keep it accepted. Retried at once a few times; after
+            # that the next trigger replans it, and check_overdue ends it if no plan ever can.
+            # An accepted task is never failed just because its robots answered late.
+            self.book.change(rec, TaskState.ACCEPTED, robot=None, planned={})
+            return True
+        if not problem.robots:  # no robot at all (e.g. just after a restart): wait for one
+            self.book.change(rec, TaskState.ACCEPTED, robot=None, planned={}, reason="waiting for a robot")
+        else:
+            self.book.change(rec, TaskState.FAILED, robot=None, planned={}, code=r.code.value if r else "infeasible",
+                             reason=f"no longer feasible: {reason}")
+            self.out.event(now, "task_failed", None, t.id, rec.reason)
+        return False
+
+
+def _subproblem(p: Problem, cols: list[int]) -> Problem:
+    """The same robots with a subset of the tasks (columns)."""
+    ix = np.asarray(cols, dtype=np.int64)
+    sub = [s[np.ix_(ix, ix)] for s in p.subsequent]
+    return Problem(p.robots, [p.tasks[j] for j in cols], p.first[:, ix], sub, p.kappa, p.now, p.speed_factor,
+                   None if p.first_distance is None else p.first_distance[:, ix],
+                   None if p.first_late is None else p.first_late[:, ix], p.oracles)

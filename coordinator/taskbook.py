@@ -1,0 +1,354 @@
+"""The task book: every task the coordinator knows, submissions waiting for a plan, and agents' reports.
+
+`now` is fleet (world) seconds, `wall` monotonic wall seconds. Tasks changed since the last
+`drain_dirty()` are the ones to persist. Reports move tasks through their states (TaskState) and update
+the reporting robot's record (committed, loaded, chain, pose); the robots themselves are the registry's.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from coordinator.outbox import Outbox
+from coordinator.records import (
+    COMMITTED,
+    OPEN,
+    TERMINAL,
+    Pending,
+    RobotRec,
+    Settings,
+    TaskRec,
+    TaskState,
+    Trigger,
+    as_point,
+)
+from coordinator.registry import Registry
+from shared.maps import OccupancyMap
+from shared.model import Mode, Task, ValidationError
+from shared.msgs_fleet import AgentReport, Availability, SubmitReply, SubmitTask
+from shared.plan import RejectCode, Rejection
+
+__all__ = ["TaskBook"]
+
+
+class TaskBook:
+    """Tasks by id (`tasks`, in acceptance order) and `pending` submissions, oldest first."""
+
+    def __init__(self, cfg: Settings, registry: Registry, out: Outbox) -> None:
+        self.cfg = cfg
+        self.registry = registry
+        self.out = out
+        self.tasks: dict[str, TaskRec] = {}
+        self.pending: list[Pending] = []
+        self.dirty: set[str] = set()  # ids of tasks changed since the last drain_dirty()
+        self._task_seq = 0
+
+    # --- records -----------------------------------------------------------------------------------------
+    def change(self, rec: TaskRec, state: TaskState, **changes: Any) -> None:
+        """Set `rec`'s state and other fields; it is persisted with the next drain."""
+        rec.state = state
+        for k, v in changes.items():
+            setattr(rec, k, v)
+        self.dirty.add(rec.task.id)
+
+    def drain_dirty(self) -> list[TaskRec]:
+        """The records changed since the last drain, by id."""
+        out = [self.tasks[t] for t in sorted(self.dirty) if t in self.tasks]
+        self.dirty.clear()
+        return out
+
+    def accept(self, task: Task, robot: str, planned: dict[str, float], now: float, plan_id: int) -> TaskRec:
+        """A submission the plan `plan_id` gives to `robot` (planned times in world seconds)."""
+        rec = self.tasks[task.id] = TaskRec(task, TaskState.PLANNED, robot, planned, accepted_at=now,
+                                            plan_id=plan_id)
+        self.dirty.add(task.id)
+        self.out.event(now, "task_accepted", robot, task.id, f"planned for {robot}, deliver at {task.delivery_time:g}",
+                       planned=planned)
+        return rec
+
+    def reject(self, task: Task, rej: Rejection, now: float, code: str | None = None) -> None:
+        """Record `task` as rejected (a task_rejected event); `code` overrides the rejection's."""
+        code = code or rej.code.value
+        self.tasks[task.id] = TaskRec(task, TaskState.REJECTED, rej.robot, reason=rej.reason, code=code,
+                                      accepted_at=now)
+        self.dirty.add(task.id)
+        self.out.event(now, "task_rejected", rej.robot, task.id, rej.reason, code=code)
+
+    def reply_for(self, rec: TaskRec) -> SubmitReply:
+        """The submitter's answer for a decided task."""
+        if rec.state == TaskState.REJECTED:
+            return SubmitReply(False, rec.task.id, rec.reason, rec.code)
+        return SubmitReply(True, rec.task.id, rec.reason, rec.code, rec.robot, dict(rec.planned))
+
+    def open_tasks(self) -> list[Task]:
+        """Accepted or planned tasks that no robot has started, in acceptance order."""
+        return [rec.task for rec in self.tasks.values() if rec.state in OPEN]
+
+    def task_of(self, tid: str | None) -> Task | None:
+        """The task `tid`, if known."""
+        rec = self.tasks.get(tid) if tid else None
+        return rec.task if rec is not None else None
+
+    def held(self) -> dict[str, str]:
+        """Robot -> the task committed to it, as the book holds it (the winner of a raced start)."""
+        out: dict[str, str] = {}
+        for rid, rr in self.registry.robots.items():
+            rec = self.tasks.get(rr.committed) if rr.committed else None
+            if rec is not None and rec.state in COMMITTED and rec.robot == rid:
+                out[rid] = rec.task.id
+        return out
+
+    # --- restart and robot failure ---------------------------------------------------------------------
+    def restore(self, recs: list[TaskRec]) -> None:
+        """Reload tasks after a restart: planned ones are open again; committed ones keep their robot."""
+        for rec in recs:
+            self.tasks[rec.task.id] = rec
+            if rec.state == TaskState.PLANNED:
+                rec.state, rec.robot = TaskState.ACCEPTED, None
+            if rec.state in COMMITTED and rec.robot:
+                r = self.registry.ensure(rec.robot)
+                r.committed = rec.task.id
+                if rec.state == TaskState.PICKED:
+                    r.loaded = rec.task.id
+        if any(r.state in OPEN for r in self.tasks.values()):
+            self.out.trigger(Trigger.STARTUP)
+
+    def robot_failed(self, r: RobotRec, now: float) -> None:
+        """`r` just failed: its loaded task fails, its other unfinished tasks are open again."""
+        rid = r.id
+        for rec in self.tasks.values():
+            if rec.robot != rid:
+                continue
+            if rec.state == TaskState.PICKED or rec.task.id == r.loaded:
+                reason = f"robot {rid} failed with the item on board"
+                self.change(rec, TaskState.FAILED, reason=reason, code="robot_failed")
+                self.out.event(now, "task_failed", rid, rec.task.id, reason)
+            elif rec.state in OPEN or rec.state == TaskState.STARTED:
+                self.change(rec, TaskState.ACCEPTED, robot=None, planned={})
+                self.out.event(now, "task_reopened", rid, rec.task.id, f"robot {rid} failed before loading it")
+
+    # --- intake ------------------------------------------------------------------------------------------
+    def new_task_id(self) -> str:
+        """A fresh id T<n> for a submission that named none."""
+        while True:
+            self._task_seq += 1
+            tid = f"T{self._task_seq}"
+            if tid not in self.tasks and all(p.task.id != tid for p in self.pending):
+                return tid
+
+    def submit(self, msg: SubmitTask, now: float, wall: float, token: Any,
+               omap: OccupancyMap | None) -> SubmitReply | None:
+        """Validate a submission; a reply now (invalid, duplicate, unreachable on `omap`), or None: it waits."""
+        tid = msg.id or self.new_task_id()
+        t_abs = now + msg.delivery_time if msg.relative else msg.delivery_time
+        try:
+            task = Task.from_dict({"id": tid, "pickup": list(msg.pickup), "delivery": list(msg.delivery),
+                                   "delivery_time": t_abs, "load_time": msg.load_time,
+                                   "unload_time": msg.unload_time, "skills": list(msg.skills)}, now=now)
+        except ValidationError as e:
+            return SubmitReply(False, tid, str(e), "invalid")
+        old = self.tasks.get(tid)
+        if old is not None or any(p.task.id == tid for p in self.pending):
+            if old is not None and old.task == task and old.state not in (TaskState.REJECTED,):
+                return self.reply_for(old)  # an identical retry: the same answer again
+            state = old.state.value if old is not None else "pending"
+            return SubmitReply(False, tid, f"task id {tid!r} already exists (state {state})", "duplicate_id")
+        if omap is not None:
+            for p, what in ((task.pickup, "pick-up"), (task.delivery, "delivery")):
+                try:
+                    omap.check_point(p, what)
+                except ValidationError as e:
+                    self.reject(task, Rejection(tid, RejectCode.UNREACHABLE, str(e)), now)
+                    return self.reply_for(self.tasks[tid])
+        self.pending.append(Pending(task, token, wall))
+        self.out.trigger(Trigger.NEW_TASK)
+        return None
+
+    def expire_pending(self, wall: float) -> list[tuple[Any, SubmitReply]]:
+        """Submissions that waited too long for a plan (no round could start) are answered 'busy'."""
+        out, keep = [], []
+        for p in self.pending:
+            if wall - p.wall > self.cfg.submit_timeout:
+                out.append((p.token, SubmitReply(False, p.task.id, "the coordinator could not plan it within "
+                                                 f"{self.cfg.submit_timeout:g} s; try again", "busy")))
+            else:
+                keep.append(p)
+        self.pending = keep
+        return out
+
+    def take_pending(self) -> list[Pending]:
+        """All waiting submissions, for the round that begins now."""
+        out, self.pending = self.pending, []
+        return out
+
+    def requeue(self, p: Pending) -> None:
+        """`p` waits for the next round, after those waiting already."""
+        self.pending.append(p)
+
+    def requeue_first(self, ps: list[Pending]) -> None:
+        """`ps` (a discarded round's) wait for the next round, before those that arrived meanwhile."""
+        self.pending = ps + self.pending
+
+    # --- agent reports -----------------------------------------------------------------------------------
+    def on_report(self, rep: AgentReport, now: float) -> str | None:
+        """An agent's report. Returns an error text for one that contradicts the book (nothing changes then)."""
+        self.registry.mark_util(now)  # close the intervals up to now with the state before the report
+        err = self._on_report(rep, now)
+        self.registry.mark_util(now)
+        return err
+
+    def _on_report(self, rep: AgentReport, now: float) -> str | None:
+        r = self.registry.robots.get(rep.robot)
+        if r is None or r.spec is None:
+            return f"report from unknown robot {rep.robot!r}"
+        if r.mode == Mode.FAILED:
+            return f"report from failed robot {rep.robot!r} (it must restart and register)"
+        r.pose, r.last_seen, r.last_report = as_point(rep.pose), now, rep.kind
+        if rep.availability is not None:
+            r.reported = rep.availability
+        rec = self.tasks.get(rep.task) if rep.task else None
+        if rep.kind in ("started", "picked", "delivered") and rec is None:
+            return f"{rep.robot} reported {rep.kind} for unknown task {rep.task!r}"
+        if rep.kind == "started":
+            assert rec is not None
+            return self._commit(r, rec, TaskState.STARTED, now)
+        if rep.kind == "picked":
+            assert rec is not None
+            err = self._commit(r, rec, TaskState.PICKED, now)
+            if err is None:
+                r.loaded = rec.task.id
+                self.out.event(now, "picked", r.id, rec.task.id)
+            return err
+        if rep.kind == "delivered":
+            assert rec is not None
+            return self._delivered(r, rec, rep.t, now)
+        if rep.kind == "failed":
+            if rec is None:
+                return None  # the robot reports a failure of its own; liveliness decides about the robot
+            if rec.state in TERMINAL:
+                return f"{r.id} reported {rec.task.id} failed, already {rec.state.value}"
+            reason = rep.detail or f"{r.id} reported the task failed"
+            self.change(rec, TaskState.FAILED, robot=r.id, reason=reason, code="agent_failed")
+            self.out.event(now, "task_failed", r.id, rec.task.id, reason)
+            r.let_go(rec.task.id)
+            self.out.trigger(Trigger.CONFLICT)
+            return None
+        if rep.kind == "released":
+            # The agent gave up a task it had started because the plan holds it committed to another
+            # robot (both started it in a race; the other claim came first). Nothing changes here.
+            self.out.event(now, "released", r.id, rep.task, rep.detail)
+            if r.refused == rep.task:
+                r.refused = None
+            return None
+        if rep.kind in ("conflict", "state", "idle", "resting"):
+            return self._state_report(r, rep, now)
+        return f"{r.id}: unknown report kind {rep.kind!r}"
+
+    def _delivered(self, r: RobotRec, rec: TaskRec, t: float, now: float) -> str | None:
+        """`r` delivered `rec` at world time `t`: delivered or late, and the robot is free after unloading."""
+        if rec.robot not in (None, r.id) and rec.state in COMMITTED:
+            return f"{r.id} reported delivering {rec.task.id}, committed to {rec.robot}"
+        if rec.state in TERMINAL:
+            return f"{r.id} reported delivering {rec.task.id}, already {rec.state.value}"
+        off = t - rec.task.delivery_time
+        late = off > self.cfg.tolerance
+        self.change(rec, TaskState.LATE if late else TaskState.DELIVERED, robot=r.id, actual=t,
+                    reason=f"delivered {off:.2f} s late" if late else "")
+        self.out.event(now, "late" if late else "delivered", r.id, rec.task.id,
+                       f"at {t:.2f} s ({off:+.2f} s vs {rec.task.delivery_time:g})", offset=round(off, 3))
+        r.let_go(rec.task.id)
+        r.busy_until = max(r.busy_until, t + rec.task.unload_time)
+        r.reported = Availability(as_point(rec.task.delivery), max(t, rec.task.delivery_time) +
+                                  rec.task.unload_time, r.mode.value)
+        if abs(off) > self.cfg.tolerance:
+            self.out.trigger(Trigger.DELIVERY_OFF_PLAN)
+        return None
+
+    def _state_report(self, r: RobotRec, rep: AgentReport, now: float) -> str | None:
+        """conflict / state / idle / resting: what the agent holds, which may contradict the book."""
+        claimed = rep.availability.committed if rep.availability is not None else None
+        if rep.kind == "conflict":
+            self.out.event(now, "conflict", r.id, claimed or rep.task, rep.detail or "agent contradicts the plan")
+            self.out.trigger(Trigger.CONFLICT)
+        if claimed and claimed != r.committed:
+            crec = self.tasks.get(claimed)
+            if crec is None:
+                return f"{r.id} claims unknown task {claimed!r}"
+            if crec.state in TERMINAL:
+                return None  # already ended here (e.g. overdue): the agent gives it up by itself
+            err = self._commit(r, crec, TaskState.STARTED if crec.state != TaskState.PICKED else crec.state, now)
+            # A refused claim replans once: the agent repeats it in every state report, and a round per
+            # report kept the fleet replanning back to back (20 agents on 2 cores then missed deadlines).
+            if err is None or r.refused != claimed:
+                self.out.trigger(Trigger.CONFLICT)
+            r.refused = claimed if err else None
+            return err
+        if rep.kind in ("idle", "resting") and r.committed:
+            old = self.tasks.get(r.committed)
+            if old is not None and old.state in COMMITTED:
+                self.out.event(now, "conflict", r.id, old.task.id, f"{r.id} is {rep.kind} but held {old.task.id}")
+                if old.state == TaskState.PICKED:
+                    self.change(old, TaskState.FAILED, reason=f"{r.id} went {rep.kind} with the item on board",
+                                code="agent_failed")
+                    self.out.event(now, "task_failed", r.id, old.task.id, old.reason)
+                else:
+                    self.change(old, TaskState.ACCEPTED, robot=None, planned={})
+                r.committed = r.loaded = None
+                self.out.trigger(Trigger.CONFLICT)
+        if rep.kind == "resting" and not r.committed and r.mode == Mode.ACTIVE:
+            r.mode = Mode.REST
+            self.registry.mark_util(now)
+        return None
+
+    def _commit(self, r: RobotRec, rec: TaskRec, state: TaskState, now: float) -> str | None:
+        """`r` started (or picked) `rec`: it is committed to `r`, unless it ended or another robot holds it."""
+        if rec.state in TERMINAL:
+            return f"{r.id} reported {state.value} for {rec.task.id}, already {rec.state.value}"
+        if rec.state in COMMITTED and rec.robot != r.id:
+            self.out.event(now, "conflict", r.id, rec.task.id, f"{rec.task.id} is already committed to {rec.robot}")
+            return f"{r.id} reported {state.value} for {rec.task.id}, committed to {rec.robot}"
+        if rec.robot is not None and rec.robot != r.id:  # planned for another robot: the agent is the truth
+            other = self.registry.robots.get(rec.robot)
+            if other is not None:
+                other.chain = [x for x in other.chain if x != rec.task.id]
+            self.out.trigger(Trigger.CONFLICT)
+        if r.committed and r.committed != rec.task.id:
+            prev = self.tasks.get(r.committed)
+            if prev is not None and prev.state in COMMITTED:
+                return f"{r.id} reported {state.value} for {rec.task.id} while committed to {prev.task.id}"
+        self.change(rec, state, robot=r.id)
+        r.committed = rec.task.id
+        r.chain = [x for x in r.chain if x != rec.task.id]
+        if r.mode == Mode.REST:
+            r.mode = Mode.ACTIVE
+            self.registry.mark_util(now)
+        return None
+
+    # --- overdue tasks -----------------------------------------------------------------------------------
+    def check_overdue(self, now: float) -> list[str]:
+        """Fail every accepted task past delivery_time + tolerance + grace (world s) without a delivery report.
+
+        Nothing stays silently stuck: a robot blocked on its way (or an agent that lost the task) would
+        otherwise keep it "started" forever. Returns the ids failed; a replan follows.
+        """
+        out = []
+        self.registry.mark_util(now)
+        for rec in self.tasks.values():
+            if rec.state not in OPEN and rec.state not in COMMITTED:
+                continue
+            due = rec.task.delivery_time + self.cfg.tolerance + self.cfg.overdue_grace
+            if now <= due:
+                continue
+            rid = rec.robot
+            where = f" (robot {rid}, {rec.state.value})" if rid else f" ({rec.state.value})"
+            reason = f"no delivery report by {due:.1f} s (delivery time {rec.task.delivery_time:g} s){where}"
+            self.change(rec, TaskState.FAILED, reason=reason, code="overdue")
+            self.out.event(now, "task_failed", rid, rec.task.id, reason)
+            r = self.registry.robots.get(rid) if rid else None
+            if r is not None:
+                r.let_go(rec.task.id)
+            out.append(rec.task.id)
+        if out:
+            self.out.trigger(Trigger.OVERDUE)
+            self.registry.mark_util(now)
+        return out
