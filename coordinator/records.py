@@ -1,7 +1,8 @@
 """The coordinator's plain record types: task and robot records, their states, replan triggers, tunables.
 
 Times: `now`/`t` fields are fleet (world) seconds; `wall` fields are monotonic wall seconds. The ledger
-(coordinator/ledger.py) stores TaskRec; the state pieces (registry, task book, rounds) share the rest.
+(coordinator/ledger.py) stores TaskRec; the state pieces (registry, task book, rounds) share the rest;
+Round and RoundResult are a planning round in flight and its outcome (coordinator/rounds.py).
 """
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, cast
 
-from shared.model import Mode, Point, RobotClass, Task
-from shared.msgs_fleet import Availability, Register
+from shared.model import Mode, Point, Robot, RobotClass, Task
+from shared.msgs_fleet import Assignment, Availability, CostRows, PlanRequest, Register, SubmitReply
+from shared.plan import Plan
 
-__all__ = ["COMMITTED", "OPEN", "TERMINAL", "Pending", "RobotRec", "Settings", "TaskRec", "TaskState", "Trigger",
-           "Utilisation", "as_point"]
+__all__ = ["COMMITTED", "OPEN", "TERMINAL", "Pending", "RobotRec", "Round", "RoundResult", "Settings", "TaskRec",
+           "TaskState", "Trigger", "Utilisation", "as_point"]
 
 
 class TaskState(str, Enum):  # noqa: UP042 (StrEnum would change str() and format())
@@ -156,6 +158,40 @@ class Pending:
     token: Any  # opaque to the state machine: the service's handle for the reply
     wall: float  # when it arrived (wall seconds)
     retries: int = 0  # rounds that could not decide it because candidate agents were missing
+
+
+@dataclass(slots=True)
+class Round:
+    """A round in flight: what was requested, and the rows received so far."""
+
+    plan_id: int
+    request: PlanRequest
+    tasks: list[Task]
+    robots: dict[str, Robot]  # candidates as planned: pose and availability at t_ref
+    expected: set[str]
+    rows: dict[str, CostRows]
+    pending: list[Pending]
+    started_wall: float
+    deadline_wall: float
+    triggers: set[Trigger]
+    lost: set[str] = field(default_factory=set)  # candidates that failed during the round
+
+
+@dataclass(slots=True)
+class RoundResult:
+    """A finished round: the assignment to publish (None if none), and the submitters' replies."""
+
+    plan_id: int
+    assignment: Assignment | None
+    plan: Plan | None
+    replies: list[tuple[Any, SubmitReply]]
+    discarded: bool = False
+    missing: list[str] = field(default_factory=list)
+    rows_ms: float = 0.0
+    solve_ms: float = 0.0
+    local_rows: int = 0  # rows the coordinator computed itself
+    error: str = ""
+    deferred: list[str] = field(default_factory=list)  # submissions kept for the next round (agents missing)
 
 
 class Utilisation:

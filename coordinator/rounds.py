@@ -13,66 +13,35 @@ no longer fits the task book when it is ready (`_stale`) is discarded and replan
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any
 
-import numpy as np
-
+from coordinator.assembly import assemble, row_length, subproblem
 from coordinator.outbox import Outbox
-from coordinator.records import COMMITTED, OPEN, Pending, Settings, TaskRec, TaskState, Trigger, as_point
+from coordinator.records import (
+    COMMITTED,
+    OPEN,
+    Pending,
+    Round,
+    RoundResult,
+    Settings,
+    TaskRec,
+    TaskState,
+    Trigger,
+    as_point,
+)
 from coordinator.registry import Registry
 from coordinator.solver import solve
 from coordinator.taskbook import TaskBook
-from shared.costs import KAPPA, Problem, build_problem, subsequent_rows
+from shared.costs import Problem, build_problem
 from shared.maps import OccupancyMap
-from shared.model import Fleet, Mode, Robot, RobotClass, Task
+from shared.model import Mode, Robot, RobotClass, Task
 from shared.msgs_fleet import Assignment, CostRows, PlanRequest, SubmitReply, TaskTable
-from shared.paths import oracle_for
 from shared.plan import Plan, RejectCode, Rejection
 from shared.verify import PlanRejected, TaskTimes, Verdict, verify
 
-__all__ = ["Round", "RoundResult", "Rounds"]
+__all__ = ["Round", "RoundResult", "Rounds"]  # the records re-exported: results are read with the rounds
 
 log = logging.getLogger("jitfleet.coordinator")
-
-
-@dataclass(slots=True)
-class Round:
-    """A round in flight: what was requested, and the rows received so far."""
-
-    plan_id: int
-    request: PlanRequest
-    tasks: list[Task]
-    robots: dict[str, Robot]  # candidates as planned: pose and availability at t_ref
-    expected: set[str]
-    rows: dict[str, CostRows]
-    pending: list[Pending]
-    started_wall: float
-    deadline_wall: float
-    triggers: set[Trigger]
-    lost: set[str] = field(default_factory=set)  # candidates that failed during the round
-
-
-@dataclass(slots=True)
-class RoundResult:
-    """A finished round: the assignment to publish (None if none), and the submitters' replies."""
-
-    plan_id: int
-    assignment: Assignment | None
-    plan: Plan | None
-    replies: list[tuple[Any, SubmitReply]]
-    discarded: bool = False
-    missing: list[str] = field(default_factory=list)
-    rows_ms: float = 0.0
-    solve_ms: float = 0.0
-    local_rows: int = 0  # rows the coordinator computed itself
-    error: str = ""
-    deferred: list[str] = field(default_factory=list)  # submissions kept for the next round (agents missing)
-
-
-def _n(v: object) -> int:
-    """len() of a row: `Floats` fields hold a numpy array or a list (the annotation is only a marker)."""
-    return len(cast("list[float]", v))
 
 
 class Rounds:
@@ -150,15 +119,15 @@ class Rounds:
             return f"rows from {rows.robot!r}, which is not a candidate of plan {rnd.plan_id}"
         if rows.robot in rnd.lost:
             return f"rows from {rows.robot}, which failed during plan {rnd.plan_id}"
-        m = len(rnd.tasks)
-        if _n(rows.first) != m or _n(rows.first_distance) != m or _n(rows.first_late) != m:
-            return f"rows from {rows.robot} for plan {rnd.plan_id}: first row has {_n(rows.first)} entries, need {m}"
+        m, n = len(rnd.tasks), row_length(rows.first)
+        if n != m or row_length(rows.first_distance) != m or row_length(rows.first_late) != m:
+            return f"rows from {rows.robot} for plan {rnd.plan_id}: first row has {n} entries, need {m}"
         want = set(rnd.request.shards.get(rows.robot, []))
         for k, row in rows.rows.items():
             if k not in want:
                 return f"rows from {rows.robot} for plan {rnd.plan_id}: row {k} is not in its shard"
-            if _n(row) != m:
-                return f"rows from {rows.robot} for plan {rnd.plan_id}: row {k} has {_n(row)} entries, need {m}"
+            if row_length(row) != m:
+                return f"rows from {rows.robot} for plan {rnd.plan_id}: row {k} has {row_length(row)} entries, need {m}"
         if rows.map_version != rnd.request.map_version:
             return (f"rows from {rows.robot} for map version {rows.map_version}, plan {rnd.plan_id} is for "
                     f"{rnd.request.map_version}: left out")
@@ -175,47 +144,6 @@ class Rounds:
         """Every expected agent answered, or the row deadline (wall seconds) passed."""
         rnd = self.round
         return rnd is not None and (rnd.expected <= set(rnd.rows) or wall >= rnd.deadline_wall)
-
-    def assemble(self, rnd: Round, omap: OccupancyMap | None) -> tuple[Problem, list[str], int]:
-        """The Problem from the received rows; agents without rows are left out, missing shard rows local.
-
-        Returns (problem, agents missing, number of rows computed here).
-        """
-        included = [rid for rid in rnd.robots if rid in rnd.rows and rid not in rnd.lost]
-        missing = sorted(rid for rid in rnd.robots if rid not in rnd.rows and rid not in rnd.lost)
-        robots = [rnd.robots[rid] for rid in included]
-        tasks = rnd.tasks
-        m = len(tasks)
-        first = np.empty((len(robots), m))
-        dist = np.empty((len(robots), m))
-        late = np.empty((len(robots), m))
-        for i, rid in enumerate(included):
-            cr = rnd.rows[rid]
-            f = np.asarray(cr.first, dtype=float).reshape(m)
-            first[i] = np.where(f >= cr.kappa, KAPPA, f)
-            dist[i] = np.asarray(cr.first_distance, dtype=float).reshape(m)
-            late[i] = np.asarray(cr.first_late, dtype=float).reshape(m)
-        fleet = Fleet(robots)
-        oracles = [oracle_for(omap, c.radius) for c in fleet.classes]
-        local = 0
-        subs = []
-        for ci, c in enumerate(fleet.classes):
-            sub = np.full((m, m), np.nan)
-            for rid, cr in rnd.rows.items():
-                r = rnd.robots.get(rid)
-                if r is None or r.robot_class != c:
-                    continue
-                for k, row in cr.rows.items():
-                    v = np.asarray(row, dtype=float)
-                    sub[k] = np.where(np.isfinite(v) & (v >= cr.kappa), KAPPA, v)
-            todo = [k for k in range(m) if np.isnan(sub[k, 0])] if m else []
-            if todo:
-                sub[todo] = subsequent_rows(c, tasks, todo, oracles[ci], self.cfg.speed_factor, KAPPA)
-                local += len(todo)
-            subs.append(sub)
-        problem = Problem(robots, tasks, first, subs, KAPPA, rnd.request.t_ref, self.cfg.speed_factor, dist, late,
-                          oracles)
-        return problem, missing, local
 
     # --- solving -----------------------------------------------------------------------------------------
     def _solve(self, problem: Problem, rnd: Round, omap: OccupancyMap | None) -> Plan:
@@ -265,14 +193,14 @@ class Rounds:
         if not pending or not dropped or not (set(pending) - rejected):
             return plan, problem
         base_cols = [j for j, t in enumerate(problem.tasks) if t.id not in set(pending)]
-        sub = _subproblem(problem, base_cols)
+        sub = subproblem(problem, base_cols)
         best_plan, best_problem = self._solve(sub, rnd, omap), sub
         floor = {r.task for r in best_plan.rejected}
         cols = list(base_cols)
         index = {t.id: j for j, t in enumerate(problem.tasks)}
         for tid in pending:
             trial_cols = cols + [index[tid]]
-            trial = _subproblem(problem, trial_cols)
+            trial = subproblem(problem, trial_cols)
             tp = self._solve(trial, rnd, omap)
             if not ({r.task for r in tp.rejected} - {tid}) - floor and tid not in {r.task for r in tp.rejected}:
                 cols, best_plan, best_problem = trial_cols, tp, trial
@@ -291,7 +219,7 @@ class Rounds:
         rows_ms = (wall - rnd.started_wall) * 1e3
         result = RoundResult(rnd.plan_id, None, None, [], rows_ms=rows_ms)
         try:
-            problem, missing, local = self.assemble(rnd, omap)
+            problem, missing, local = assemble(rnd, omap, self.cfg.speed_factor)
             result.missing, result.local_rows = missing, local
             plan, problem = self._protect_accepted(self._solve(problem, rnd, omap), problem, rnd, omap)
         except Exception as e:  # a bug or an inconsistent input must not lose the submissions
@@ -428,12 +356,3 @@ class Rounds:
                              reason=f"no longer feasible: {reason}")
             self.out.event(now, "task_failed", None, t.id, rec.reason)
         return False
-
-
-def _subproblem(p: Problem, cols: list[int]) -> Problem:
-    """The same robots with a subset of the tasks (columns)."""
-    ix = np.asarray(cols, dtype=np.int64)
-    sub = [s[np.ix_(ix, ix)] for s in p.subsequent]
-    return Problem(p.robots, [p.tasks[j] for j in cols], p.first[:, ix], sub, p.kappa, p.now, p.speed_factor,
-                   None if p.first_distance is None else p.first_distance[:, ix],
-                   None if p.first_late is None else p.first_late[:, ix], p.oracles)

@@ -20,7 +20,7 @@ the SubmitReply. A plan never drops an accepted task to admit a new one.
 CoordinatorState is a facade over four pieces that share one Outbox (events, triggers) and one Settings:
 the Registry (coordinator/registry.py: robots, liveness, utilisation), the TaskBook
 (coordinator/taskbook.py: tasks, submissions, reports), and the Rounds (coordinator/rounds.py: planning
-rounds), which read the other two. The facade owns the map and glues what spans pieces (a lost robot).
+rounds, rows to Problem in coordinator/assembly.py), which read the other two. The facade owns the map and glues what spans pieces (a lost robot).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Generic, TypeVar, cast
 
+from coordinator.assembly import assemble
 from coordinator.outbox import Outbox
 from coordinator.records import (
     COMMITTED,
@@ -35,6 +36,8 @@ from coordinator.records import (
     TERMINAL,
     Pending,
     RobotRec,
+    Round,
+    RoundResult,
     Settings,
     TaskRec,
     TaskState,
@@ -42,7 +45,7 @@ from coordinator.records import (
     Utilisation,
 )
 from coordinator.registry import Registry
-from coordinator.rounds import Round, RoundResult, Rounds
+from coordinator.rounds import Rounds
 from coordinator.taskbook import TaskBook
 from shared.costs import Problem
 from shared.maps import OccupancyMap, Rect
@@ -243,7 +246,7 @@ class CoordinatorState:
 
     def assemble(self, rnd: Round) -> tuple[Problem, list[str], int]:
         """The Problem from the received rows; agents without rows are left out, missing shard rows local."""
-        return self.rounds.assemble(rnd, self.map)
+        return assemble(rnd, self.map, self.cfg.speed_factor)
 
     def finish_round(self, now: float, wall: float) -> RoundResult:
         return self.rounds.finish_round(now, wall, self.map)
