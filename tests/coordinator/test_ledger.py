@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
-from coordinator.ledger import Ledger
-from coordinator.state import CoordinatorState, TaskRec, TaskState
+import pytest
+
+from coordinator import errors
+from coordinator.ledger import Ledger, LedgerError
+from coordinator.records import TaskRec, TaskState
+from coordinator.state import CoordinatorState
 from shared.model import Task
+from tests.coordinator.helpers import agent_rows, register, submit
 
 
 def test_round_trip_through_a_file(tmp_path):
@@ -28,8 +33,6 @@ def test_round_trip_through_a_file(tmp_path):
 
 
 def test_state_changes_reach_the_ledger_and_reload_into_a_new_state():
-    from tests.coordinator.helpers import agent_rows, register, submit
-
     led = Ledger(":memory:")
     st = CoordinatorState(None, speed_factor=1.0, initial_delay=0.0)
     reg = register("A")
@@ -45,3 +48,11 @@ def test_state_changes_reach_the_ledger_and_reload_into_a_new_state():
     fresh.restore(led.load_tasks())
     assert fresh.tasks["t1"].state == TaskState.ACCEPTED  # planned -> open again after a restart
     assert fresh.wants_round()
+
+
+def test_a_file_that_is_not_a_ledger_is_a_ledger_error(tmp_path):
+    path = tmp_path / "not.sqlite"
+    path.write_bytes(b"not a database, just bytes " * 100)
+    assert LedgerError is errors.LedgerError  # the service imports it from coordinator.ledger
+    with pytest.raises(LedgerError, match="cannot open the ledger"):
+        Ledger(path)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from coordinator.state import COMMITTED, CoordinatorState, TaskState, Trigger
-from shared.model import Mode
+from coordinator.state import COMMITTED, CoordinatorState, TaskRec, TaskState, Trigger
+from shared.model import Mode, Task
 from shared.msgs_fleet import AgentReport, Availability, chain_from_links
 from shared.plan import RejectCode
 from tests.coordinator.helpers import agent_rows, register, submit
@@ -369,9 +369,6 @@ def test_utilisation_counts_a_robot_from_its_first_start_to_its_last_unloading_e
 
 
 def test_restore_reopens_planned_and_reconciles_absent_robots():
-    from coordinator.state import TaskRec
-    from shared.model import Task
-
     def rec(tid, state, robot=None):
         return TaskRec(Task(tid, (0, 0), (1, 0), 50.0), state, robot)
 
