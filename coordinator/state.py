@@ -17,10 +17,11 @@ with their robot, whose availability becomes (D_k, tD_k + tu_k). A submission is
 verified plan includes it: `submit()` validates and queues it for the next round, whose result carries
 the SubmitReply. A plan never drops an accepted task to admit a new one.
 
-CoordinatorState is a facade over four pieces that share one Outbox (events, triggers) and one Settings:
+CoordinatorState is a facade over three pieces that share one Outbox (events, triggers) and one Settings:
 the Registry (coordinator/registry.py: robots, liveness, utilisation), the TaskBook
 (coordinator/taskbook.py: tasks, submissions, reports), and the Rounds (coordinator/rounds.py: planning
-rounds, rows to Problem in coordinator/assembly.py), which read the other two. The facade owns the map and glues what spans pieces (a lost robot).
+rounds; rows to Problem in coordinator/assembly.py), which read the other two. The facade owns the map
+and glues what spans pieces (a lost robot).
 """
 
 from __future__ import annotations
