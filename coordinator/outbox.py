@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from coordinator.records import Trigger
-from shared.msgs_fleet import FleetEvent
+from shared.msgs_fleet import EventKind, FleetEvent
 
 __all__ = ["Outbox"]
 
@@ -22,7 +22,7 @@ class Outbox:
         self.counts: dict[str, int] = {}
         self.triggers: set[Trigger] = set()
 
-    def event(self, t: float, kind: str, robot: str | None = None, task: str | None = None, detail: str = "",
+    def event(self, t: float, kind: EventKind, robot: str | None = None, task: str | None = None, detail: str = "",
               **data: Any) -> FleetEvent:
         """Record a FleetEvent at world time `t`."""
         ev = FleetEvent(t, kind, robot, task, detail, data)

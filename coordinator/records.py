@@ -13,8 +13,19 @@ from enum import Enum
 from typing import Any, cast
 
 from shared.model import Mode, Point, Robot, RobotClass, Task
-from shared.msgs_fleet import Assignment, Availability, CostRows, PlanRequest, Register, SubmitReply
+from shared.msgs_fleet import (
+    Assignment,
+    Availability,
+    CostRows,
+    PlanRequest,
+    ReplyCode,
+    RobotStatus,
+    SubmitReply,
+    TaskStatus,
+    UtilisationStatus,
+)
 from shared.plan import Plan
+from shared.spec import RobotSpec
 
 __all__ = ["COMMITTED", "OPEN", "TERMINAL", "Pending", "RobotRec", "Round", "RoundResult", "Settings", "TaskRec",
            "TaskState", "Trigger", "Utilisation", "as_point"]
@@ -87,11 +98,11 @@ class TaskRec:
     accepted_at: float = 0.0
     plan_id: int = 0
 
-    def status(self) -> dict[str, Any]:
-        return {"state": self.state.value, "robot": self.robot, "delivery_time": self.task.delivery_time,
-                "pickup": list(self.task.pickup), "delivery": list(self.task.delivery),
-                "skills": sorted(self.task.skills), "planned": dict(self.planned), "actual": self.actual,
-                "reason": self.reason, "code": self.code, "plan_id": self.plan_id}
+    def status(self) -> TaskStatus:
+        """The record as the status query reports it."""
+        return TaskStatus(self.state.value, self.robot, self.task.delivery_time, self.task.pickup,
+                          self.task.delivery, sorted(self.task.skills), dict(self.planned), self.actual,
+                          self.reason, ReplyCode(self.code), self.plan_id)
 
 
 @dataclass(slots=True)
@@ -99,7 +110,7 @@ class RobotRec:
     """What the coordinator knows of one robot. Times are world seconds."""
 
     id: str
-    spec: Register | None = None  # None until the agent registers (e.g. known from the ledger only)
+    spec: RobotSpec | None = None  # None until the agent registers (e.g. known from the ledger only)
     mode: Mode = Mode.REST
     live: bool = False
     pose: Point = (0.0, 0.0)
@@ -125,7 +136,7 @@ class RobotRec:
     def robot_class(self) -> RobotClass:
         s = self.spec
         assert s is not None, f"robot {self.id} has not registered"
-        return RobotClass(s.speed, s.radius, tuple(sorted(s.skills)))
+        return s.robot_class
 
     def let_go(self, tid: str) -> None:
         """Forget task `tid` (it ended or went elsewhere): not committed, not on board, out of the chain."""
@@ -141,13 +152,12 @@ class RobotRec:
         self.chain = []
         self.reported = None
 
-    def status(self) -> dict[str, Any]:
+    def status(self, now: float) -> RobotStatus:
+        """The robot as the status query reports it at world time `now`."""
         s = self.spec
-        return {"mode": self.mode.value, "live": self.live, "pose": list(self.pose),
-                "current": self.committed, "loaded": self.loaded, "chain": list(self.chain),
-                "last_seen": self.last_seen, "last_report": self.last_report,
-                "speed": s.speed if s else None, "radius": s.radius if s else None,
-                "skills": sorted(s.skills) if s else [], "failed_reason": self.failed_reason}
+        return RobotStatus(self.mode, self.live, self.pose, self.committed, self.loaded, list(self.chain),
+                           self.last_seen, self.last_report, s.speed if s else None, s.radius if s else None,
+                           list(s.skills) if s else [], self.failed_reason, self.active_at(now))
 
 
 @dataclass(slots=True)
@@ -223,13 +233,13 @@ class Utilisation:
             self._t = t
         self._active = active
 
-    def summary(self, now: float) -> dict[str, Any]:
+    def summary(self, now: float) -> UtilisationStatus:
+        """Totals up to world time `now` (RUF(n) as fractions of the time with n robots active)."""
         self.mark(now, self._active)
         total = sum(self.by_n.values())
         mean = sum(n * s for n, s in self.by_n.items()) / total if total > 0 else float(len(self._active))
-        return {"since": self.since, "seconds": total, "active_now": len(self._active),
-                "seconds_by_active": {str(n): round(s, 3) for n, s in sorted(self.by_n.items())},
-                "fraction_by_active": {str(n): round(s / total, 4) for n, s in sorted(self.by_n.items())}
-                if total > 0 else {},
-                "robot_active_seconds": {r: round(s, 3) for r, s in sorted(self.by_robot.items())},
-                "mean_active": round(mean, 4)}
+        return UtilisationStatus(
+            self.since, total, len(self._active),
+            {str(n): round(s, 3) for n, s in sorted(self.by_n.items())},
+            {str(n): round(s / total, 4) for n, s in sorted(self.by_n.items())} if total > 0 else {},
+            {r: round(s, 3) for r, s in sorted(self.by_robot.items())}, round(mean, 4))

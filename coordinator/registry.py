@@ -12,8 +12,8 @@ from itertools import pairwise
 
 from coordinator.outbox import Outbox
 from coordinator.records import RobotRec, Trigger, Utilisation, as_point
-from shared.model import Mode, Robot, Task, ValidationError
-from shared.msgs_fleet import Availability, Register
+from shared.model import Mode, Task
+from shared.msgs_fleet import Availability, EventKind, Register
 
 __all__ = ["Registry"]
 
@@ -66,7 +66,7 @@ class Registry:
     def _joined(self, r: RobotRec, was: bool, now: float, rejoin: bool) -> None:
         if r.candidate and not was:
             detail = "restarted agent rejoins as rest" if rejoin else f"mode {r.mode.value}"
-            self.out.event(now, "robot_joined", r.id, detail=detail)
+            self.out.event(now, EventKind.ROBOT_JOINED, r.id, detail=detail)
             self.out.trigger(Trigger.ROBOT_JOINED)
         self.mark_util(now)
 
@@ -75,27 +75,21 @@ class Registry:
         return r is None or r.spec is None
 
     def on_register(self, reg: Register, now: float) -> str | None:
-        """An agent's spec. Returns an error text for an invalid one."""
-        try:
-            Robot.from_dict({"id": reg.robot, "pose": list(reg.pose), "speed": reg.speed, "radius": reg.radius,
-                             "skills": list(reg.skills), "mode": reg.mode})
-        except ValidationError as e:
-            return f"register from {reg.robot!r}: {e}"
-        if reg.mode == Mode.FAILED.value:
-            return f"register from {reg.robot!r}: mode must be active or rest"
-        r = self.ensure(reg.robot)
+        """An agent's spec (validated when the message was built: shared/spec.py). Returns an error text for
+        a register that cannot be taken, or None."""
+        spec = reg.spec
+        r = self.ensure(spec.id)
         was = r.candidate
         first_spec = r.spec is None
-        changed = r.spec is None or (r.spec.speed, r.spec.radius, sorted(r.spec.skills)) != \
-            (reg.speed, reg.radius, sorted(reg.skills))
-        r.spec = reg
+        changed = r.spec is None or r.spec.robot_class != spec.robot_class
+        r.spec = spec
         rejoin = r.mode == Mode.FAILED
         if rejoin:
             r.mode, r.failed_reason = Mode.REST, ""  # a restarted agent rejoins as rest
         elif first_spec:
-            r.mode = Mode(reg.mode)
+            r.mode = spec.mode
         if first_spec and not r.committed:
-            r.pose = as_point(reg.pose)
+            r.pose = spec.pose
         r.last_seen = now
         if was and changed:
             self.out.trigger(Trigger.ROBOT_JOINED)
@@ -117,7 +111,7 @@ class Registry:
             return None
         r.mode = Mode.FAILED
         r.failed_reason = why
-        self.out.event(now, "robot_failed", rid, detail=why)
+        self.out.event(now, EventKind.ROBOT_FAILED, rid, detail=why)
         return r
 
     def absent_holding_work(self) -> list[str]:
@@ -144,11 +138,11 @@ class Registry:
         """
         if committed is not None:
             t = committed
-            return Availability(as_point(t.delivery), max(t.finish_time, t_ref), Mode.ACTIVE.value, t.id)
+            return Availability(as_point(t.delivery), max(t.finish_time, t_ref), Mode.ACTIVE, t.id)
         pose, at = r.pose, t_ref
         if r.reported is not None and r.reported.committed is None:
             pose, at = as_point(r.reported.pose), max(t_ref, r.reported.time)
-        return Availability(pose, at, r.mode.value if r.mode != Mode.FAILED else Mode.REST.value, None)
+        return Availability(pose, at, r.mode if r.mode != Mode.FAILED else Mode.REST, None)
 
     # --- a plan's effect on the robots ---------------------------------------------------------------------
     def take_plan(self, chains: dict[str, list[str]], rest: list[str], planned: Container[str],
@@ -172,7 +166,7 @@ class Registry:
                     nxt[a] = b
             if rr.mode == Mode.REST:
                 rr.mode = Mode.ACTIVE
-                self.out.event(now, "woken", rid, detail=f"plan {plan_id}")
+                self.out.event(now, EventKind.WOKEN, rid, detail=f"plan {plan_id}")
         resting: list[str] = []
         for rid in rest:
             rec = self.robots.get(rid)
@@ -181,6 +175,6 @@ class Registry:
             resting.append(rid)
             if rec.mode == Mode.ACTIVE and not rec.committed:
                 rec.mode = Mode.REST
-                self.out.event(now, "rested", rid, detail=f"plan {plan_id}")
+                self.out.event(now, EventKind.RESTED, rid, detail=f"plan {plan_id}")
         self.mark_util(now)
         return first, nxt, resting

@@ -35,7 +35,7 @@ from coordinator.taskbook import TaskBook
 from shared.costs import Problem, build_problem
 from shared.maps import OccupancyMap
 from shared.model import Mode, Robot, RobotClass, Task
-from shared.msgs_fleet import Assignment, CostRows, PlanRequest, SubmitReply, TaskTable
+from shared.msgs_fleet import Assignment, CostRows, EventKind, PlanRequest, ReplyCode, SubmitReply, TaskTable
 from shared.plan import Plan, RejectCode, Rejection
 from shared.verify import PlanRejected, TaskTimes, Verdict, verify
 
@@ -227,8 +227,9 @@ class Rounds:
             result.error = f"planning failed: {e}"
             self.round = None
             for p in rnd.pending:
-                result.replies.append((p.token, SubmitReply(False, p.task.id, f"internal error: {e}", "internal")))
-            self.out.event(now, "plan", detail=result.error, plan_id=rnd.plan_id, error=True)
+                result.replies.append((p.token, SubmitReply(False, p.task.id, f"internal error: {e}",
+                                                            ReplyCode.INTERNAL)))
+            self.out.event(now, EventKind.PLAN, detail=result.error, plan_id=rnd.plan_id, error=True)
             return result
         result.solve_ms = plan.solve_ms
         stale = self._stale(rnd, plan)
@@ -283,7 +284,7 @@ class Rounds:
         n_rej = len([r for r in plan.rejected if r.task not in deferred])
         more = f", {len(deferred)} deferred to the next round" if deferred else ""
         msgs = TaskTable.of([t for t in rnd.tasks if t.id in named])
-        self.out.event(now, "plan", detail=f"plan {rnd.plan_id}: {len(rnd.tasks)} open task(s), "
+        self.out.event(now, EventKind.PLAN, detail=f"plan {rnd.plan_id}: {len(rnd.tasks)} open task(s), "
                        f"{plan.robots_used} robot(s), {n_rej} rejected{more}, missing {missing or 'none'}",
                        plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing, deferred=deferred,
                        solve_ms=round(plan.solve_ms, 3), rows_ms=round(result.rows_ms, 3))
@@ -354,5 +355,5 @@ class Rounds:
         else:
             self.book.change(rec, TaskState.FAILED, robot=None, planned={}, code=r.code.value if r else "infeasible",
                              reason=f"no longer feasible: {reason}")
-            self.out.event(now, "task_failed", None, t.id, rec.reason)
+            self.out.event(now, EventKind.TASK_FAILED, None, t.id, rec.reason)
         return False

@@ -23,6 +23,7 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -42,13 +43,13 @@ from shared.keys import DEFAULT_NS, Keys, robot_from_key
 from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import (
     AgentReport,
+    ClockStatus,
     CostRows,
     EventKind,
     Hello,
     Register,
     ReplyCode,
     StatusQuery,
-    StatusReply,
     SubmitReply,
     SubmitTask,
 )
@@ -79,7 +80,7 @@ class Config:
     overdue_grace: float = 10.0
 
 
-def parse_args(argv) -> Config:
+def parse_args(argv: list[str]) -> Config:
     ap = argparse.ArgumentParser(prog="jitfleet coordinator",
                                  description="Run the fleet coordinator: accepts tasks, keeps them in an SQLite "
                                              "ledger, collects cost rows from the agents, plans, publishes "
@@ -158,41 +159,43 @@ class Query:
 # --- the service --------------------------------------------------------------------------------
 
 class Service:
-    def __init__(self, cfg: Config, session, state: CoordinatorState, ledger: Ledger, clock) -> None:
+    def __init__(self, cfg: Config, session: zenoh.Session, state: CoordinatorState, ledger: Ledger,
+                 clock: WorldClock | WallClock) -> None:
         self.cfg = cfg
         self.s = session
         self.st = state
         self.ledger = ledger
         self.clock = clock
         self.keys = Keys(cfg.ns)
-        self.inbox: queue.Queue = queue.Queue()
+        self.inbox: queue.Queue[Alive | Sample | Query] = queue.Queue()
         self.started_wall = time.monotonic()
         self.reconciled = False
         self._hello_wall = 0.0
         self._overdue_wall = 0.0
-        self._decl: list = []
-        self._warm_q: queue.SimpleQueue = queue.SimpleQueue()
-        self._warmed: set = set()
+        self._decl: list[Any] = []
+        self._warm_q: queue.SimpleQueue[tuple[OccupancyMap, float] | None] = queue.SimpleQueue()
+        self._warmed: set[tuple[int, int, float]] = set()
         self._warmer = threading.Thread(target=self._warm, name="warm-fields", daemon=True)
         self._warmer.start()
 
     # callbacks (Zenoh threads): enqueue only
-    def _on_alive(self, sample) -> None:
+    def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
             rid = robot_from_key(str(sample.key_expr))
         except ValueError:
             return
         self.inbox.put(Alive(rid, sample.kind == zenoh.SampleKind.PUT))
 
-    def _sub(self, topic: Topic):
+    def _sub(self, topic: Topic) -> Callable[[zenoh.Sample], None]:
         return lambda sample: self.inbox.put(Sample(topic, str(sample.key_expr), sample.payload.to_bytes()))
 
-    def _clock(self, sample) -> None:
+    def _clock(self, sample: zenoh.Sample) -> None:
         try:
             m = decode(sample.payload.to_bytes(), ClockMsg)
         except WireError:
             return  # counted nowhere: the clock is a state topic, the next sample will do
-        self.clock.update(m.t, m.speed)
+        if isinstance(self.clock, WorldClock):  # subscribed only with a world
+            self.clock.update(m.t, m.speed)
 
     def declare(self) -> None:
         k, s = self.keys, self.s
@@ -247,7 +250,7 @@ class Service:
 
     # the loop
     def now(self) -> float:
-        return self.clock.now()
+        return float(self.clock.now())
 
     def hello(self) -> None:
         self._hello_wall = time.monotonic()
@@ -275,7 +278,7 @@ class Service:
                     item = None
             self.tick()
 
-    def handle(self, item) -> None:
+    def handle(self, item: Alive | Sample | Query) -> None:
         try:
             if isinstance(item, Alive):
                 self.st.on_alive(item.robot, item.alive, self.now())
@@ -309,7 +312,7 @@ class Service:
             self.want_fields()
             return
         try:
-            msg = decode(item.data, *types[item.topic])
+            msg: Register | AgentReport | CostRows = decode(item.data, *types[item.topic])
             rid = robot_from_key(item.key)
         except (WireError, ValueError) as e:
             self.bad(f"on {item.key}: {e}")
@@ -327,7 +330,7 @@ class Service:
         if err:
             self.bad(err, rid)
 
-    def reply(self, q: Query, msg=None, error: str | None = None) -> None:
+    def reply(self, q: Query, msg: Any = None, error: str | None = None) -> None:
         try:
             if error is not None:
                 q.query.reply_err(error_payload(error))
@@ -366,11 +369,10 @@ class Service:
                 self.bad(f"status: {e}")
                 self.reply(q, error=f"malformed status query: {e}")
                 return
-        d = self.st.status(self.now())
-        d["last_plan"]["clock"] = {"source": "world" if self.cfg.world else "wall", "synced": self.clock.synced(),
-                                   "speed": self.clock.speed}
-        d["last_plan"]["ledger"] = self.ledger.path
-        self.reply(q, StatusReply(d["t"], d["robots"], d["tasks"], d["last_plan"], d["events"], d["utilisation"]))
+        st = self.st.status(self.now())
+        st.last_plan.clock = ClockStatus("world" if self.cfg.world else "wall", self.clock.synced(), self.clock.speed)
+        st.last_plan.ledger = self.ledger.path
+        self.reply(q, st)
 
     def tick(self) -> None:
         st, wall = self.st, time.monotonic()
@@ -389,10 +391,11 @@ class Service:
             st.check_overdue(self.now())
         if st.wants_round() and self.clock.synced():
             rnd = st.begin_round(self.now(), wall, self.clock.speed)
-            self.hold_world(True)
-            self.pub_request.put(encode(rnd.request))
-            log.info("plan %d requested: %d open task(s), %d candidate robot(s), t_ref %.2f (now %.2f)",
-                     rnd.plan_id, len(rnd.tasks), len(rnd.robots), rnd.request.t_ref, self.now())
+            if rnd is not None:
+                self.hold_world(True)
+                self.pub_request.put(encode(rnd.request))
+                log.info("plan %d requested: %d open task(s), %d candidate robot(s), t_ref %.2f (now %.2f)",
+                         rnd.plan_id, len(rnd.tasks), len(rnd.robots), rnd.request.t_ref, self.now())
         self.flush()
 
     def publish(self, res: RoundResult, t0: float) -> None:
@@ -438,7 +441,7 @@ class Service:
 
     def tell_world(self, rid: str) -> None:
         """Ask the world to keep the failed robot's body as an obstacle; no world, no answer: fine."""
-        def on_reply(r) -> None:
+        def on_reply(r: zenoh.Reply) -> None:
             try:
                 if r.ok is not None:
                     m = decode(r.ok.payload.to_bytes(), ControlReply)
@@ -461,7 +464,8 @@ class Service:
             self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", ReplyCode.SHUTDOWN))
         if self.st.round is not None:
             for p in self.st.round.pending:
-                self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down", ReplyCode.SHUTDOWN))
+                self.reply(p.token, SubmitReply(False, p.task.id, "the coordinator is shutting down",
+                                                ReplyCode.SHUTDOWN))
         while True:
             try:
                 item = self.inbox.get_nowait()
@@ -496,7 +500,7 @@ def run(cfg: Config) -> int:
         print(f"jitfleet coordinator: {e}", file=sys.stderr)
         return 2
     # Plan ids only grow, across restarts too (agents ignore older ones): above the ledger's and the clock's.
-    first_id = max(int(ledger.get_meta("last_plan_id", "0")) + 1, int(time.time() * 1000))
+    first_id = max(int(ledger.get_meta("last_plan_id", "0") or 0) + 1, int(time.time() * 1000))
     state = CoordinatorState(omap, method=cfg.method, speed_factor=cfg.speed_factor, row_deadline=cfg.row_deadline,
                              tolerance=cfg.tolerance, first_plan_id=first_id, submit_timeout=cfg.submit_timeout,
                              overdue_grace=cfg.overdue_grace)

@@ -49,9 +49,22 @@ from coordinator.registry import Registry
 from coordinator.rounds import Rounds
 from coordinator.taskbook import TaskBook
 from shared.costs import Problem
+from shared.errors import ValidationError
 from shared.maps import OccupancyMap, Rect
-from shared.model import RobotClass, ValidationError
-from shared.msgs_fleet import AgentReport, Availability, CostRows, FleetEvent, Register, SubmitReply, SubmitTask
+from shared.model import RobotClass
+from shared.msgs_fleet import (
+    AgentReport,
+    Availability,
+    CostRows,
+    EventKind,
+    FleetEvent,
+    PlanStatus,
+    Register,
+    StatusReply,
+    SubmitReply,
+    SubmitTask,
+    UtilisationStatus,
+)
 
 __all__ = ["COMMITTED", "DEFAULT_SPEED_FACTOR", "OPEN", "TERMINAL", "CoordinatorState", "RobotRec", "Round",
            "RoundResult", "TaskRec", "TaskState", "Trigger"]
@@ -125,7 +138,7 @@ class CoordinatorState:
         self.rounds = Rounds(self.cfg, self.registry, self.book, self.out, first_plan_id, initial_delay)
 
     # --- outputs -----------------------------------------------------------------------------
-    def event(self, t: float, kind: str, robot: str | None = None, task: str | None = None, detail: str = "",
+    def event(self, t: float, kind: EventKind, robot: str | None = None, task: str | None = None, detail: str = "",
               **data: Any) -> FleetEvent:
         """Record a FleetEvent at world time `t` (published with the next drain)."""
         return self.out.event(t, kind, robot, task, detail, **data)
@@ -202,7 +215,8 @@ class CoordinatorState:
                 return f"map change {version}: {e}"
             self.map = self._base_map.with_closures(rects, version)
         self.map_version = version
-        self.out.event(now, "map_changed", detail=f"version {version}, {len(closures)} closure(s)", version=version)
+        self.out.event(now, EventKind.MAP_CHANGED, detail=f"version {version}, {len(closures)} closure(s)",
+                       version=version)
         self.out.trigger(Trigger.MAP_CHANGE)
         return None
 
@@ -253,23 +267,17 @@ class CoordinatorState:
         return self.rounds.finish_round(now, wall, self.map)
 
     # --- status ------------------------------------------------------------------------------------
-    def status(self, now: float) -> dict[str, Any]:
+    def status(self, now: float) -> StatusReply:
         """Everything the status query answers: robots, tasks, the last plan, event counts, utilisation."""
         counts: dict[str, int] = {}
         for rec in self.tasks.values():
             counts[rec.state.value] = counts.get(rec.state.value, 0) + 1
-        robots = {}
-        for rid, r in sorted(self.robots.items()):
-            robots[rid] = r.status()
-            robots[rid]["working"] = r.active_at(now)  # counted active in the utilisation (RUF) now
-        return {"t": now, "robots": robots,
-                "tasks": {tid: rec.status() for tid, rec in self.tasks.items()},
-                "last_plan": dict(self.last_plan, discarded_rounds=self.discarded_rounds,
-                                  stale_rows=self.stale_rows, pending=len(self.pending),
-                                  in_flight=self.round.plan_id if self.round else None),
-                "events": dict(sorted(self.event_counts.items())),
-                "utilisation": self._utilisation(now), "task_counts": counts}
+        robots = {rid: r.status(now) for rid, r in sorted(self.robots.items())}
+        plan = PlanStatus(**self.last_plan, discarded_rounds=self.discarded_rounds, stale_rows=self.stale_rows,
+                          pending=len(self.pending), in_flight=self.round.plan_id if self.round else None)
+        return StatusReply(now, robots, {tid: rec.status() for tid, rec in self.tasks.items()}, plan,
+                           dict(sorted(self.event_counts.items())), self._utilisation(now), counts)
 
-    def _utilisation(self, now: float) -> dict[str, Any]:
+    def _utilisation(self, now: float) -> UtilisationStatus:
         self.registry.mark_util(now)
         return self.registry.util.summary(now)

@@ -23,9 +23,10 @@ from coordinator.records import (
     as_point,
 )
 from coordinator.registry import Registry
+from shared.errors import ValidationError
 from shared.maps import OccupancyMap
-from shared.model import Mode, Task, ValidationError
-from shared.msgs_fleet import AgentReport, Availability, SubmitReply, SubmitTask
+from shared.model import Mode, Task
+from shared.msgs_fleet import AgentReport, Availability, EventKind, ReplyCode, SubmitReply, SubmitTask
 from shared.plan import RejectCode, Rejection
 
 __all__ = ["TaskBook"]
@@ -62,8 +63,8 @@ class TaskBook:
         rec = self.tasks[task.id] = TaskRec(task, TaskState.PLANNED, robot, planned, accepted_at=now,
                                             plan_id=plan_id)
         self.dirty.add(task.id)
-        self.out.event(now, "task_accepted", robot, task.id, f"planned for {robot}, deliver at {task.delivery_time:g}",
-                       planned=planned)
+        self.out.event(now, EventKind.TASK_ACCEPTED, robot, task.id,
+                       f"planned for {robot}, deliver at {task.delivery_time:g}", planned=planned)
         return rec
 
     def reject(self, task: Task, rej: Rejection, now: float, code: str | None = None) -> None:
@@ -72,13 +73,13 @@ class TaskBook:
         self.tasks[task.id] = TaskRec(task, TaskState.REJECTED, rej.robot, reason=rej.reason, code=code,
                                       accepted_at=now)
         self.dirty.add(task.id)
-        self.out.event(now, "task_rejected", rej.robot, task.id, rej.reason, code=code)
+        self.out.event(now, EventKind.TASK_REJECTED, rej.robot, task.id, rej.reason, code=code)
 
     def reply_for(self, rec: TaskRec) -> SubmitReply:
         """The submitter's answer for a decided task."""
         if rec.state == TaskState.REJECTED:
-            return SubmitReply(False, rec.task.id, rec.reason, rec.code)
-        return SubmitReply(True, rec.task.id, rec.reason, rec.code, rec.robot, dict(rec.planned))
+            return SubmitReply(False, rec.task.id, rec.reason, ReplyCode(rec.code))
+        return SubmitReply(True, rec.task.id, rec.reason, ReplyCode(rec.code), rec.robot, dict(rec.planned))
 
     def open_tasks(self) -> list[Task]:
         """Accepted or planned tasks that no robot has started, in acceptance order."""
@@ -122,10 +123,10 @@ class TaskBook:
             if rec.state == TaskState.PICKED or rec.task.id == r.loaded:
                 reason = f"robot {rid} failed with the item on board"
                 self.change(rec, TaskState.FAILED, reason=reason, code="robot_failed")
-                self.out.event(now, "task_failed", rid, rec.task.id, reason)
+                self.out.event(now, EventKind.TASK_FAILED, rid, rec.task.id, reason)
             elif rec.state in OPEN or rec.state == TaskState.STARTED:
                 self.change(rec, TaskState.ACCEPTED, robot=None, planned={})
-                self.out.event(now, "task_reopened", rid, rec.task.id, f"robot {rid} failed before loading it")
+                self.out.event(now, EventKind.TASK_REOPENED, rid, rec.task.id, f"robot {rid} failed before loading it")
 
     # --- intake ------------------------------------------------------------------------------------------
     def new_task_id(self) -> str:
@@ -146,13 +147,13 @@ class TaskBook:
                                    "delivery_time": t_abs, "load_time": msg.load_time,
                                    "unload_time": msg.unload_time, "skills": list(msg.skills)}, now=now)
         except ValidationError as e:
-            return SubmitReply(False, tid, str(e), "invalid")
+            return SubmitReply(False, tid, str(e), ReplyCode.INVALID)
         old = self.tasks.get(tid)
         if old is not None or any(p.task.id == tid for p in self.pending):
             if old is not None and old.task == task and old.state not in (TaskState.REJECTED,):
                 return self.reply_for(old)  # an identical retry: the same answer again
             state = old.state.value if old is not None else "pending"
-            return SubmitReply(False, tid, f"task id {tid!r} already exists (state {state})", "duplicate_id")
+            return SubmitReply(False, tid, f"task id {tid!r} already exists (state {state})", ReplyCode.DUPLICATE_ID)
         if omap is not None:
             for p, what in ((task.pickup, "pick-up"), (task.delivery, "delivery")):
                 try:
@@ -170,7 +171,7 @@ class TaskBook:
         for p in self.pending:
             if wall - p.wall > self.cfg.submit_timeout:
                 out.append((p.token, SubmitReply(False, p.task.id, "the coordinator could not plan it within "
-                                                 f"{self.cfg.submit_timeout:g} s; try again", "busy")))
+                                                 f"{self.cfg.submit_timeout:g} s; try again", ReplyCode.BUSY)))
             else:
                 keep.append(p)
         self.pending = keep
@@ -217,7 +218,7 @@ class TaskBook:
             err = self._commit(r, rec, TaskState.PICKED, now)
             if err is None:
                 r.loaded = rec.task.id
-                self.out.event(now, "picked", r.id, rec.task.id)
+                self.out.event(now, EventKind.PICKED, r.id, rec.task.id)
             return err
         if rep.kind == "delivered":
             assert rec is not None
@@ -229,14 +230,14 @@ class TaskBook:
                 return f"{r.id} reported {rec.task.id} failed, already {rec.state.value}"
             reason = rep.detail or f"{r.id} reported the task failed"
             self.change(rec, TaskState.FAILED, robot=r.id, reason=reason, code="agent_failed")
-            self.out.event(now, "task_failed", r.id, rec.task.id, reason)
+            self.out.event(now, EventKind.TASK_FAILED, r.id, rec.task.id, reason)
             r.let_go(rec.task.id)
             self.out.trigger(Trigger.CONFLICT)
             return None
         if rep.kind == "released":
             # The agent gave up a task it had started because the plan holds it committed to another
             # robot (both started it in a race; the other claim came first). Nothing changes here.
-            self.out.event(now, "released", r.id, rep.task, rep.detail)
+            self.out.event(now, EventKind.RELEASED, r.id, rep.task, rep.detail)
             if r.refused == rep.task:
                 r.refused = None
             return None
@@ -254,12 +255,12 @@ class TaskBook:
         late = off > self.cfg.tolerance
         self.change(rec, TaskState.LATE if late else TaskState.DELIVERED, robot=r.id, actual=t,
                     reason=f"delivered {off:.2f} s late" if late else "")
-        self.out.event(now, "late" if late else "delivered", r.id, rec.task.id,
+        self.out.event(now, EventKind.LATE if late else EventKind.DELIVERED, r.id, rec.task.id,
                        f"at {t:.2f} s ({off:+.2f} s vs {rec.task.delivery_time:g})", offset=round(off, 3))
         r.let_go(rec.task.id)
         r.busy_until = max(r.busy_until, t + rec.task.unload_time)
         r.reported = Availability(as_point(rec.task.delivery), max(t, rec.task.delivery_time) +
-                                  rec.task.unload_time, r.mode.value)
+                                  rec.task.unload_time, r.mode)
         if abs(off) > self.cfg.tolerance:
             self.out.trigger(Trigger.DELIVERY_OFF_PLAN)
         return None
@@ -268,7 +269,8 @@ class TaskBook:
         """conflict / state / idle / resting: what the agent holds, which may contradict the book."""
         claimed = rep.availability.committed if rep.availability is not None else None
         if rep.kind == "conflict":
-            self.out.event(now, "conflict", r.id, claimed or rep.task, rep.detail or "agent contradicts the plan")
+            self.out.event(now, EventKind.CONFLICT, r.id, claimed or rep.task,
+                           rep.detail or "agent contradicts the plan")
             self.out.trigger(Trigger.CONFLICT)
         if claimed and claimed != r.committed:
             crec = self.tasks.get(claimed)
@@ -286,11 +288,12 @@ class TaskBook:
         if rep.kind in ("idle", "resting") and r.committed:
             old = self.tasks.get(r.committed)
             if old is not None and old.state in COMMITTED:
-                self.out.event(now, "conflict", r.id, old.task.id, f"{r.id} is {rep.kind} but held {old.task.id}")
+                self.out.event(now, EventKind.CONFLICT, r.id, old.task.id,
+                               f"{r.id} is {rep.kind} but held {old.task.id}")
                 if old.state == TaskState.PICKED:
                     self.change(old, TaskState.FAILED, reason=f"{r.id} went {rep.kind} with the item on board",
                                 code="agent_failed")
-                    self.out.event(now, "task_failed", r.id, old.task.id, old.reason)
+                    self.out.event(now, EventKind.TASK_FAILED, r.id, old.task.id, old.reason)
                 else:
                     self.change(old, TaskState.ACCEPTED, robot=None, planned={})
                 r.committed = r.loaded = None
@@ -305,7 +308,8 @@ class TaskBook:
         if rec.state in TERMINAL:
             return f"{r.id} reported {state.value} for {rec.task.id}, already {rec.state.value}"
         if rec.state in COMMITTED and rec.robot != r.id:
-            self.out.event(now, "conflict", r.id, rec.task.id, f"{rec.task.id} is already committed to {rec.robot}")
+            self.out.event(now, EventKind.CONFLICT, r.id, rec.task.id,
+                           f"{rec.task.id} is already committed to {rec.robot}")
             return f"{r.id} reported {state.value} for {rec.task.id}, committed to {rec.robot}"
         if rec.robot is not None and rec.robot != r.id:  # planned for another robot: the agent is the truth
             other = self.registry.robots.get(rec.robot)
@@ -343,7 +347,7 @@ class TaskBook:
             where = f" (robot {rid}, {rec.state.value})" if rid else f" ({rec.state.value})"
             reason = f"no delivery report by {due:.1f} s (delivery time {rec.task.delivery_time:g} s){where}"
             self.change(rec, TaskState.FAILED, reason=reason, code="overdue")
-            self.out.event(now, "task_failed", rid, rec.task.id, reason)
+            self.out.event(now, EventKind.TASK_FAILED, rid, rec.task.id, reason)
             r = self.registry.robots.get(rid) if rid else None
             if r is not None:
                 r.let_go(rec.task.id)

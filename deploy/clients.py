@@ -15,6 +15,7 @@ import math
 import queue
 import sys
 import time
+from typing import Any
 
 import zenoh
 
@@ -160,9 +161,9 @@ def fetch_status(args) -> StatusReply | ErrorReply:
         s.close()
 
 
-def status_dict(rep: StatusReply) -> dict:
-    return {"t": rep.t, "robots": rep.robots, "tasks": rep.tasks, "last_plan": rep.last_plan,
-            "events": rep.events, "utilisation": rep.utilisation}
+def status_dict(rep: StatusReply) -> dict[str, Any]:
+    """The status as plain data (what `--json` prints and the renderer reads)."""
+    return rep.to_dict()
 
 
 def _table(rows: list[list[str]]) -> list[str]:

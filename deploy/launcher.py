@@ -37,7 +37,7 @@ import math
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from coordinator.state import DEFAULT_SPEED_FACTOR
@@ -48,11 +48,12 @@ from shared.clock import WorldClock
 from shared.errors import ValidationError
 from shared.keys import Keys
 from shared.maps import OccupancyMap, default_map_path
-from shared.msgs_fleet import StatusQuery, StatusReply, SubmitReply, SubmitTask
+from shared.model import Mode
+from shared.msgs_fleet import RobotStatus, StatusQuery, StatusReply, SubmitReply, SubmitTask
 from shared.msgs_world import WorldClock as ClockMsg
 from shared.msgs_world import WorldHold
 from shared.spec import FleetSpec, RobotSpec, SpecError
-from shared.wire import WireError, decode, encode
+from shared.wire import WireError, decode, encode, plain
 
 TOP = {"map", "router", "ns", "world_speed", "speed_factor", "world", "coordinator", "agents", "classes",
        "robots", "tasks", "duration"}
@@ -322,15 +323,13 @@ def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
     return out
 
 
-def robot_line(rid: str, r: dict) -> str:
-    pose = r.get("pose") or [0, 0]
-    chain = r.get("chain") or []
-    cur = r.get("current") or "-"
-    loaded = " loaded" if r.get("loaded") else ""
-    mode = r.get("mode", "?")
-    live = "" if r.get("live", True) else " (down)"
-    extra = f" {r['failed_reason']}" if mode == "failed" and r.get("failed_reason") else ""
-    return (f"{rid:<8} {mode:<7}{live} ({pose[0]:6.2f}, {pose[1]:6.2f})  task {cur}{loaded}"
+def robot_line(rid: str, r: RobotStatus) -> str:
+    """One robot of the live view: mode, pose, current task, what follows."""
+    pose, chain, mode = r.pose, r.chain, r.mode.value
+    loaded = " loaded" if r.loaded else ""
+    live = "" if r.live else " (down)"
+    extra = f" {r.failed_reason}" if r.mode == Mode.FAILED and r.failed_reason else ""
+    return (f"{rid:<8} {mode:<7}{live} ({pose[0]:6.2f}, {pose[1]:6.2f})  task {r.current or '-'}{loaded}"
             f"  next {','.join(chain) if chain else '-'}{extra}")
 
 
@@ -429,13 +428,12 @@ class Launcher:
         if st is None:
             lines = ["(no status from the coordinator)"]
         else:
-            tasks = st.tasks or {}
             by_state: dict[str, int] = {}
-            for rec in tasks.values():
-                s = rec.get("state", "?") if isinstance(rec, dict) else "?"
-                by_state[s] = by_state.get(s, 0) + 1
+            for rec in st.tasks.values():
+                by_state[rec.state] = by_state.get(rec.state, 0) + 1
+            plan = st.last_plan.id if st.last_plan.id is not None else "-"
             head = (f"t={st.t:8.2f}  tasks: " + (", ".join(f"{k} {v}" for k, v in sorted(by_state.items())) or "none")
-                    + f"  plan {st.last_plan.get('plan_id', st.last_plan.get('id', '-'))}")
+                    + f"  plan {plan}")
             lines = [head] + [robot_line(rid, r) for rid, r in sorted(st.robots.items())]
         if self.tty:
             if self._drawn:
@@ -506,9 +504,8 @@ class Launcher:
                 st = self.status()
                 data = None
                 if st is not None:
-
-                    data = asdict(st)
-                    data["submitted"] = [{"t": t, **asdict(r)} for t, r in self.submitted]
+                    data = st.to_dict()
+                    data["submitted"] = [{"t": t, **plain(r)} for t, r in self.submitted]
                     data["processes"] = {c.name: {"pid": c.pid, "alive": c.alive()} for c in self.children}
                 json_status.write_text(json.dumps(data, indent=2, default=str))
                 if data is None:
@@ -522,7 +519,8 @@ class Launcher:
         """Every submitted task is delivered, late, failed or rejected (rejected at submission counts)."""
         ended = {"delivered", "late", "failed", "rejected"}
         for _, rep in self.submitted:
-            if rep.accepted and (st.tasks or {}).get(rep.task, {}).get("state") not in ended:
+            rec = st.tasks.get(rep.task)
+            if rep.accepted and (rec is None or rec.state not in ended):
                 return False
         return True
 

@@ -65,6 +65,7 @@ import tomllib
 import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,7 +75,8 @@ from deploy.report import write_report
 from shared.bus.node import StopFlag
 from shared.generate import poisson_times
 from shared.maps import OccupancyMap, default_map_path
-from shared.msgs_fleet import FleetEvent, SubmitReply, SubmitTask
+from shared.model import Mode
+from shared.msgs_fleet import FleetEvent, StatusReply, SubmitReply, SubmitTask
 from shared.msgs_world import CloseRoad, ControlReply, OpenRoad, StatusRequest, WorldStatus
 from shared.wire import WireError, decode, encode
 
@@ -588,9 +590,9 @@ class Runner:
         states = {}
         for tid in self.submitted:
             rep = self.replies.get(tid)
-            rec = (st.tasks or {}).get(tid) if st is not None else None
+            rec = st.tasks.get(tid) if st is not None else None
             if rec is not None:
-                states[tid] = rec.get("state", "?")
+                states[tid] = rec.state
             elif rep is not None and not rep.get("accepted"):
                 states[tid] = "rejected"
             else:
@@ -599,10 +601,10 @@ class Runner:
 
     def line(self, st, states) -> str:
         n = {k: sum(1 for s in states.values() if s == k) for k in TERMINAL}
-        robots = (st.robots or {}) if st is not None else {}
-        act = sum(1 for r in robots.values() if r.get("mode") == "active")
-        rest = sum(1 for r in robots.values() if r.get("mode") == "rest")
-        fail = sum(1 for r in robots.values() if r.get("mode") == "failed")
+        robots = st.robots if st is not None else {}
+        act = sum(1 for r in robots.values() if r.mode == Mode.ACTIVE)
+        rest = sum(1 for r in robots.values() if r.mode == Mode.REST)
+        fail = sum(1 for r in robots.values() if r.mode == Mode.FAILED)
         t = (st.t if st is not None else self.launcher.clock.now()) - self.t0
         return (f"[{self.scen.name}] t={t:7.1f}s  tasks {len(self.submitted)}/{len(self.scen.tasks)} sent: "
                 f"delivered {n['delivered']} late {n['late']} failed {n['failed']} rejected {n['rejected']}"
@@ -632,7 +634,7 @@ class Runner:
             want = {r.id for r in cfg.robots}
             while not stop.is_set() and time.monotonic() < deadline:
                 st = self.launcher.status(timeout=2.0)
-                if st is not None and want <= {rid for rid, r in st.robots.items() if r.get("live")}:
+                if st is not None and want <= {rid for rid, r in st.robots.items() if r.live}:
                     break
                 stop.wait(0.1)
             else:
@@ -667,9 +669,9 @@ class Runner:
                     st = self.launcher.status(timeout=2.0)
                     if st is not None:
                         self.samples.append({"t": st.t - self.t0, "wall": round(time.monotonic() - wall0, 3),
-                                             "modes": {rid: r.get("mode") for rid, r in st.robots.items()},
-                                             "working": {rid: bool(r.get("working")) for rid, r in st.robots.items()},
-                                             "live": {rid: r.get("live") for rid, r in st.robots.items()}})
+                                             "modes": {rid: r.mode.value for rid, r in st.robots.items()},
+                                             "working": {rid: r.working for rid, r in st.robots.items()},
+                                             "live": {rid: r.live for rid, r in st.robots.items()}})
                     states = self.task_states(st)
                     self.progress.show(self.line(st, states))
                     if not pending and all(s in TERMINAL for s in states.values()) and not todo:
@@ -770,11 +772,8 @@ class _SayTo:
         return False
 
 
-def _status_dict(st) -> dict | None:
-    if st is None:
-        return None
-    return {"t": st.t, "robots": st.robots, "tasks": st.tasks, "last_plan": st.last_plan, "events": st.events,
-            "utilisation": st.utilisation}
+def _status_dict(st: StatusReply | None) -> dict[str, Any] | None:
+    return None if st is None else st.to_dict()
 
 
 def run_scenario(path, out_dir=None, speed=None, out=sys.stdout, stop=None, echo=False, plots=True) -> tuple[int, Path]:

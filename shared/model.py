@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from enum import Enum
-from collections.abc import Iterable
 from typing import Any
 
 from shared.errors import ValidationError
@@ -13,7 +13,7 @@ from shared.errors import ValidationError
 Point = tuple[float, float]
 
 
-class Mode(str, Enum):
+class Mode(str, Enum):  # noqa: UP042 (a StrEnum would change what str() and logs print for a mode)
     ACTIVE = "active"
     REST = "rest"
     FAILED = "failed"

@@ -22,17 +22,17 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import Enum, StrEnum
 from typing import Any
 
 import numpy as np
 
 from shared.model import Mode, Point, Task
 from shared.spec import RobotSpec
-from shared.wire import Floats, message
+from shared.wire import Floats, message, plain
 
 
-class ReportKind(str, Enum):
+class ReportKind(StrEnum):
     """What an agent reports (`AgentReport.kind`)."""
 
     STARTED = "started"  # it set off to a task's pick-up: the task is committed to it
@@ -46,7 +46,7 @@ class ReportKind(str, Enum):
     STATE = "state"  # periodic: pose and availability only
 
 
-class EventKind(str, Enum):
+class EventKind(StrEnum):
     """What the coordinator tells the fleet's observers (`FleetEvent.kind`)."""
 
     TASK_ACCEPTED = "task_accepted"
@@ -67,7 +67,7 @@ class EventKind(str, Enum):
     RELEASED = "released"
 
 
-class ReplyCode(str, Enum):
+class ReplyCode(StrEnum):
     """Why a submission was answered as it was (`SubmitReply.code`), and a task record's outcome code."""
 
     NONE = ""  # accepted, nothing to add
@@ -373,21 +373,122 @@ class SubmitReply:
         self.code = _enum(ReplyCode, self.code, "reply code")
 
 
+@dataclass(slots=True)
+class RobotStatus:
+    """One robot as the coordinator sees it (world seconds, metres)."""
+
+    mode: Mode
+    live: bool  # its liveliness token is present
+    pose: Point  # last reported
+    current: str | None = None  # the committed task
+    loaded: str | None = None  # the task whose item is on board
+    chain: list[str] = field(default_factory=list)  # planned, uncommitted tasks in order
+    last_seen: float | None = None  # fleet time of the last message from its agent
+    last_report: str = ""  # the kind of that message
+    speed: float | None = None  # from its spec; None until it registered
+    radius: float | None = None
+    skills: list[str] = field(default_factory=list)
+    failed_reason: str = ""
+    working: bool = False  # counted active in the utilisation (RUF) now
+
+    def __post_init__(self) -> None:
+        self.mode = _enum(Mode, self.mode, "mode")
+
+
+@dataclass(slots=True)
+class TaskStatus:
+    """One task's record (world seconds, metres)."""
+
+    state: str  # accepted | planned | started | picked | delivered | late | failed | rejected
+    robot: str | None
+    delivery_time: float
+    pickup: Point
+    delivery: Point
+    skills: list[str] = field(default_factory=list)
+    planned: dict[str, float] = field(default_factory=dict)  # arrive_pickup, arrive_delivery, deliver, free
+    actual: float | None = None  # actual delivery time
+    reason: str = ""
+    code: ReplyCode = ReplyCode.NONE
+    plan_id: int = 0
+
+    def __post_init__(self) -> None:
+        self.code = _enum(ReplyCode, self.code, "task code")
+
+
+@dataclass(slots=True)
+class ClockStatus:
+    """Which clock the coordinator runs on."""
+
+    source: str  # world | wall
+    synced: bool  # it has heard the clock
+    speed: float  # world seconds per wall second (0 in lockstep)
+
+
+@dataclass(slots=True)
+class PlanStatus:
+    """The last planning round's figures (all None/empty before the first plan), and the round counters."""
+
+    id: int | None = None
+    t_ref: float | None = None  # the world time it planned for
+    tasks: int = 0  # open tasks in it
+    robots_used: int = 0
+    missing: list[str] = field(default_factory=list)  # agents whose rows missed the deadline
+    solve_ms: float | None = None
+    rows_ms: float | None = None  # wall ms from request to the last rows
+    local_rows: int = 0  # rows the coordinator computed itself
+    rejected: int = 0
+    deferred: list[str] = field(default_factory=list)
+    triggers: list[str] = field(default_factory=list)
+    method: str = ""
+    candidates: int = 0
+    expected_delay_s: float | None = None
+    finish_ms: float | None = None
+    discarded_rounds: int = 0
+    stale_rows: int = 0
+    pending: int = 0  # submissions waiting for a plan
+    in_flight: int | None = None  # the plan id of the round in flight
+    clock: ClockStatus | None = None
+    ledger: str = ""
+
+
+@dataclass(slots=True)
+class UtilisationStatus:
+    """Time spent with n robots active (the paper's RUF(n)) and active time per robot, world seconds."""
+
+    since: float | None = None
+    seconds: float = 0.0
+    active_now: int = 0
+    seconds_by_active: dict[str, float] = field(default_factory=dict)
+    fraction_by_active: dict[str, float] = field(default_factory=dict)
+    robot_active_seconds: dict[str, float] = field(default_factory=dict)
+    mean_active: float = 0.0
+
+
 @message("status_query")
 @dataclass(slots=True)
 class StatusQuery:
+    """Ask the coordinator for its status."""
+
     detail: bool = True
 
 
 @message("status")
 @dataclass(slots=True)
 class StatusReply:
+    """The coordinator's whole view at fleet time `t`; `to_dict()` gives it as plain JSON-ready data."""
+
     t: float
-    robots: dict[str, Any]
-    tasks: dict[str, Any]
-    last_plan: dict[str, Any]
-    events: dict[str, int]
-    utilisation: dict[str, Any]
+    robots: dict[str, RobotStatus]
+    tasks: dict[str, TaskStatus]
+    last_plan: PlanStatus
+    events: dict[str, int]  # count of each event kind so far
+    utilisation: UtilisationStatus
+    task_counts: dict[str, int] = field(default_factory=dict)  # tasks per state
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (enums as their values, points as lists), the shape `jitfleet status --json` prints."""
+        out: dict[str, Any] = plain(self)
+        return out
 
 
 @message("event")

@@ -84,7 +84,8 @@ def _unpack(v: Any, where: str) -> npt.NDArray[np.float64]:
         raise WireError(f"{where}: dtype {dt!r} is not one of {', '.join(PackedFloats.DTYPES)}")
     if (not isinstance(shape, list) or len(shape) > PackedFloats.MAX_DIMS
             or not all(type(n) is int and n >= 0 for n in shape)):
-        raise WireError(f"{where}: shape must be a list of at most {PackedFloats.MAX_DIMS} non-negative ints, got {shape!r}")
+        raise WireError(f"{where}: shape must be a list of at most {PackedFloats.MAX_DIMS} non-negative ints, "
+                        f"got {shape!r}")
     if not isinstance(data, bytes):
         raise WireError(f"{where}: data must be bytes, got {type(data).__name__}")
     dtype = PackedFloats.DTYPES[dt]
@@ -97,17 +98,18 @@ def _unpack(v: Any, where: str) -> npt.NDArray[np.float64]:
     return out  # a writable native copy
 
 
-def _plain(v: Any) -> Any:
+def plain(v: Any) -> Any:
+    """A message (or any value in one) as plain msgpack/JSON-ready data: enums as values, arrays packed."""
     if isinstance(v, np.ndarray):
         return pack(v)
     if dataclasses.is_dataclass(v) and not isinstance(v, type):
-        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
     if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
+        return [plain(x) for x in v]
     if isinstance(v, (set, frozenset)):
-        return sorted(_plain(x) for x in v)
+        return sorted(plain(x) for x in v)
     if isinstance(v, dict):
-        return {k: _plain(x) for k, x in v.items()}
+        return {k: plain(x) for k, x in v.items()}
     if hasattr(v, "value") and hasattr(type(v), "__members__"):  # Enum
         return v.value
     return v
@@ -118,7 +120,7 @@ def encode(msg: Any) -> bytes:
     kind = getattr(type(msg), "KIND", None)
     if kind is None:
         raise TypeError(f"{type(msg).__name__} is not a registered wire message")
-    body = {f.name: _plain(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
+    body = {f.name: plain(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
     out: bytes = msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, "body": body}, use_bin_type=True)
     return out
 
@@ -126,7 +128,7 @@ def encode(msg: Any) -> bytes:
 _PRIMS = {int: (int,), float: (int, float), str: (str,), bool: (bool,), bytes: (bytes,)}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _checker(tp: Any) -> Checker:
     """A validating converter for one annotation, built once per type (decoding is on hot paths)."""
     origin = typing.get_origin(tp)
@@ -223,7 +225,7 @@ def _checker(tp: Any) -> Checker:
     return lambda v, where: v
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _fields(cls: type) -> tuple[tuple[str, Checker, bool], ...]:
     hints = typing.get_type_hints(cls, include_extras=True)
     return tuple((f.name, _checker(hints.get(f.name, Any)),

@@ -168,7 +168,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
         for a in agents:
             a.wait_ready(60)
         ok = bus.wait(lambda: (st := bus.status()) is not None and
-                      sum(1 for r in st.robots.values() if r.get("live")) == n_agents, 30)
+                      sum(1 for r in st.robots.values() if r.live) == n_agents, 30)
         if not ok:
             raise RuntimeError("agents did not all register")
         t0 = time.time()

@@ -201,7 +201,8 @@ def test_reports_from_unknown_robots_and_for_unknown_tasks_are_errors():
     st = make(A)
     assert "unknown robot" in st.on_report(AgentReport("Z", "idle", 0.0, (0, 0)), 0.0)
     assert "unknown task" in st.on_report(AgentReport("A", "picked", 0.0, (0, 0), "nope"), 0.0)
-    assert "unknown report kind" in st.on_report(AgentReport("A", "dance", 0.0, (0, 0)), 0.0)
+    with pytest.raises(ValueError, match="report kind 'dance' is not one of"):  # refused on decode already
+        AgentReport("A", "dance", 0.0, (0, 0))
 
 
 def test_delivery_on_time_late_and_early():
@@ -359,13 +360,13 @@ def test_utilisation_counts_a_robot_from_its_first_start_to_its_last_unloading_e
     assert st.on_report(_rep("A", "delivered", 10.0, "t1", (3, 0)), 10.0) is None
     # A drives to its charger and reports resting much later: still inactive since 12 (10 + unload 2)
     assert st.on_report(_rep("A", "state", 11.0), 11.0) is None
-    assert st.status(11.0)["robots"]["A"]["working"] and not st.status(12.5)["robots"]["A"]["working"]
+    assert st.status(11.0).robots["A"].working and not st.status(12.5).robots["A"].working
     st.on_alive("B", False, 20.0)  # B fails at 20 (t2 on board): inactive from then on
     assert st.on_report(_rep("A", "resting", 25.0), 25.0) is None
-    s = st.status(30.0)["utilisation"]
-    assert s["robot_active_seconds"] == {"A": 10.0, "B": 16.0}
+    s = st.status(30.0).utilisation
+    assert s.robot_active_seconds == {"A": 10.0, "B": 16.0}
     # 0-2: none, 2-4: A, 4-12: A and B, 12-20: B, 20-30: none
-    assert s["seconds_by_active"] == {"0": 12.0, "1": 10.0, "2": 8.0}
+    assert s.seconds_by_active == {"0": 12.0, "1": 10.0, "2": 8.0}
 
 
 def test_restore_reopens_planned_and_reconciles_absent_robots():

@@ -61,7 +61,7 @@ with zenoh.open(client_config(cfg["endpoint"], lease_ms=1000)) as s:
         if a is None:
             continue
         tasks = msg.tasks.tasks()
-        me = Robot(rid, tuple(a.pose), reg.speed, reg.radius, frozenset(reg.skills), Mode(a.mode), a.time)
+        me = reg.spec.robot(tuple(a.pose), a.time, Mode(a.mode))
         fr = first_row(me, tasks, oracle, msg.t_ref, msg.speed_factor)
         shard = msg.shards.get(rid, [])
         rows = subsequent_rows(me.robot_class, tasks, shard, oracle, msg.speed_factor) if shard else []

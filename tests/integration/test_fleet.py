@@ -57,7 +57,7 @@ def start_fleet(fleet, n=3, speed="10"):
         fleet.start_agent(f"r{i + 1}", c, charger=f"{c[0]},{c[1]}")
     # every agent registered and live at the coordinator
     fleet.wait_for(lambda: (st := fleet.status()) is not None and all(
-        st.robots.get(f"r{i + 1}", {}).get("live") for i in range(n)), 20, "all agents registered")
+        (r := st.robots.get(f"r{i + 1}")) is not None and r.live for i in range(n)), 20, "all agents registered")
 
 
 def submit(fleet, pickup, delivery, in_s, tid, lt=2.0, ut=2.0, skills=()):
@@ -67,7 +67,7 @@ def submit(fleet, pickup, delivery, in_s, tid, lt=2.0, ut=2.0, skills=()):
 
 def task_states(fleet):
     st = fleet.status()
-    return {} if st is None else {tid: t["state"] for tid, t in st.tasks.items()}
+    return {} if st is None else {tid: t.state for tid, t in st.tasks.items()}
 
 
 @integration
@@ -83,8 +83,8 @@ def test_three_agents_deliver_every_task_on_time(fleet):
     st = fleet.status()
     for tid in "abcd":
         t = st.tasks[tid]
-        assert t["state"] == "delivered", (tid, t)
-        assert abs(t["actual"] - t["delivery_time"]) <= 0.5, (tid, t)
+        assert t.state == "delivered", (tid, t)
+        assert abs(t.actual - t.delivery_time) <= 0.5, (tid, t)
     # the agents' own reports agree: delivered at the exact time, each by the robot that started it
     for tid in "abcd":
         started = fleet.reports_of("started", task=tid)
@@ -100,38 +100,38 @@ def test_kill_9_mid_chain_others_take_over_and_the_restarted_agent_rejoins_as_re
         rep = submit(fleet, p, d, dt, tid)
         assert rep.accepted, rep
     st = fleet.status()
-    holder = st.tasks["a"]["robot"]
-    assert st.tasks["b"]["robot"] == holder and st.tasks["c"]["robot"] == holder, st.tasks
+    holder = st.tasks["a"].robot
+    assert st.tasks["b"].robot == holder and st.tasks["c"].robot == holder, st.tasks
     fleet.wait_for(lambda: fleet.reports_of("picked", holder, "a"), 20, f"{holder} loading task a")
     victim = fleet.by_name[f"agent-{holder}"]
     t_kill = time.monotonic()
     victim.signal(signal.SIGKILL)
     victim.proc.wait(5)
     # the coordinator sees the token vanish: robot failed, the loaded task failed with that reason
-    st = fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder]["mode"] == "failed" and s, 5,
+    st = fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder].mode == "failed" and s, 5,
                         f"{holder} marked failed")
     detection = time.monotonic() - t_kill
     assert detection < 2.0, detection
     fleet.wait_for(lambda: task_states(fleet).get("a") == "failed", 5, "task a failed")
     st = fleet.status()
-    assert "board" in st.tasks["a"]["reason"] or "loaded" in st.tasks["a"]["reason"] or \
-        holder in st.tasks["a"]["reason"], st.tasks["a"]
+    assert "board" in st.tasks["a"].reason or "loaded" in st.tasks["a"].reason or \
+        holder in st.tasks["a"].reason, st.tasks["a"]
     # its unloaded tasks go to the others and are delivered on time
     fleet.wait_for(lambda: all(task_states(fleet).get(t) in ("delivered", "late", "failed") for t in "bc"), 40,
                    "b and c finished")
     st = fleet.status()
     for tid in "bc":
         t = st.tasks[tid]
-        assert t["state"] == "delivered" and t["robot"] != holder, (tid, t)
-        assert abs(t["actual"] - t["delivery_time"]) <= 0.5, (tid, t)
+        assert t.state == "delivered" and t.robot != holder, (tid, t)
+        assert abs(t.actual - t.delivery_time) <= 0.5, (tid, t)
     # the world keeps the failed body as an obstacle until the agent restarts
     fleet.wait_for(lambda: any(b.id == holder and b.failed for b in fleet.world_status().robots), 5,
                    "the body failed in the world")
     # a restarted agent with the same id rejoins as a rest robot
     fleet.start_agent(holder, None, "--mode", "rest", name=f"agent-{holder}-2",
                       charger=",".join(map(str, CHG["C01"])))
-    fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder]["live"] and
-                   s.robots[holder]["mode"] == "rest", 15, f"{holder} back as rest")
+    fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder].live and
+                   s.robots[holder].mode == "rest", 15, f"{holder} back as rest")
 
 
 @integration
@@ -147,7 +147,7 @@ def test_rejections_name_the_specific_reason(fleet):
     rep = submit(fleet, "P00", "K0", 80.0, "ok1")
     assert not rep.accepted and "ok1" in rep.reason, rep  # duplicate id
     st = fleet.status()
-    assert st.tasks["cold1"]["state"] == "rejected" if "cold1" in st.tasks else True
+    assert st.tasks["cold1"].state == "rejected" if "cold1" in st.tasks else True
 
 
 # --- the launcher -------------------------------------------------------------------------------

@@ -138,7 +138,8 @@ def test_agent_process_rows_chain_status_and_clean_stop(fleet_bus):
     procs.append(agent)
     agent.wait_ready(20)
     reg = _recv(got, lambda m: isinstance(m, Register), 5)
-    assert reg.robot == "r1" and reg.skills == ["cold"] and reg.charger == (1.2, 3.0) and reg.pid == agent.pid
+    assert reg.robot == "r1" and reg.spec.skills == ("cold",) and reg.spec.charger == (1.2, 3.0)
+    assert reg.pid == agent.pid
     key, kind = _recv(alive, lambda a: a[0].endswith("/alive/r1"), 5)
     assert "PUT" in kind.upper()
 
