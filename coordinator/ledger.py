@@ -2,8 +2,10 @@
 
 Tables: `tasks` (the current record of each task), `history` (one row per state change, append-only),
 `meta` (key/value: the last plan id, so plan ids keep growing across restarts). On restart
-`load_tasks()` gives every task back, so nothing accepted is lost. Writes are committed at once
-(autocommit): a crash loses at most the change being written. `":memory:"` is allowed (tests).
+`load_tasks()` gives every task back, so nothing accepted is lost. The file runs in WAL mode with
+`synchronous = FULL`: when `save()` returns, its transaction is on disk (fsync'd), so the service answers
+a submission only after `save()` (durability before acknowledgement: a `kill -9` or a power cut right
+after the reply cannot lose the task). `":memory:"` is allowed (tests).
 """
 
 from __future__ import annotations
@@ -54,6 +56,9 @@ class Ledger:
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
         try:
             self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            if self.path != ":memory:":
+                self.db.execute("PRAGMA journal_mode=WAL")
+            self.db.execute("PRAGMA synchronous=FULL")
             self.db.executescript(_SCHEMA)
         except sqlite3.Error as e:
             raise LedgerError(f"cannot open the ledger {self.path}: {e}") from None
@@ -102,6 +107,11 @@ class Ledger:
     def set_meta(self, key: str, value: object) -> None:
         self.db.execute("INSERT INTO meta (key, value) VALUES (?, ?) ON CONFLICT(key) DO UPDATE SET "
                         "value=excluded.value", (key, str(value)))
+
+    def pragma(self, name: str) -> object:
+        """The value of one SQLite pragma (journal_mode, synchronous): what the durability tests check."""
+        row = self.db.execute(f"PRAGMA {name}").fetchone()
+        return None if row is None else row[0]
 
     def close(self) -> None:
         self.db.close()

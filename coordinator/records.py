@@ -82,6 +82,7 @@ class Settings:
     submit_timeout: float  # wall seconds a submission may wait for the plan that decides it
     retry_limit: int  # rounds retried at once for tasks undecided because agents were missing
     overdue_grace: float  # world seconds after delivery_time + tolerance: no report = failed
+    horizon: float = 3600.0  # world seconds: a delivery time further ahead than this is refused
 
 
 @dataclass(slots=True)

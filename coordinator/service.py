@@ -78,6 +78,7 @@ class Config:
     grace: float = 3.0
     log_level: str = "INFO"
     overdue_grace: float = 10.0
+    horizon: float = 3600.0
 
 
 def parse_args(argv: list[str]) -> Config:
@@ -109,6 +110,8 @@ def parse_args(argv: list[str]) -> Config:
     ap.add_argument("--overdue-grace", type=float, default=10.0,
                     help="fleet seconds after delivery time + tolerance before an accepted task without a "
                          "delivery report is marked failed (default 10)")
+    ap.add_argument("--horizon", type=float, default=3600.0,
+                    help="fleet seconds ahead a delivery time may be; later ones are refused (default 3600)")
     ap.add_argument("--log-level", default="INFO", help="logging level on stderr (default INFO)")
     a = ap.parse_args(argv)
     if a.speed_factor <= 0 or a.speed_factor > 1.0:
@@ -117,8 +120,10 @@ def parse_args(argv: list[str]) -> Config:
         ap.error(f"--row-deadline must be > 0, got {a.row_deadline}")
     if a.overdue_grace < 0:
         ap.error(f"--overdue-grace must be >= 0, got {a.overdue_grace}")
+    if not a.horizon > 0 or a.horizon == float("inf"):
+        ap.error(f"--horizon must be a positive number of seconds, got {a.horizon}")
     return Config(a.connect, a.ns, a.map, a.method, a.speed_factor, a.row_deadline, a.ledger, a.world,
-                  a.tolerance, a.submit_timeout, a.grace, a.log_level, a.overdue_grace)
+                  a.tolerance, a.submit_timeout, a.grace, a.log_level, a.overdue_grace, a.horizon)
 
 
 # --- what the callbacks enqueue -------------------------------------------------------------------
@@ -173,6 +178,7 @@ class Service:
         self._hello_wall = 0.0
         self._overdue_wall = 0.0
         self._decl: list[Any] = []
+        self._held: list[Alive | Sample] = []  # input taken before the world clock arrived (stamped then)
         self._warm_q: queue.SimpleQueue[tuple[OccupancyMap, float] | None] = queue.SimpleQueue()
         self._warmed: set[tuple[int, int, float]] = set()
         self._warmer = threading.Thread(target=self._warm, name="warm-fields", daemon=True)
@@ -279,6 +285,11 @@ class Service:
             self.tick()
 
     def handle(self, item: Alive | Sample | Query) -> None:
+        if not isinstance(item, Query) and not self.clock.synced():
+            # Without the world's clock every event would be stamped t = 0 (a restarted coordinator's
+            # first events were): robots and reports wait until the first clock sample.
+            self._held.append(item)
+            return
         try:
             if isinstance(item, Alive):
                 self.st.on_alive(item.robot, item.alive, self.now())
@@ -320,6 +331,13 @@ class Service:
         if msg.robot != rid:
             self.bad(f"on {item.key}: message names robot {msg.robot!r}", rid)
             return
+        if not isinstance(msg, Register) and self.st.needs_register(rid) and self.is_live(rid):
+            # A live agent whose Register we missed (it started first, or we restarted): not a bad
+            # message, ask everyone to register (the agents replay their journals after it).
+            if time.monotonic() - self._hello_wall > 0.5:
+                self.hello()
+            log.debug("%s from %s before its register: asked to register", type(msg).__name__, rid)
+            return
         if isinstance(msg, Register):
             err = self.st.on_register(msg, self.now())
             self.want_fields()
@@ -329,6 +347,10 @@ class Service:
             err = self.st.add_rows(msg, time.monotonic())
         if err:
             self.bad(err, rid)
+
+    def is_live(self, rid: str) -> bool:
+        r = self.st.robots.get(rid)
+        return r is not None and r.live
 
     def reply(self, q: Query, msg: Any = None, error: str | None = None) -> None:
         try:
@@ -358,7 +380,7 @@ class Service:
         rep = self.st.submit(msg, self.now(), time.monotonic(), q)
         if rep is not None:
             log.info("submission %s answered at once: %s %s", rep.task, rep.code or "accepted", rep.reason)
-            self.reply(q, rep)
+            self.reply(q, rep if self.persist() else self.not_durable(rep))
 
     def on_status(self, q: Query) -> None:
         data = q.payload()
@@ -376,6 +398,10 @@ class Service:
 
     def tick(self) -> None:
         st, wall = self.st, time.monotonic()
+        if self._held and self.clock.synced():
+            held, self._held = self._held, []
+            for item in held:
+                self.handle(item)
         if st.round is not None and st.round_ready(wall):
             t0 = time.perf_counter()
             res = st.finish_round(self.now(), wall)
@@ -408,7 +434,10 @@ class Service:
                      res.solve_ms, res.local_rows)
         elif res.error:
             log.warning("%s", res.error)
+        durable = self.persist()  # every decided submission is in the ledger before anyone hears of it
         for token, rep in res.replies:
+            if not durable:
+                rep = self.not_durable(rep)
             log.info("submission %s %s%s", rep.task, "accepted for " + str(rep.robot) if rep.accepted else
                      "rejected: ", "" if rep.accepted else rep.reason)
             self.reply(token, rep)
@@ -421,7 +450,8 @@ class Service:
             lease = 2.0 * self.cfg.row_deadline + 10.0  # outlives a slow solve; lapses if we die mid-round
             self.pub_hold.put(encode(WorldHold("coordinator", until, lease)))
 
-    def flush(self) -> None:
+    def persist(self) -> bool:
+        """Write the changed records to the ledger (fsync'd); False if that failed (they stay dirty)."""
         recs = self.st.drain_dirty()
         if recs:
             try:
@@ -429,6 +459,19 @@ class Service:
             except Exception:
                 log.exception("ledger write failed (%d record(s)); they stay in memory", len(recs))
                 self.st._dirty.update(r.task.id for r in recs)
+                return False
+        return True
+
+    @staticmethod
+    def not_durable(rep: SubmitReply) -> SubmitReply:
+        """The answer when the decision could not be written: never 'accepted' for what is not on disk."""
+        if not rep.accepted:
+            return rep
+        return SubmitReply(False, rep.task, "the coordinator could not write its ledger; the task is not "
+                           "durably accepted: retry", ReplyCode.BUSY)
+
+    def flush(self) -> None:
+        self.persist()
         for ev in self.st.drain_events():
             (log.warning if ev.kind in WARN_EVENTS else log.info)(
                 "event %s robot=%s task=%s %s", ev.kind, ev.robot, ev.task, ev.detail)
@@ -503,7 +546,7 @@ def run(cfg: Config) -> int:
     first_id = max(int(ledger.get_meta("last_plan_id", "0") or 0) + 1, int(time.time() * 1000))
     state = CoordinatorState(omap, method=cfg.method, speed_factor=cfg.speed_factor, row_deadline=cfg.row_deadline,
                              tolerance=cfg.tolerance, first_plan_id=first_id, submit_timeout=cfg.submit_timeout,
-                             overdue_grace=cfg.overdue_grace)
+                             overdue_grace=cfg.overdue_grace, horizon=cfg.horizon)
     state.restore(recs)
     clock = WorldClock() if cfg.world else WallClock(start=time.time())
 

@@ -108,6 +108,7 @@ class CoordinatorState:
     submit_timeout: _Via[float] = _Via("cfg")  # wall seconds
     retry_limit: _Via[int] = _Via("cfg")
     overdue_grace: _Via[float] = _Via("cfg")  # world seconds after delivery_time + tolerance: no report = failed
+    horizon: _Via[float] = _Via("cfg")  # world seconds: delivery times further ahead are refused
     # The pieces' state.
     robots: _Via[dict[str, RobotRec]] = _Via("registry")
     util: _Via[Utilisation] = _Via("registry")
@@ -126,12 +127,13 @@ class CoordinatorState:
     def __init__(self, omap: OccupancyMap | None = None, *, method: str = "lexicographic",
                  speed_factor: float = DEFAULT_SPEED_FACTOR, row_deadline: float = 0.5, tolerance: float = 1.0,
                  first_plan_id: int = 1, initial_delay: float | None = None, ewma_alpha: float = 0.3,
-                 submit_timeout: float = 4.0, retry_limit: int = 3, overdue_grace: float = 10.0) -> None:
+                 submit_timeout: float = 4.0, retry_limit: int = 3, overdue_grace: float = 10.0,
+                 horizon: float = 3600.0) -> None:
         self.map = omap
         self.map_version = omap.version if omap is not None else 0
         self._base_map = omap
         self.cfg = Settings(method, speed_factor, row_deadline, tolerance, ewma_alpha, submit_timeout, retry_limit,
-                            overdue_grace)
+                            overdue_grace, horizon)
         self.out = Outbox()
         self.registry = Registry(self.out)
         self.book = TaskBook(self.cfg, self.registry, self.out)

@@ -142,15 +142,27 @@ class TaskBook:
         """Validate a submission; a reply now (invalid, duplicate, unreachable on `omap`), or None: it waits."""
         tid = msg.id or self.new_task_id()
         t_abs = now + msg.delivery_time if msg.relative else msg.delivery_time
+        fields = {"id": tid, "pickup": list(msg.pickup), "delivery": list(msg.delivery), "delivery_time": t_abs,
+                  "load_time": msg.load_time, "unload_time": msg.unload_time, "skills": list(msg.skills)}
+        old = self.tasks.get(tid)
+        if old is not None and not msg.relative:
+            # An identical retry gets the original answer for the life of the record (also after its
+            # delivery time, and for a rejection): checked before the time checks that would call it invalid.
+            try:
+                same = Task.from_dict(fields) == old.task
+            except ValidationError:
+                same = False
+            if same:
+                return self.reply_for(old)
         try:
-            task = Task.from_dict({"id": tid, "pickup": list(msg.pickup), "delivery": list(msg.delivery),
-                                   "delivery_time": t_abs, "load_time": msg.load_time,
-                                   "unload_time": msg.unload_time, "skills": list(msg.skills)}, now=now)
+            task = Task.from_dict(fields, now=now)
         except ValidationError as e:
             return SubmitReply(False, tid, str(e), ReplyCode.INVALID)
-        old = self.tasks.get(tid)
+        if task.delivery_time - now > self.cfg.horizon:
+            return SubmitReply(False, tid, f"delivery time {task.delivery_time:g} s is {task.delivery_time - now:g} s "
+                               f"ahead, beyond the planning horizon of {self.cfg.horizon:g} s", ReplyCode.INVALID)
         if old is not None or any(p.task.id == tid for p in self.pending):
-            if old is not None and old.task == task and old.state not in (TaskState.REJECTED,):
+            if old is not None and old.task == task:
                 return self.reply_for(old)  # an identical retry: the same answer again
             state = old.state.value if old is not None else "pending"
             return SubmitReply(False, tid, f"task id {tid!r} already exists (state {state})", ReplyCode.DUPLICATE_ID)

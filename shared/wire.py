@@ -27,6 +27,14 @@ from shared.errors import WireError
 
 SCHEMA_VERSION = 1
 
+# Bounds on what `decode` accepts, whatever the message (a hostile or broken peer cannot make a process
+# allocate without limit): the payload size, and the length of any one string, byte string, list or map in
+# it. The largest real payloads are planning rounds' cost rows and task tables: 1000 tasks of rows
+# are 8 MB of packed floats, well inside these.
+MAX_MESSAGE_BYTES = 32 * 1024 * 1024
+MAX_STR_LEN = 1024 * 1024
+MAX_ITEMS = 1_000_000
+
 _REGISTRY: dict[str, type] = {}
 M = TypeVar("M")
 C = TypeVar("C", bound=type)
@@ -248,8 +256,13 @@ def _build(cls: type, body: dict[Any, Any], where: str) -> Any:
 
 def decode(data: bytes, *expected: type[M]) -> M:
     """Decode bytes into one of the `expected` message types (any registered type if none given)."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError(f"message of {len(data)} bytes exceeds the limit of {MAX_MESSAGE_BYTES} bytes")
     try:
-        raw = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False)
+        raw = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False, max_str_len=MAX_STR_LEN,
+                              max_bin_len=MAX_MESSAGE_BYTES, max_array_len=MAX_ITEMS, max_map_len=MAX_ITEMS)
+    except ValueError as e:
+        raise WireError(f"not a msgpack message, or over a size limit: {e}") from None
     except Exception as e:  # msgpack raises several unrelated types
         raise WireError(f"not a msgpack message: {e}") from None
     if not isinstance(raw, dict) or "kind" not in raw or "body" not in raw:
