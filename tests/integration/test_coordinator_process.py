@@ -307,3 +307,25 @@ def test_default_speed_factor_is_the_measured_one():
     assert parse_args([]).speed_factor == DEFAULT_SPEED_FACTOR == 0.7
     assert CoordinatorState(None).speed_factor == DEFAULT_SPEED_FACTOR
     assert parse_args([]).overdue_grace == 10.0
+
+
+def test_accepted_survives_kill_9_right_after_the_reply_and_retries_repeat_it(fleet):
+    """Issue 11, durability before acknowledgement: the reply comes after the fsync'd ledger write, so a
+    `kill -9` just after it loses nothing; an identical retry to the restarted coordinator gets the original
+    answer; a delivery time beyond the horizon is refused with its reason."""
+    fleet.wait_status(both_live, 10, "both agents registered")
+    far = fleet.cli("submit", "4,4", "8,4", "+1e12", "--id", "far", "--json")
+    rep = json.loads(far.stdout)
+    assert far.returncode == 3 and rep["code"] == "invalid" and "horizon" in rep["reason"], rep
+    ok = fleet.cli("submit", "4,4", "8,4", "+120", "--id", "keep", "--json")
+    first = json.loads(ok.stdout)
+    assert ok.returncode == 0 and first["accepted"], ok.stdout + ok.stderr
+    fleet.coordinator.signal(signal.SIGKILL)
+    fleet.coordinator.proc.wait(10)
+    fleet.coordinator = fleet.start_coordinator()
+    d = fleet.wait_status(lambda d: "keep" in d["tasks"], 20, "the accepted task reloaded")
+    assert d["tasks"]["keep"]["state"] in ("accepted", "planned"), d["tasks"]["keep"]
+    tD = d["tasks"]["keep"]["delivery_time"]
+    again = fleet.cli("submit", "4,4", "8,4", repr(tD), "--id", "keep", "--json")
+    rep = json.loads(again.stdout)
+    assert again.returncode == 0 and rep["accepted"] and rep["task"] == "keep", again.stdout + again.stderr
