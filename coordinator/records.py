@@ -47,6 +47,9 @@ class TaskState(str, Enum):  # noqa: UP042 (StrEnum would change str() and forma
 OPEN = frozenset({TaskState.ACCEPTED, TaskState.PLANNED})
 COMMITTED = frozenset({TaskState.STARTED, TaskState.PICKED})
 TERMINAL = frozenset({TaskState.DELIVERED, TaskState.LATE, TaskState.FAILED, TaskState.REJECTED})
+# Failure codes the coordinator presumes without the robot's word (it was lost, or no report came in time):
+# the robot's own delivery report, when it comes, wins over them (docs/design.md §4).
+PRESUMED = frozenset({"robot_failed", "overdue"})
 
 
 class Trigger(str, Enum):  # noqa: UP042 (as TaskState)
@@ -124,6 +127,7 @@ class RobotRec:
     failed_reason: str = ""
     busy_until: float = -float("inf")  # fleet time the unloading of its last delivered task ends
     refused: str | None = None  # the task this robot last claimed that is committed to another robot
+    heard: bool = True  # a report came since the coordinator started (or since it was lost): plannable
 
     def active_at(self, t: float) -> bool:
         """Counted active (RUF): from its first task's start until its last task's unloading ends."""
@@ -131,8 +135,8 @@ class RobotRec:
 
     @property
     def candidate(self) -> bool:
-        """Plannable: live, registered and not failed."""
-        return self.live and self.spec is not None and self.mode != Mode.FAILED
+        """Plannable: live, registered, not failed, and heard from (its own state, not only a token)."""
+        return self.live and self.spec is not None and self.mode != Mode.FAILED and self.heard
 
     def robot_class(self) -> RobotClass:
         s = self.spec

@@ -25,13 +25,31 @@ class Registry:
         self.out = out
         self.robots: dict[str, RobotRec] = {}
         self.util = Utilisation()
+        # Reconciliation (issue 11): with require_heard a robot is planned only once it has reported since
+        # the coordinator started; `expected` are the robots the ledger names (planned or committed work),
+        # whose journals are awaited before the first plan.
+        self.require_heard = False
+        self.expected: set[str] = set()
 
     def ensure(self, rid: str) -> RobotRec:
         """The record of `rid`, created (unregistered, not live) if unknown."""
         r = self.robots.get(rid)
         if r is None:
-            r = self.robots[rid] = RobotRec(rid)
+            r = self.robots[rid] = RobotRec(rid, heard=not self.require_heard)
         return r
+
+    def heard_from(self, r: RobotRec, now: float) -> None:
+        """`r` reported: from now on it may be planned (it joins if it just became a candidate)."""
+        if r.heard:
+            return
+        was = r.candidate
+        r.heard = True
+        self._joined(r, was, now, False)
+
+    def settled(self) -> bool:
+        """Every robot the ledger names has been heard from since start (or there is none)."""
+        return all(self.robots[rid].heard or self.robots[rid].mode == Mode.FAILED
+                   for rid in self.expected if rid in self.robots)
 
     # --- utilisation ---------------------------------------------------------------------------------
     def active(self, t: float) -> list[str]:
@@ -53,7 +71,7 @@ class Registry:
         r = self.robots.get(rid)
         if alive:
             if r is None:
-                r = self.robots[rid] = RobotRec(rid)
+                r = self.ensure(rid)
             was = r.candidate
             rejoin = r.mode == Mode.FAILED
             if rejoin:
@@ -111,6 +129,7 @@ class Registry:
             return None
         r.mode = Mode.FAILED
         r.failed_reason = why
+        r.heard = not self.require_heard  # back only once it reports again
         self.out.event(now, EventKind.ROBOT_FAILED, rid, detail=why)
         return r
 

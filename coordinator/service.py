@@ -179,6 +179,10 @@ class Service:
         self._overdue_wall = 0.0
         self._decl: list[Any] = []
         self._held: list[Alive | Sample] = []  # input taken before the world clock arrived (stamped then)
+        self._registered_wall: dict[str, float] = {}  # when each robot's last Register arrived (wall)
+        # Reports of robots not registered yet (an agent's journal replay may overtake its Register and its
+        # liveliness token): kept, in order, until it registers; after UNREGISTERED_WAIT they are bad.
+        self._early: dict[str, list[tuple[float, Sample]]] = {}
         self._warm_q: queue.SimpleQueue[tuple[OccupancyMap, float] | None] = queue.SimpleQueue()
         self._warmed: set[tuple[int, int, float]] = set()
         self._warmer = threading.Thread(target=self._warm, name="warm-fields", daemon=True)
@@ -220,6 +224,9 @@ class Service:
         if self.cfg.world:
             self._decl += [s.declare_subscriber(k.world_clock, self._clock),
                            s.declare_subscriber(k.world_map, self._sub(Topic.MAP))]
+        # Last, once every subscriber exists: agents replay their journals when this token appears.
+        self.token = s.liveliness().declare_token(k.coordinator_alive)
+        self._decl.append(self.token)
 
     # distance fields, warmed off the loop
     def want_fields(self) -> None:
@@ -331,22 +338,41 @@ class Service:
         if msg.robot != rid:
             self.bad(f"on {item.key}: message names robot {msg.robot!r}", rid)
             return
+        if isinstance(msg, AgentReport) and self.st.needs_register(rid) and not item.key.startswith("early:"):
+            # An agent whose Register we have not seen (it started first, we restarted, or its journal
+            # replay overtook it): not a bad message yet. Keep the report for when it registers, ask
+            # everyone to register; `expire_early` calls it bad if no Register comes.
+            early = self._early.setdefault(rid, [])
+            if len(early) < 256:
+                early.append((time.monotonic(), item))
+            if time.monotonic() - self._hello_wall > 0.5:
+                self.hello()
+            return
         if not isinstance(msg, Register) and self.st.needs_register(rid) and self.is_live(rid):
-            # A live agent whose Register we missed (it started first, or we restarted): not a bad
-            # message, ask everyone to register (the agents replay their journals after it).
             if time.monotonic() - self._hello_wall > 0.5:
                 self.hello()
             log.debug("%s from %s before its register: asked to register", type(msg).__name__, rid)
             return
         if isinstance(msg, Register):
+            self._registered_wall[rid] = time.monotonic()
             err = self.st.on_register(msg, self.now())
             self.want_fields()
+            for _, kept in self._early.pop(rid, []):  # its reports that came first, in their order
+                self.on_sample(Sample(kept.topic, "early:" + kept.key, kept.data))
         elif isinstance(msg, AgentReport):
             err = self.st.on_report(msg, self.now())
         else:
             err = self.st.add_rows(msg, time.monotonic())
         if err:
             self.bad(err, rid)
+
+    UNREGISTERED_WAIT = 5.0  # wall seconds a report may wait for its robot's Register
+
+    def expire_early(self, wall: float) -> None:
+        """Reports kept for a Register that never came: bad messages now, naming the robot."""
+        for rid in [r for r, items in self._early.items() if items and wall - items[0][0] > self.UNREGISTERED_WAIT]:
+            items = self._early.pop(rid)
+            self.bad(f"{len(items)} report(s) from unknown robot {rid!r} (it never registered)", rid)
 
     def is_live(self, rid: str) -> bool:
         r = self.st.robots.get(rid)
@@ -409,13 +435,22 @@ class Service:
             self.hold_world(False)
         for token, rep in st.expire_pending(wall):
             self.reply(token, rep)
+        self.expire_early(wall)
         if not self.reconciled and wall - self.started_wall > self.cfg.grace:
             self.reconciled = True
             st.reconcile_absent(self.now())
-        if self.clock.synced() and wall - self._overdue_wall >= 0.2:
+        # Reconcile before planning: no round and no overdue verdict until every robot the ledger names
+        # has replayed its journal, or the grace period is over (then the absent ones failed above).
+        settled = self.reconciled or st.settled()
+        if settled and not self.reconciled:
+            # A robot that registered just now reports its state (and journal) right after: wait for it a
+            # moment, so the first plan neither ignores it nor plans what it may already have done.
+            settled = not any(not r.heard and r.live and wall - self._registered_wall.get(rid, -1e9) < 2.0
+                              for rid, r in st.robots.items())
+        if self.clock.synced() and settled and wall - self._overdue_wall >= 0.2:
             self._overdue_wall = wall
             st.check_overdue(self.now())
-        if st.wants_round() and self.clock.synced():
+        if st.wants_round() and self.clock.synced() and settled:
             rnd = st.begin_round(self.now(), wall, self.clock.speed)
             if rnd is not None:
                 self.hold_world(True)
@@ -546,7 +581,7 @@ def run(cfg: Config) -> int:
     first_id = max(int(ledger.get_meta("last_plan_id", "0") or 0) + 1, int(time.time() * 1000))
     state = CoordinatorState(omap, method=cfg.method, speed_factor=cfg.speed_factor, row_deadline=cfg.row_deadline,
                              tolerance=cfg.tolerance, first_plan_id=first_id, submit_timeout=cfg.submit_timeout,
-                             overdue_grace=cfg.overdue_grace, horizon=cfg.horizon)
+                             overdue_grace=cfg.overdue_grace, horizon=cfg.horizon, require_heard=True)
     state.restore(recs)
     clock = WorldClock() if cfg.world else WallClock(start=time.time())
 

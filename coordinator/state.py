@@ -128,7 +128,7 @@ class CoordinatorState:
                  speed_factor: float = DEFAULT_SPEED_FACTOR, row_deadline: float = 0.5, tolerance: float = 1.0,
                  first_plan_id: int = 1, initial_delay: float | None = None, ewma_alpha: float = 0.3,
                  submit_timeout: float = 4.0, retry_limit: int = 3, overdue_grace: float = 10.0,
-                 horizon: float = 3600.0) -> None:
+                 horizon: float = 3600.0, require_heard: bool = False) -> None:
         self.map = omap
         self.map_version = omap.version if omap is not None else 0
         self._base_map = omap
@@ -136,6 +136,8 @@ class CoordinatorState:
                             overdue_grace, horizon)
         self.out = Outbox()
         self.registry = Registry(self.out)
+        self.registry.require_heard = require_heard  # plan a robot only once it has reported (the service)
+        self.grace_over = False  # set by reconcile_absent: plan even if some robot the ledger names is silent
         self.book = TaskBook(self.cfg, self.registry, self.out)
         self.rounds = Rounds(self.cfg, self.registry, self.book, self.out, first_plan_id, initial_delay)
 
@@ -160,8 +162,13 @@ class CoordinatorState:
         """Reload tasks after a restart: planned ones are open again; committed ones keep their robot."""
         self.book.restore(recs)
 
+    def settled(self) -> bool:
+        """After a restart: every robot the ledger names has reported (replayed its journal) since start."""
+        return self.registry.settled()
+
     def reconcile_absent(self, now: float) -> None:
         """After the start-up grace period: robots holding committed tasks that never came back failed."""
+        self.grace_over = True
         for rid in self.registry.absent_holding_work():
             self.robot_lost(rid, now, "did not come back after the coordinator restarted")
 
@@ -251,7 +258,10 @@ class CoordinatorState:
         return self.rounds.wants_round()
 
     def begin_round(self, now: float, wall: float, speed: float = 1.0) -> Round | None:
-        """Start a round if one is wanted; `speed` is world seconds per wall second."""
+        """Start a round if one is wanted; `speed` is world seconds per wall second. After a restart, none
+        until every robot the ledger names has replayed its journal (`settled`) or the grace period ended."""
+        if not (self.grace_over or self.settled()):
+            return None
         return self.rounds.begin_round(now, wall, speed, self.map_version)
 
     def add_rows(self, rows: CostRows, wall: float) -> str | None:

@@ -13,6 +13,7 @@ from coordinator.outbox import Outbox
 from coordinator.records import (
     COMMITTED,
     OPEN,
+    PRESUMED,
     TERMINAL,
     Pending,
     RobotRec,
@@ -104,6 +105,8 @@ class TaskBook:
         """Reload tasks after a restart: planned ones are open again; committed ones keep their robot."""
         for rec in recs:
             self.tasks[rec.task.id] = rec
+            if rec.robot and (rec.state in OPEN or rec.state in COMMITTED):
+                self.registry.expected.add(rec.robot)
             if rec.state == TaskState.PLANNED:
                 rec.state, rec.robot = TaskState.ACCEPTED, None
             if rec.state in COMMITTED and rec.robot:
@@ -220,8 +223,39 @@ class TaskBook:
         if rep.availability is not None:
             r.reported = rep.availability
         rec = self.tasks.get(rep.task) if rep.task else None
+        if rep.replay and rec is not None and rep.due is not None and abs(rep.due - rec.task.delivery_time) > 1e-6:
+            rec = None  # the journal's task of that id is another one (an earlier run's): not this record's
+        if rep.replay and rec is None:
+            self.registry.heard_from(r, now)
+            return None  # history of tasks this ledger does not hold: nothing to reconcile
         if rep.kind in ("started", "picked", "delivered") and rec is None:
             return f"{rep.robot} reported {rep.kind} for unknown task {rep.task!r}"
+        if rep.replay:
+            err = self._replayed(r, rep, rec, now)
+        else:
+            err = self._live_report(r, rep, rec, now)
+        self.registry.heard_from(r, now)
+        return err
+
+    def _replayed(self, r: RobotRec, rep: AgentReport, rec: TaskRec | None, now: float) -> str | None:
+        """A report re-sent from the agent's journal: what it did while we could not hear it. Facts we
+        already hold (the same outcome, by the same robot) change nothing; history that a later record
+        overrides (a start of a task another robot then did) is dropped quietly; the rest is taken as new."""
+        if rec is None:
+            return None  # a failure of its own, or a task this ledger never had (another fleet's run)
+        if rep.kind == "delivered" and rec.state == TaskState.FAILED and rec.code in PRESUMED:
+            return self._live_report(r, rep, rec, now)  # the robot's own report wins over a presumed failure
+        if rec.state in TERMINAL or rep.kind == "released":
+            return None
+        if rec.state in COMMITTED and rec.robot not in (None, r.id):
+            return None
+        if rep.kind == "started" and rec.state == TaskState.PICKED:
+            return None
+        self.out.event(now, EventKind.RECONCILED, r.id, rec.task.id,
+                       f"{r.id}'s journal: {rep.kind} at {rep.t:.2f} s (the record said {rec.state.value})")
+        return self._live_report(r, rep, rec, now)
+
+    def _live_report(self, r: RobotRec, rep: AgentReport, rec: TaskRec | None, now: float) -> str | None:
         if rep.kind == "started":
             assert rec is not None
             return self._commit(r, rec, TaskState.STARTED, now)
@@ -261,12 +295,13 @@ class TaskBook:
         """`r` delivered `rec` at world time `t`: delivered or late, and the robot is free after unloading."""
         if rec.robot not in (None, r.id) and rec.state in COMMITTED:
             return f"{r.id} reported delivering {rec.task.id}, committed to {rec.robot}"
-        if rec.state in TERMINAL:
+        presumed = rec.state == TaskState.FAILED and rec.code in PRESUMED
+        if rec.state in TERMINAL and not presumed:
             return f"{r.id} reported delivering {rec.task.id}, already {rec.state.value}"
         off = t - rec.task.delivery_time
         late = off > self.cfg.tolerance
         self.change(rec, TaskState.LATE if late else TaskState.DELIVERED, robot=r.id, actual=t,
-                    reason=f"delivered {off:.2f} s late" if late else "")
+                    reason=f"delivered {off:.2f} s late" if late else "", code="")
         self.out.event(now, EventKind.LATE if late else EventKind.DELIVERED, r.id, rec.task.id,
                        f"at {t:.2f} s ({off:+.2f} s vs {rec.task.delivery_time:g})", offset=round(off, 3))
         r.let_go(rec.task.id)

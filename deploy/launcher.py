@@ -319,6 +319,8 @@ def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
     spec = spec_file(cfg)
     for r in cfg.robots:
         args = ["--fleet", str(spec), "--id", r.id, "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map)]
+        if "--journal" not in cfg.agent_args:  # each robot's journal beside the fleet's other files
+            args += ["--journal", str(cfg.state_dir / "journals" / f"{r.id}.jsonl")]
         out.append((f"agent-{r.id}", python_module("robot_agent.agent", *args, *cfg.agent_args)))
     return out
 

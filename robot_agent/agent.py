@@ -35,7 +35,8 @@ import numpy as np
 
 from robot_agent.avoidance import Neighbour
 from robot_agent.executor import Executor, Phase, default_follower_factory
-from shared.bus.node import Bad, Node, decoder, run_node
+from robot_agent.journal import JOURNALED, Journal, default_journal_path
+from shared.bus.node import Bad, Node, decoder, is_put, run_node
 from shared.bus.options import add_bus_arguments, point, positive
 from shared.bus.session import BusConfig
 from shared.clock import WallClock, WorldClock
@@ -97,6 +98,7 @@ class AgentConfig:
     control_dt: float = 0.1
     margin: float = 2.0
     spawn_timeout: float = 20.0
+    journal: str | None = None  # the durable journal file (None: runs/agents/<ns>/<id>.journal.jsonl)
 
 
 OVERRIDES = ("pose", "speed", "accel", "radius", "skills", "mode", "charger")
@@ -133,6 +135,9 @@ def parse_args(argv: list[str]) -> AgentConfig:
     ap.add_argument("--margin", type=float, default=2.0, help="arrive this many world seconds before delivery")
     ap.add_argument("--control-dt", type=positive("--control-dt"), default=0.1,
                     help="world seconds between velocity commands")
+    ap.add_argument("--journal", default=None,
+                    help="the robot's durable journal of what it did, replayed to a (re)started coordinator "
+                         "(default runs/agents/<ns>/<id>.journal.jsonl; 'none': in memory only)")
     a = ap.parse_args(argv)
     given: dict[str, Any] = {k: getattr(a, k) for k in OVERRIDES if getattr(a, k) is not None}
     if "skills" in given:
@@ -149,7 +154,7 @@ def parse_args(argv: list[str]) -> AgentConfig:
     except ValidationError as e:
         ap.error(str(e))
     return AgentConfig(spec=spec, bus=BusConfig(a.connect, a.ns, a.lease_ms), map=a.map, world=a.world,
-                       control_dt=a.control_dt, margin=a.margin)
+                       control_dt=a.control_dt, margin=a.margin, journal=a.journal)
 
 
 def nearest_charger(omap: OccupancyMap, pose) -> tuple[float, float] | None:
@@ -299,6 +304,11 @@ class Agent:
         self.plan_q: queue.Queue = queue.Queue()  # PlanRequests for the costing thread
         self._costing: threading.Thread | None = None
         self.decl = []  # every declared entity, kept alive for the process's life
+        jpath = cfg.journal if cfg.journal is not None else default_journal_path(cfg.bus.ns, self.spec.id)
+        self.journal = Journal(None if str(jpath).lower() == "none" else jpath)
+        self.coordinator_up: bool | None = None  # the coordinator's liveliness token, as last seen
+        self.last_replay_wall = -math.inf
+        self.due: dict[str, float] = {}  # delivery time of each task an assignment gave this robot
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -382,6 +392,9 @@ class Agent:
             s.declare_subscriber(k.plan_request, decoder(self._on_plan_request, PlanRequest, Hello)),
             s.declare_subscriber(k.assignment, self._cb("assignment", Assignment)),
             s.declare_queryable(k.agent_status(self.spec.id), lambda q: self.q.put(("status", q))),
+            s.liveliness().declare_subscriber(
+                k.coordinator_alive, lambda smp: self.q.put(("coordinator", is_put(smp))),
+                history=True),
         ]
         if self._costing is None:
             self._costing = threading.Thread(target=self.costing, name=f"costing-{self.spec.id}", daemon=True)
@@ -476,12 +489,54 @@ class Agent:
             detail = ev.detail
             if ev.kind == "delivered":
                 detail = f"{ev.detail}; actual={ev.data.get('actual', ev.t):.3f}"
+            if ev.kind in JOURNALED and ev.task:
+                self.journal.append(ev.kind, ev.task, ev.t, detail, self.executor.plan_id,  # on disk first
+                                    self.due.get(ev.task))
             self.report(ev.kind, ev.task, detail, t=ev.t)
+
+    def replay(self, why: str) -> None:
+        """Re-send the journal (oldest first), then the current state: a (re)started coordinator rebuilds
+        what this robot did while it was away, before it plans this robot again."""
+        if time.monotonic() - self.last_replay_wall < 0.5:
+            return  # a Hello and the coordinator's token arrive together: one replay
+        self.last_replay_wall = time.monotonic()
+        av = self.availability()
+        entries = self.replay_entries()
+        for e in entries:
+            self.pub_report.put(encode(AgentReport(self.spec.id, e.kind, e.t, tuple(self.pose), e.task, e.plan_id,
+                                                   av, e.detail, replay=True, due=e.due)))
+        self.report("state", None, f"replayed {len(entries)} journal entr{'y' if len(entries) == 1 else 'ies'}")
+        log.info("replayed %d journal entries (%s)", len(entries), why)
+
+    def replay_entries(self) -> list:
+        """One entry per journaled task, its last: a delivery or failure always; a start or pick-up only for
+        the task this robot still holds (an older one it no longer has is not its to claim); a released
+        task not at all. Oldest first."""
+        last: dict[str, Any] = {}
+        for e in self.journal.replay():
+            last.pop(e.task, None)
+            last[e.task] = e
+        ex = self.executor
+        held = ex.committed.id if ex.committed is not None else None
+        return [e for e in last.values()
+                if e.kind in ("delivered", "failed") or (e.kind in ("started", "picked") and e.task == held)]
+
+    def on_coordinator(self, up: bool) -> None:
+        """The coordinator's liveliness token came or went. Gone with our link up: keep executing the
+        committed chain (the plan stays valid until a newer one). Back: register and replay the journal."""
+        was, self.coordinator_up = self.coordinator_up, up
+        if up and was is not True:
+            self.register()
+            self.replay("coordinator appeared" if was is None else "coordinator came back")
+        elif not up and was:
+            log.warning("the coordinator's liveliness token vanished: keeping the committed chain %s",
+                        self.executor.chain_ids())
 
     # --- handlers ------------------------------------------------------------------------------
     def on_plan(self, msg) -> None:
         if isinstance(msg, Hello):
             self.register()
+            self.replay("hello")
             return
         self.plans_seen += 1
         oracle = self.oracle  # one reference for the whole request: a map change replaces it, not this one
@@ -493,6 +548,8 @@ class Agent:
 
     def on_assignment(self, asg) -> None:
         chain, elsewhere = chain_for(self.spec.id, asg)
+        for t in chain:
+            self.due[t.id] = float(t.delivery_time)
         if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.spec.id in asg.rest,
                                committed=asg.committed):
             if self.spec.id in asg.rest and not chain:
@@ -584,7 +641,7 @@ class Agent:
     def loop(self) -> None:
         self._last_tick_wall = time.monotonic()
         handlers = {"plan": self.on_plan, "assignment": self.on_assignment, "map": self.on_map,
-                    "status": self.on_status}
+                    "status": self.on_status, "coordinator": self.on_coordinator}
         while not self.stop.is_set():
             try:
                 tag, item = self.q.get(timeout=self.wall_timeout())
@@ -661,6 +718,7 @@ def _serve(cfg: AgentConfig, node: Node) -> int:
         if cfg.spec.mode == Mode.REST:
             agent.executor.go_rest()
         agent.register()
+        agent.report("state", None, "registered")  # the coordinator plans a robot only once it reported
         node.ready(id=rid, pid=os.getpid(), mode=cfg.spec.mode.value, world=int(cfg.world))
         agent.flush_events()
         agent.loop()

@@ -67,6 +67,11 @@ class Keys:
     def alive_all(self) -> str:
         return f"{self.root}/alive/*"
 
+    @property
+    def coordinator_alive(self) -> str:
+        """Liveliness token of the coordinator: agents replay their journals when it (re)appears."""
+        return f"{self.root}/coordinator/alive"
+
     def agent_register(self, robot: str) -> str:
         return f"{self.root}/agent/{robot}/register"
 

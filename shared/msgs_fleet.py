@@ -65,6 +65,7 @@ class EventKind(StrEnum):
     BAD_MESSAGE = "bad_message"
     CONFLICT = "conflict"
     RELEASED = "released"
+    RECONCILED = "reconciled"  # a record corrected from an agent's journal (a report the coordinator missed)
 
 
 class ReplyCode(StrEnum):
@@ -338,6 +339,8 @@ class AgentReport:
     plan_id: int = 0  # the assignment the agent is following
     availability: Availability | None = None
     detail: str = ""
+    replay: bool = False  # re-sent from the agent's journal (robot_agent/journal.py), not new
+    due: float | None = None  # replays: the task's delivery time as the agent had it (tells reused ids apart)
 
     def __post_init__(self) -> None:
         self.kind = _enum(ReportKind, self.kind, "report kind")

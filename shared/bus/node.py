@@ -159,3 +159,9 @@ def run_node(name: str, bus: BusConfig, body: Callable[[Node], int], *, stop: St
         return body(node)
     finally:
         node.close()
+
+
+def is_put(sample: object) -> bool:
+    """True for a PUT sample (a liveliness token that appeared), False for a DELETE: for modules that
+    do not import zenoh themselves."""
+    return getattr(sample, "kind", None) == zenoh.SampleKind.PUT

@@ -182,8 +182,28 @@ def test_a_report_from_a_live_agent_before_its_register_asks_for_it_and_is_no_ba
     svc.flush()
     assert any(type(m).__name__ == "Hello" for k, m in log if k == "request"), log
     assert not [m for k, m in log if k == "events" and m.kind == "bad_message"]
-    # A report from a robot nobody has seen is still a bad message, naming it.
+    # A report from a robot that never registers is a bad message once the wait is over, naming it.
     svc.handle(sample_of(AgentReport("Z", "state", 5.0, (0.0, 0.0))))
+    svc.expire_early(time.monotonic())
+    svc.flush()
+    assert not [m for k, m in log if k == "events" and m.kind == "bad_message"]
+    svc.expire_early(time.monotonic() + svc.UNREGISTERED_WAIT + 1.0)
     svc.flush()
     bad = [m for k, m in log if k == "events" and m.kind == "bad_message"]
-    assert bad and "'Z'" in bad[0].detail
+    assert any(ev.robot == "Z" and "'Z'" in ev.detail and "never registered" in ev.detail for ev in bad), bad
+
+
+def test_a_journal_replay_that_overtakes_the_register_is_taken_once_it_registers():
+    from coordinator.state import CoordinatorState
+    from shared.msgs_fleet import AgentReport
+    from tests.coordinator.helpers import register
+
+    st = CoordinatorState(None, initial_delay=0.0, require_heard=True)
+    st.restore(__import__("tests.coordinator.test_reconcile", fromlist=["x"]).ledger_recs())
+    svc = service(st, Ledger(":memory:"))
+    svc.handle(sample_of(AgentReport("A", "delivered", 20.0, (3.0, 0.0), "t1", 5, None, "actual=20.000", True, 20.0)))
+    svc.handle(sample_of(AgentReport("A", "state", 25.0, (3.0, 0.0))))
+    assert st.tasks["t1"].state.value == "accepted" and "A" in svc._early
+    svc.handle(sample_of(register("A")))
+    assert st.tasks["t1"].state.value == "delivered" and st.tasks["t1"].actual == 20.0
+    assert st.robots["A"].heard and "A" not in svc._early

@@ -32,7 +32,7 @@ from shared.costs import KAPPA, first_row, subsequent_rows
 from shared.keys import Keys
 from shared.maps import OccupancyMap
 from shared.model import Mode, Robot
-from shared.msgs_fleet import CostRows, Hello, PlanRequest, Register
+from shared.msgs_fleet import AgentReport, CostRows, Hello, PlanRequest, Register
 from shared.paths import oracle_for
 from shared.spec import RobotSpec
 from shared.wire import WireError, decode, encode
@@ -48,6 +48,8 @@ with zenoh.open(client_config(cfg["endpoint"], lease_ms=1000)) as s:
     token = s.liveliness().declare_token(keys.alive(rid))
     sub = s.declare_subscriber(keys.plan_request, lambda smp: inbox.put(smp.payload.to_bytes()))
     s.put(keys.agent_register(rid), encode(reg))
+    state = AgentReport(rid, "state", 0.0, tuple(cfg["pose"]))  # the coordinator plans it once it reported
+    s.put(keys.agent_report(rid), encode(state))
     print("READY agent", rid, flush=True)
     while True:
         try:
@@ -56,6 +58,7 @@ with zenoh.open(client_config(cfg["endpoint"], lease_ms=1000)) as s:
             continue
         if isinstance(msg, Hello):
             s.put(keys.agent_register(rid), encode(reg))
+            s.put(keys.agent_report(rid), encode(state))
             continue
         a = msg.robots.get(rid)
         if a is None:

@@ -1,0 +1,119 @@
+"""Faults with real processes (issue 11): the coordinator killed with `kill -9` while robots carry and
+deliver, restarted on its ledger; the record must agree with the robots' reports and the world's poses."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+
+import pytest
+
+from shared.maps import OccupancyMap, default_map_path
+from shared.msgs_fleet import SubmitTask
+
+pytestmark = pytest.mark.integration
+
+MAP = OccupancyMap.load(default_map_path())
+PICK = MAP.station_points("pickup")
+PACK = MAP.station_points("packing")
+CHG = MAP.station_points("charging")
+TERMINAL = ("delivered", "late", "failed", "rejected")
+
+
+def actual_of(report) -> float:
+    return float(report.detail.rsplit("actual=", 1)[1])
+
+
+def poses_at(record_path, t: float) -> dict:
+    """The recorded sample nearest to world time `t`: robot id -> (x, y)."""
+    best, best_dt = None, math.inf
+    with open(record_path) as fp:
+        for line in fp:
+            d = json.loads(line)
+            dt = abs(d["t"] - t)
+            if dt < best_dt:
+                best, best_dt = d, dt
+            elif d["t"] > t + 1.0:
+                break
+    assert best is not None and best_dt <= 0.2, f"no pose sample near t={t}"
+    return {rid: (p[0], p[1]) for rid, p in best["poses"].items()}
+
+
+def start(fleet, tmp_path, n=3):
+    ledger = tmp_path / "ledger.sqlite"
+    record = tmp_path / "poses.jsonl"
+    fleet.start_router()
+    fleet.start_world("10", "--record", str(record))
+    coord = ["--ledger", str(ledger), "--grace", "6"]
+    fleet.start_coordinator(*coord)
+    chargers = [CHG["C01"], CHG["C09"], CHG["C17"]][:n]
+    for i, c in enumerate(chargers):
+        fleet.start_agent(f"r{i + 1}", c, charger=f"{c[0]},{c[1]}", journal=str(tmp_path / f"r{i + 1}.jsonl"))
+    fleet.wait_for(lambda: (st := fleet.status()) is not None and all(
+        (r := st.robots.get(f"r{i + 1}")) is not None and r.live and r.speed for i in range(n)), 30,
+        "all agents registered")
+    return coord, record
+
+
+def test_coordinator_kill_9_and_restart_the_record_agrees_with_the_robots_and_the_world(fleet, tmp_path):
+    coord, record = start(fleet, tmp_path)
+    specs = [("P00", "K0", 30.0, "a"), ("P14", "K4", 40.0, "b"), ("P22", "K2", 45.0, "c"),
+             ("P31", "K1", 60.0, "d"), ("P02", "K3", 80.0, "e"), ("P10", "K0", 140.0, "f")]
+    accepted = {}
+    for p, d, dt, tid in specs:
+        rep = fleet.submit(SubmitTask(PICK[p], PACK[d], dt, True, 2.0, 2.0, [], tid))
+        if rep.accepted:
+            accepted[tid] = rep
+    assert len(accepted) >= 5, accepted
+    # Kill the coordinator once a robot carries an item, and keep it down while robots deliver.
+    fleet.wait_for(lambda: fleet.reports_of("picked"), 30, "a robot loading an item")
+    coordinator = fleet.by_name["coordinator"]
+    coordinator.signal(signal.SIGKILL)
+    coordinator.proc.wait(5)
+    t_kill = time.monotonic()
+    fleet.wait_for(lambda: [r for _, r in list(fleet.reports) if r.kind == "delivered" and _ > t_kill], 30,
+                   "a delivery while the coordinator is down")
+    gap_deliveries = {r.task for t, r in list(fleet.reports) if r.kind == "delivered" and t > t_kill}
+    fleet.children.remove(coordinator)
+    fleet.start_coordinator(*coord)
+    done = fleet.wait_for(lambda: (st := fleet.status()) is not None and all(
+        st.tasks.get(t) is not None and st.tasks[t].state in TERMINAL for t in accepted) and st, 90,
+        "every accepted task ended")
+    reports = [r for _, r in list(fleet.reports)]
+    delivered = {}
+    for r in reports:
+        if r.kind == "delivered" and not r.replay:
+            delivered.setdefault(r.task, []).append(r)
+    fleet.by_name["world"].stop()  # flushes the pose record
+    for tid in accepted:
+        rec = done.tasks[tid]
+        robots = {r.robot for r in delivered.get(tid, [])}
+        assert len(robots) <= 1, f"{tid} delivered by {robots}: done twice"
+        if not robots:
+            assert rec.state == "failed", (tid, rec)  # no robot says it delivered: the record must not either
+            continue
+        (rid,) = robots
+        rep = delivered[tid][0]
+        # What the robots say, the record says; and the world saw the robot at the point at that time.
+        if not (rec.state in ("delivered", "late") and rec.robot == rid):
+            pytest.fail(f"{tid}: record {rec} but {rid} reported {rep}\n{fleet.output(120)}")
+        assert abs(rec.actual - actual_of(rep)) < 0.05, (tid, rec.actual, rep.detail)
+        x, y = poses_at(record, rec.actual)[rid]
+        dx, dy = x - rec.delivery[0], y - rec.delivery[1]
+        assert math.hypot(dx, dy) < 0.4, (tid, rid, (x, y), rec.delivery)
+    assert gap_deliveries and all(done.tasks[t].state in ("delivered", "late") for t in gap_deliveries), \
+        (gap_deliveries, {t: done.tasks[t] for t in gap_deliveries})
+    # None double-booked: per robot, the (start, delivery) intervals of what it did never overlap.
+    starts = {(r.robot, r.task): r.t for r in reports if r.kind == "started" and not r.replay}
+    spans: dict[str, list[tuple[float, float]]] = {}
+    for tid, reps in delivered.items():
+        r = reps[0]
+        spans.setdefault(r.robot, []).append((starts.get((r.robot, tid), r.t), actual_of(r)))
+    for rid, iv in spans.items():
+        iv.sort()
+        for (_a0, a1), (b0, _b1) in zip(iv, iv[1:]):
+            assert b0 >= a1 - 1e-6, f"{rid} held two tasks at once: {iv}"
+    on_time = [t for t in accepted if done.tasks[t].state == "delivered"]
+    assert len(on_time) == len(accepted), {t: (done.tasks[t].state, done.tasks[t].reason) for t in accepted}
