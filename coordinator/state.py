@@ -31,20 +31,7 @@ from typing import Any, Generic, TypeVar, cast
 
 from coordinator.assembly import assemble
 from coordinator.outbox import Outbox
-from coordinator.records import (
-    COMMITTED,
-    OPEN,
-    TERMINAL,
-    Pending,
-    RobotRec,
-    Round,
-    RoundResult,
-    Settings,
-    TaskRec,
-    TaskState,
-    Trigger,
-    Utilisation,
-)
+from coordinator.records import Pending, RobotRec, Round, RoundResult, Settings, TaskRec, Trigger, Utilisation
 from coordinator.registry import Registry
 from coordinator.rounds import Rounds
 from coordinator.taskbook import TaskBook
@@ -66,8 +53,7 @@ from shared.msgs_fleet import (
     UtilisationStatus,
 )
 
-__all__ = ["COMMITTED", "DEFAULT_SPEED_FACTOR", "OPEN", "TERMINAL", "CoordinatorState", "RobotRec", "Round",
-           "RoundResult", "TaskRec", "TaskState", "Trigger"]
+__all__ = ["DEFAULT_SPEED_FACTOR", "CoordinatorState", "RoundResult"]  # the record types: coordinator/records.py
 
 # Plan with this fraction of each robot's top speed. Measured on real local fleets (agent processes
 # driving sim2d bodies; `picked` reports carry each leg to the pick-up, driven at full speed): over 21

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from coordinator.state import COMMITTED, CoordinatorState, TaskRec, TaskState, Trigger
+from coordinator.records import COMMITTED, TaskRec, TaskState, Trigger
+from coordinator.state import CoordinatorState
 from shared.model import Mode, Task
 from shared.msgs_fleet import AgentReport, Availability, chain_from_links
 from shared.plan import RejectCode
@@ -90,7 +91,7 @@ def test_shards_cover_every_row_of_every_class_exactly_once(sizes, m):
         regs += [register(f"c{c}r{i}", speed=1.0 + c) for i in range(n)]
     classes = {r.robot: make(r).robots[r.robot].robot_class() for r in regs}
     shards = CoordinatorState.shards(classes, m)
-    for c, n in enumerate(sizes):
+    for c, _n in enumerate(sizes):
         members = [r.robot for r in regs if r.robot.startswith(f"c{c}")]
         rows = sorted(k for rid in members for k in shards[rid])
         assert rows == list(range(m))  # every row once

@@ -43,7 +43,7 @@ def tasks_strategy(max_tasks=14):
 
 
 def make_tasks(raw):
-    return [Task(f"T{j}", p, d, round(t, 3), round(l, 3), round(u, 3)) for j, (p, d, t, l, u) in enumerate(raw)]
+    return [Task(f"T{j}", p, d, round(t, 3), round(lt, 3), round(u, 3)) for j, (p, d, t, lt, u) in enumerate(raw)]
 
 
 def min_path_cover(problem, served):
