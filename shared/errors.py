@@ -8,10 +8,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from shared.verify import Verdict
+from typing import Protocol
 
 __all__ = ["PlanRejected", "ValidationError", "WireError"]
 
@@ -24,6 +21,13 @@ class WireError(ValueError):
     """A payload that is not a valid message of the expected kind."""
 
 
+class _Findings(Protocol):
+    """What a verdict offers an exception (shared.verify.Verdict): the errors it found."""
+
+    @property
+    def errors(self) -> list[str]: ...
+
+
 class PlanRejected(RuntimeError):
     """A solver produced a plan that the verifier refused; the plan must not be published.
 
@@ -31,6 +35,6 @@ class PlanRejected(RuntimeError):
         verdict: the verifier's `Verdict`, with every error it found.
     """
 
-    def __init__(self, verdict: Verdict) -> None:
+    def __init__(self, verdict: _Findings) -> None:
         super().__init__("plan failed verification: " + "; ".join(verdict.errors[:5]))
         self.verdict = verdict
