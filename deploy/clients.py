@@ -19,6 +19,7 @@ from typing import Any
 
 import zenoh
 
+from deploy.errors import NoAnswer
 from shared.bus.node import StopFlag
 from shared.bus.options import point
 from shared.bus.session import DEFAULT_ENDPOINT, client_config
@@ -27,10 +28,6 @@ from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply, SubmitReply,
 from shared.wire import ErrorReply, WireError, decode, encode
 
 REJECTED = 3
-
-
-class NoAnswer(RuntimeError):
-    pass
 
 
 def _common(ap: argparse.ArgumentParser) -> None:

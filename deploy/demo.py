@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from deploy.launcher import ConfigError
+from deploy.errors import ConfigError
 from deploy.ruf import run_study
 from deploy.scenario import run_scenario
 from shared.bus.node import StopFlag

@@ -41,30 +41,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from coordinator.state import DEFAULT_SPEED_FACTOR
+from deploy.errors import ConfigError
 from deploy.process import Child, python_module
 from shared.bus.node import StopFlag
 from shared.bus.session import open_client
 from shared.clock import WorldClock
-from shared.errors import ValidationError
+from shared.errors import SpecError, ValidationError
 from shared.keys import Keys
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Mode
 from shared.msgs_fleet import RobotStatus, StatusQuery, StatusReply, SubmitReply, SubmitTask
 from shared.msgs_world import WorldClock as ClockMsg
 from shared.msgs_world import WorldHold
-from shared.spec import FleetSpec, RobotSpec, SpecError
+from shared.spec import FleetSpec, RobotSpec
 from shared.wire import WireError, decode, encode, plain
 
 TOP = {"map", "router", "ns", "world_speed", "speed_factor", "world", "coordinator", "agents", "classes",
        "robots", "tasks", "duration"}
 TASK_FIELDS = {"submit_at", "id", "pickup", "delivery", "delivery_time", "load_time", "unload_time", "skills"}
 EXTRA_FIELDS = {"args"}
-
-
-class ConfigError(Exception):
-    def __init__(self, errors: list[str]) -> None:
-        super().__init__("; ".join(errors))
-        self.errors = errors
 
 
 @dataclass

@@ -69,7 +69,8 @@ from typing import Any
 
 import numpy as np
 
-from deploy.launcher import ConfigError, FleetConfig, Launcher, _num, _unknown, load_config, lockstep
+from deploy.errors import ConfigError
+from deploy.launcher import FleetConfig, Launcher, _num, _unknown, load_config, lockstep
 from deploy.process import free_port
 from deploy.report import write_report
 from shared.bus.node import StopFlag

@@ -10,11 +10,19 @@ from __future__ import annotations
 
 from typing import Protocol
 
-__all__ = ["PlanRejected", "ValidationError", "WireError"]
+__all__ = ["PlanRejected", "SpecError", "ValidationError", "WireError"]
 
 
 class ValidationError(ValueError):
     """A task, robot or instance that breaks the model's rules; the message says which field and why."""
+
+
+class SpecError(ValidationError):
+    """A fleet spec with one or more errors; `errors` lists each one, naming its robot and field."""
+
+    def __init__(self, errors: list[str]) -> None:
+        super().__init__("; ".join(errors))
+        self.errors = errors
 
 
 class WireError(ValueError):

@@ -21,23 +21,15 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from shared.errors import ValidationError
+from shared.errors import SpecError, ValidationError
 from shared.maps import OccupancyMap
 from shared.model import Mode, Point, Robot, RobotClass
 
-__all__ = ["ClassSpec", "FleetSpec", "RobotSpec", "SpecError", "NAME_FORBIDDEN", "check_name"]
+__all__ = ["ClassSpec", "FleetSpec", "RobotSpec", "NAME_FORBIDDEN", "check_name"]
 
 NAME_FORBIDDEN = "/*$?# "  # characters a robot id or namespace may not hold (they are key chunks)
 CLASS_FIELDS = ("speed", "accel", "radius", "skills")
 ROBOT_FIELDS = ("id", "class", "pose", "mode", "charger", "speed", "accel", "radius", "skills")
-
-
-class SpecError(ValidationError):
-    """A fleet spec with one or more errors; `errors` lists each one, naming its robot and field."""
-
-    def __init__(self, errors: list[str]) -> None:
-        super().__init__("; ".join(errors))
-        self.errors = errors
 
 
 def check_name(v: object, what: str) -> str:

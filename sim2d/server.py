@@ -55,8 +55,9 @@ from shared.msgs_world import (
     WorldStatus,
 )
 from shared.wire import decode, encode
+from sim2d.errors import WorldError
 from sim2d.lockstep import Barrier, Holds
-from sim2d.world import RobotSpec, World, WorldError
+from sim2d.world import RobotSpec, World
 
 log = logging.getLogger("jitfleet.sim2d")
 

@@ -25,6 +25,7 @@ from typing import IO
 import pymunk
 
 from shared.maps import OccupancyMap, Rect, merge_rects
+from sim2d.errors import WorldError
 
 ROBOT, WALL, FAILED = 1, 2, 3  # collision types; 0 is Pymunk's default and is not used for robots
 
@@ -80,10 +81,6 @@ class _Closure:
     t_close: float
     t_open: float  # inf = until opened
     shape: pymunk.Poly | None = None
-
-
-class WorldError(ValueError):
-    """A request the world refuses (unknown robot, duplicate id, spawn inside an obstacle, ...)."""
 
 
 class World:

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from deploy.demo import SCENARIOS
-from deploy.launcher import ConfigError
+from deploy.errors import ConfigError
 from deploy.report import build_report, ruf_from_intervals, write_report
 from deploy.scenario import load_scenario
 from shared.maps import OccupancyMap

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from shared.maps import OccupancyMap, Rect, default_map_path, merge_rects
-from sim2d.world import RobotSpec, World, WorldError
+from sim2d.errors import WorldError
+from sim2d.world import RobotSpec, World
 
 
 @pytest.fixture(scope="module")
