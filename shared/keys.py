@@ -9,10 +9,14 @@ DEFAULT_NS = "default"
 
 @dataclass(frozen=True, slots=True)
 class Keys:
+    """The key expressions of one fleet (namespace `ns`); methods take a robot id for per-robot keys and
+    the `*_all` properties are the wildcards that match every robot's."""
+
     ns: str = DEFAULT_NS
 
     @property
     def root(self) -> str:
+        """The fleet's prefix: every key lives under it."""
         return f"jitfleet/{self.ns}"
 
     # --- world (sim2d) --------------------------------------------------------------------------
@@ -22,6 +26,7 @@ class Keys:
 
     @property
     def world_cmd_all(self) -> str:
+        """Every robot's velocity commands (the world subscribes)."""
         return f"{self.root}/world/cmd/*"
 
     @property
@@ -36,6 +41,7 @@ class Keys:
 
     @property
     def world_contacts(self) -> str:
+        """Contacts the physics saw (world -> all)."""
         return f"{self.root}/world/events/contact"
 
     @property
@@ -65,13 +71,16 @@ class Keys:
 
     @property
     def alive_all(self) -> str:
+        """Every agent's liveliness token (the coordinator and a lockstep world watch them)."""
         return f"{self.root}/alive/*"
 
     def agent_register(self, robot: str) -> str:
+        """One agent's spec (Register), at start and whenever the coordinator says Hello."""
         return f"{self.root}/agent/{robot}/register"
 
     @property
     def agent_register_all(self) -> str:
+        """Every agent's Register (the coordinator subscribes)."""
         return f"{self.root}/agent/*/register"
 
     def agent_report(self, robot: str) -> str:
@@ -80,6 +89,7 @@ class Keys:
 
     @property
     def agent_report_all(self) -> str:
+        """Every agent's reports (the coordinator subscribes)."""
         return f"{self.root}/agent/*/report"
 
     def agent_status(self, robot: str) -> str:
@@ -97,6 +107,7 @@ class Keys:
 
     @property
     def plan_rows_all(self) -> str:
+        """Every agent's cost rows (the coordinator subscribes)."""
         return f"{self.root}/plan/rows/*"
 
     @property

@@ -14,6 +14,8 @@ Point = tuple[float, float]
 
 
 class Mode(str, Enum):  # noqa: UP042 (a StrEnum would change what str() and logs print for a mode)
+    """A robot's mode: active (may work), rest (at its charger until woken), failed (out of the fleet)."""
+
     ACTIVE = "active"
     REST = "rest"
     FAILED = "failed"
@@ -84,6 +86,7 @@ class Task:
 
     @property
     def finish_time(self) -> float:
+        """World time the robot is free again: the delivery time plus the unloading time, s."""
         return self.delivery_time + self.unload_time
 
     FIELDS = ("id", "pickup", "delivery", "delivery_time", "load_time", "unload_time", "skills")
@@ -132,10 +135,12 @@ class RobotClass:
     skills: tuple[str, ...]
 
     def can_do(self, task: Task) -> bool:
+        """The class has every skill the task needs."""
         return task.skills <= set(self.skills)
 
     @property
     def label(self) -> str:
+        """A short name: speed, radius and skills, e.g. v1/r0.3/cold."""
         sk = "+".join(self.skills) if self.skills else "-"
         return f"v{self.speed:g}/r{self.radius:g}/{sk}"
 
@@ -156,12 +161,15 @@ class Robot:
 
     @property
     def robot_class(self) -> RobotClass:
+        """Its class: robots of equal speed, radius and skills share subsequent-task costs."""
         return RobotClass(self.speed, self.radius, tuple(sorted(self.skills)))
 
     def can_do(self, task: Task) -> bool:
+        """The robot has every skill the task needs."""
         return task.skills <= self.skills
 
     def available(self, now: float) -> float:
+        """World time it can start new work: now, or later when it is busy until `available_at`."""
         return now if self.available_at is None else max(now, self.available_at)
 
     def with_(self, **changes: Any) -> Robot:

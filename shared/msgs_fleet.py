@@ -234,6 +234,9 @@ class Availability:
 @message("plan_request")
 @dataclass(slots=True)
 class PlanRequest:
+    """A planning round's request to every agent: the open tasks and the candidates' availability, with
+    each agent's shard of its class's subsequent rows (module docstring, step 1)."""
+
     plan_id: int
     t_ref: float  # reference world time the plan is made for
     deadline_s: float  # wall seconds from sending within which rows must arrive
@@ -296,6 +299,9 @@ class CostRows:
 @message("assignment")
 @dataclass(slots=True)
 class Assignment:
+    """A verified plan as links (first task of each robot, next task after each task): each agent builds its
+    own chain from it (module docstring, step 3)."""
+
     plan_id: int
     t_ref: float
     first: dict[str, str]  # robot -> its first (uncommitted) task
@@ -346,6 +352,8 @@ class AgentReport:
 @message("submit")
 @dataclass(slots=True)
 class SubmitTask:
+    """A task submission (client -> coordinator's tasks queryable); points in m, times in fleet seconds."""
+
     pickup: tuple[float, float]
     delivery: tuple[float, float]
     delivery_time: float

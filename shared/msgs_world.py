@@ -29,6 +29,8 @@ from shared.wire import message
 @message("world.cmd")
 @dataclass(slots=True)
 class VelocityCmd:
+    """An agent's velocity command for its body, m/s in the map frame (agent -> world)."""
+
     robot: str
     vx: float
     vy: float
@@ -39,6 +41,8 @@ class VelocityCmd:
 @message("world.robot_state")
 @dataclass(slots=True)
 class RobotState:
+    """One body in the world: position (m), velocity (m/s), footprint radius (m); failed bodies are obstacles."""
+
     id: str
     x: float
     y: float
@@ -51,6 +55,8 @@ class RobotState:
 @message("world.poses")
 @dataclass(slots=True)
 class WorldPoses:
+    """Every body's state at world time `t` (world -> all), published at the world's rate."""
+
     t: float
     robots: list[RobotState] = field(default_factory=list)
     seq: int = 0  # numbers the poses messages; in lockstep each robot answers with VelocityCmd(step=seq)
@@ -60,6 +66,8 @@ class WorldPoses:
 @message("world.clock")
 @dataclass(slots=True)
 class WorldClock:
+    """The world's clock: world time `t` (s) and how fast it runs against the wall (world -> all)."""
+
     t: float
     speed: float  # measured world seconds per wall second (what shared.clock.WorldClock extrapolates with);
     #               0.0 in lockstep: world time moves only from one sample to the next, never in between
@@ -69,6 +77,8 @@ class WorldClock:
 @message("world.contact")
 @dataclass(slots=True)
 class ContactEvent:
+    """A contact the physics saw begin, at world time `t` and point (x, y), m."""
+
     t: float
     kind: str  # "robot-robot" | "robot-wall" | "robot-failed"
     a: str  # robot id
@@ -80,6 +90,8 @@ class ContactEvent:
 @message("world.map")
 @dataclass(slots=True)
 class MapChange:
+    """The planning map's road closures changed: a new `version` with every closure in force."""
+
     t: float
     version: int
     closures: list[list[float]] = field(default_factory=list)  # each [x0, y0, x1, y1]
@@ -88,12 +100,16 @@ class MapChange:
 @message("world.status_request")
 @dataclass(slots=True)
 class StatusRequest:
+    """Ask the world for its status."""
+
     pass
 
 
 @message("world.status")
 @dataclass(slots=True)
 class WorldStatus:
+    """The world's status: bodies, contact counts, map version and closures, lockstep bookkeeping."""
+
     t: float
     speed: float  # configured time-scale factor; 0.0 = as fast as possible
     robots: list[RobotState]
@@ -125,6 +141,7 @@ class WorldHold:
     runner holds it at the time of its next submission or event; the world starts held by "start" when
     run with --paused.
     """
+
     holder: str
     until: float
     lease: float = 5.0
@@ -133,6 +150,8 @@ class WorldHold:
 @message("world.spawn")
 @dataclass(slots=True)
 class SpawnRobot:
+    """Add a body (control request): position (m), radius (m), limits (m/s, m/s²), mass (kg)."""
+
     id: str
     x: float
     y: float
@@ -145,18 +164,24 @@ class SpawnRobot:
 @message("world.fail")
 @dataclass(slots=True)
 class FailRobot:
+    """Freeze a body where it stands: a failed robot stays as an obstacle (control request)."""
+
     id: str
 
 
 @message("world.remove")
 @dataclass(slots=True)
 class RemoveRobot:
+    """Remove a body from the world (control request)."""
+
     id: str
 
 
 @message("world.close_road")
 @dataclass(slots=True)
 class CloseRoad:
+    """Close a rectangle [x0, x1] x [y0, y1], m, to every robot (control request)."""
+
     x0: float
     y0: float
     x1: float
@@ -167,12 +192,16 @@ class CloseRoad:
 @message("world.open_road")
 @dataclass(slots=True)
 class OpenRoad:
+    """Reopen the closure named `id` (control request)."""
+
     id: str
 
 
 @message("world.control_reply")
 @dataclass(slots=True)
 class ControlReply:
+    """The world's answer to a control request: ok, or refused with a reason."""
+
     ok: bool
     reason: str = ""
     t: float = 0.0
