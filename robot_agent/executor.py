@@ -19,13 +19,13 @@ and the delivery leg when still going to the pick-up, is later than that) is rep
 reason a person understands (path blocked when the robot made no progress, else by how much it would be
 late), and the robot moves on to its next task.
 
-Commitment (docs/design.md §1, shared.msgs_fleet): the current task is committed from the moment the robot starts
-moving to its pick-up until it has unloaded. An assignment never takes it away: if the assignment gives
+Commitment (docs/design.md §1, shared.msgs_fleet): the current task is committed from the moment the robot
+starts moving to its pick-up until it has unloaded. An assignment never takes it away: if the assignment gives
 the committed task to another robot, the robot keeps it and emits a `conflict`; otherwise the committed
 task stays first and the assignment's chain follows. The one exception is a race: two robots started the
 same task, each under the plan it held, and the coordinator took the other's claim (the assignment's
-`committed` map names the other robot): a robot that has not loaded the item gives it up (`released`). Plan ids only grow: a repeated or older assignment
-is ignored, so applying the same one twice changes nothing.
+`committed` map names the other robot): a robot that has not loaded the item gives it up (`released`).
+Plan ids only grow: a repeated or older assignment is ignored, so applying the same one twice changes nothing.
 
 Motion is delegated to a follower made by `follower_factory(path, deadline, margin)`: any object with
 `command(pose, velocity, neighbours, t) -> (vx, vy)` and a `done` flag (robot_agent.follower.Follower by
@@ -38,14 +38,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
+from typing import Protocol
 
 from robot_agent.follower import Follower, WallField, travel_time
 from robot_agent.waiting import waiting_spot
 from shared.model import Point, Task
 
 
-class Phase(str, Enum):
+class Phase(StrEnum):
     IDLE = "idle"
     TO_PICKUP = "to_pickup"
     LOADING = "loading"
@@ -75,12 +76,21 @@ class ExecEvent:
     data: dict = field(default_factory=dict)
 
 
+class Motion(Protocol):
+    """What the executor needs of a follower (see the module doc)."""
+
+    @property
+    def done(self) -> bool: ...
+
+    def command(self, pose, velocity, neighbours=(), t: float = 0.0) -> tuple[float, float]: ...
+
+
 class _StoppedFollower:
     """Stands still (used when there is nowhere to go)."""
 
     done = True
 
-    def command(self, pose, velocity, neighbours=(), t: float = 0.0):
+    def command(self, pose, velocity, neighbours=(), t: float = 0.0) -> tuple[float, float]:
         return (0.0, 0.0)
 
 
@@ -119,7 +129,7 @@ class Executor:
         self.queue: list[Task] = []  # what follows it
         self.done_ids: set[str] = set()  # delivered or failed here: never started again
         self.events: list[ExecEvent] = []
-        self.follower = None
+        self.follower: Motion | None = None
         self._phase_until = 0.0  # end of LOADING / UNLOADING
         self._want_rest = rest
         self.delivered: list[tuple[str, float]] = []  # (task, actual delivery time)
@@ -149,6 +159,12 @@ class Executor:
     def loaded(self) -> bool:
         return self.phase in LOADED_PHASES
 
+    @property
+    def _task(self) -> Task:
+        """The current task, in a phase that has one (every committed phase: see the module doc)."""
+        assert self.current is not None, f"phase {self.phase.value} without a current task"
+        return self.current
+
     def apply(self, plan_id: int, chain: list[Task], elsewhere: Iterable[str] = (), rest: bool = False,
               committed: dict[str, str] | None = None) -> bool:
         """Apply an assignment's chain for this robot; `elsewhere`: task ids other robots were given;
@@ -161,8 +177,9 @@ class Executor:
         self.plan_id = plan_id
         elsewhere = set(elsewhere)
         cur = self.committed
-        owner = next((r for r, t in (committed or {}).items() if cur is not None and t == cur.id and r != self.robot), None)
-        if owner is not None and not self.loaded:
+        owner = next((r for r, t in (committed or {}).items()
+                      if cur is not None and t == cur.id and r != self.robot), None)
+        if cur is not None and owner is not None and not self.loaded:
             # Two robots started this task in a race (each under the plan it held) and the coordinator
             # took the other one's claim: give it up, so that one robot, not two, goes for the item.
             self._emit("released", cur.id, f"task {cur.id} is committed to {owner} (plan {plan_id}); "
@@ -195,13 +212,13 @@ class Executor:
         if follower_factory is not None:
             self.make_follower = follower_factory
         if self.phase == Phase.TO_PICKUP:
-            self._move(self.current.pickup, None, fail_reason="pick-up unreachable after map change")
+            self._move(self._task.pickup, None, fail_reason="pick-up unreachable after map change")
         elif self.phase == Phase.TO_DELIVERY:
-            self._move(self.current.delivery, self.current.delivery_time,
+            self._move(self._task.delivery, self._task.delivery_time,
                        fail_reason="delivery point unreachable after map change")
         elif self.phase in (Phase.TO_SPOT, Phase.HOLDING):
             self.phase = Phase.TO_DELIVERY  # straight to the station: the spot may be cut off now
-            self._move(self.current.delivery, self.current.delivery_time,
+            self._move(self._task.delivery, self._task.delivery_time,
                        fail_reason="delivery point unreachable after map change")
         elif self.phase == Phase.TO_REST:
             self._go_rest()
@@ -234,7 +251,7 @@ class Executor:
         if self.phase in (Phase.LOADING, Phase.UNLOADING):
             return self._phase_until
         if self.phase == Phase.WAITING:
-            return self.current.delivery_time
+            return self._task.delivery_time
         if self.phase == Phase.HOLDING:
             return self._leave_at
         return None
@@ -251,10 +268,11 @@ class Executor:
             return self.pose, now, None
         # unloading: the task is done (delivered), only its unload time still binds the robot
         tid = None if self.phase == Phase.UNLOADING else cur.id
-        return tuple(cur.delivery), max(now, cur.finish_time), tid
+        return (cur.delivery[0], cur.delivery[1]), max(now, cur.finish_time), tid
 
     def chain_ids(self) -> list[str]:
-        head = [self.current.id] if self.committed is not None else []
+        cur = self.committed
+        head = [cur.id] if cur is not None else []
         return head + [t.id for t in self.queue]
 
     def status(self) -> dict:
@@ -354,7 +372,7 @@ class Executor:
 
     def _to_delivery(self) -> None:
         """After loading: straight to the station, or to a waiting spot beside it when early."""
-        cur = self.current
+        cur = self._task
         spot = self._waiting_spot(cur) if self.hold_early and self.speed else None
         if spot is not None:
             lead = self._travel(self._distance(spot, cur.delivery)) * 1.25 + self.margin + 0.5
@@ -373,11 +391,11 @@ class Executor:
         """Leave the waiting spot for the station point (occupied or not: avoidance handles a follower)."""
         self.phase = Phase.TO_DELIVERY
         self.spot = None
-        self._move(self.current.delivery, self.current.delivery_time, "delivery point unreachable")
+        self._move(self._task.delivery, self._task.delivery_time, "delivery point unreachable")
 
     def _waiting_spot(self, task: Task) -> Point | None:
 
-        st = tuple(task.delivery)
+        st = (task.delivery[0], task.delivery[1])
         avoid = [p for p in self.stations if math.hypot(p[0] - st[0], p[1] - st[1]) > 0.05]
         avoid += [(n.x, n.y) for n in self.neighbours if hasattr(n, "x")]
         try:
@@ -433,7 +451,7 @@ class Executor:
 
     def _advance(self) -> bool:
         """One phase transition if its condition holds; True if the phase changed."""
-        ph, t, cur = self.phase, self.t, self.current
+        ph, t = self.phase, self.t
         f = self.follower
         if ph == Phase.IDLE:
             if self.queue:
@@ -450,7 +468,7 @@ class Executor:
             return False
         if ph == Phase.TO_PICKUP and f is not None and f.done:
             self.phase = Phase.LOADING
-            self._phase_until = t + cur.load_time
+            self._phase_until = t + self._task.load_time
             if self._leg:
                 self._leg["arrived"] = t
             return True
@@ -465,7 +483,7 @@ class Executor:
                 data = {"leg_plan_m": round(leg["plan"], 3), "leg_path_m": round(leg["path"], 3),
                         "leg_s": round(dt, 3)}
             self._leg = {}
-            self._emit("picked", cur.id, detail, **data)
+            self._emit("picked", self._task.id, detail, **data)
             self._to_delivery()
             return True
         if ph == Phase.TO_SPOT and (t >= self._leave_at or (f is not None and f.done)):
@@ -481,7 +499,8 @@ class Executor:
         if ph == Phase.TO_DELIVERY and f is not None and f.done:
             self.phase = Phase.WAITING
             return True
-        if ph == Phase.WAITING and t >= cur.delivery_time - 1e-9:
+        if ph == Phase.WAITING and t >= self._task.delivery_time - 1e-9:
+            cur = self._task
             late = t - cur.delivery_time
             self.done_ids.add(cur.id)
             self.delivered.append((cur.id, t))
