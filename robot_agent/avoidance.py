@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from shared.maps import merge_rects
 
@@ -39,8 +40,6 @@ class WallField:
     """Distance from any point to the nearest blocked cell, and that cell's centre (O(1) lookups)."""
 
     def __init__(self, omap) -> None:
-        from scipy import ndimage
-
         self.map = omap
         blocked = np.pad(omap.blocked, 1, constant_values=True)  # the border is a wall
         dist, idx = ndimage.distance_transform_edt(~blocked, return_indices=True)

@@ -116,7 +116,7 @@ class Follower:
                  safety: bool = True, safety_lag: float | None = None, safety_brake: float = 0.75,
                  safety_margin: float = 0.05, centre: bool = True, centre_clearance: float = 1.0,
                  detour: bool = True) -> None:
-        pts = [tuple(map(float, p)) for p in path]
+        pts = [(float(x), float(y)) for x, y in path]
         if not pts:
             raise ValueError("a path needs at least one point")
         if len(pts) == 1:
