@@ -204,7 +204,7 @@ class World:
 
     def remove_robot(self, rid: str) -> None:
         r = self._robot(rid)
-        items = [r.body, r.shape]
+        items: list[pymunk.Body | pymunk.Shape | pymunk.Constraint] = [r.body, r.shape]
         if r.joint is not None:
             items.append(r.joint)
         if not r.failed:
@@ -303,7 +303,9 @@ class World:
         if pts:
             x, y = pts[0].point_a
         else:
-            x, y = (sa.body.position + sb.body.position) / 2
+            ba, bb = sa.body, sb.body
+            assert ba is not None and bb is not None  # shapes in the space are attached to bodies
+            x, y = (ba.position + bb.position) / 2
         # The step being integrated ends at self.time + dt; report the contact within it.
         c = Contact(round(self.time + self.dt, 9), kind, a, b, float(x), float(y))
         self.counts[kind] += 1
