@@ -34,7 +34,8 @@ def parse_args(argv):
                                              "coordinator, one agent process per robot), then the offline RUF "
                                              "study; write a report with plots per scenario.")
     ap.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
-    ap.add_argument("--speed", default=None, help="world speed for both scenarios (default: each file's, 10x in lockstep; 'max': lockstep as "
+    ap.add_argument("--speed", default=None,
+                    help="world speed for both scenarios (default: each file's, 10x in lockstep; 'max': lockstep as "
                          "fast as the fleet can follow)")
     ap.add_argument("--only", choices=[Path(d).stem for d in DEMO], default=None, help="run one scenario only")
     ap.add_argument("--no-ruf", action="store_true", help="skip the offline RUF study")
@@ -69,7 +70,8 @@ def main(argv=None) -> int:
         run_study([0.05, 0.1, 0.2], 300.0, 1, out / "ruf")
     print(f"\n=== jitfleet demo finished in {time.monotonic() - wall0:.0f} s wall ===")
     for name, code, run_dir in done:
-        print(f"  {Path(name).stem}: {'report ' + str(run_dir / 'report.json') if code == 0 else 'FAILED, see ' + str(run_dir / 'logs')}"
+        result = "report " + str(run_dir / "report.json") if code == 0 else "FAILED, see " + str(run_dir / "logs")
+        print(f"  {Path(name).stem}: {result}"
               f"; plots {run_dir}/map.png, active.png, ruf.png; animate: jitfleet replay {run_dir}")
     if not a.no_ruf and not a.only:
         print(f"  ruf: {out / 'ruf' / 'ruf.json'}, {out / 'ruf' / 'ruf.png'}")

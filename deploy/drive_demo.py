@@ -22,11 +22,12 @@ from robot_agent.avoidance import Neighbour, WallField
 from robot_agent.follower import Follower
 from shared.bus.node import StopFlag, ready
 from shared.bus.session import client_config
+from shared.errors import WireError
 from shared.keys import DEFAULT_NS, Keys
 from shared.maps import OccupancyMap, Rect, default_map_path
 from shared.msgs_world import ControlReply, MapChange, RemoveRobot, SpawnRobot, VelocityCmd, WorldPoses
 from shared.paths import GridPaths
-from shared.wire import WireError, decode, encode
+from shared.wire import decode, encode
 
 
 def _xy(text: str) -> tuple[float, float]:

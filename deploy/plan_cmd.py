@@ -7,8 +7,8 @@ import json
 import sys
 
 from coordinator.solver import METHODS, solve
+from shared.errors import ValidationError
 from shared.instance import load_instance
-from shared.model import ValidationError
 from shared.verify import PlanRejected, verify
 
 

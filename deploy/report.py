@@ -31,7 +31,7 @@ CLOCK_SLACK = 1.0  # world seconds
 
 # --- reading ---------------------------------------------------------------------------------------
 def load_poses(path: Path) -> list[dict]:
-    out = []
+    out: list[dict] = []
     if not Path(path).exists():
         return out
     with open(path) as fh:
@@ -54,7 +54,7 @@ def tracks(poses: list[dict], t0: float = 0.0) -> dict[str, np.ndarray]:
     return {rid: np.asarray(v, dtype=float) for rid, v in acc.items()}
 
 
-def driven(tr: np.ndarray, t_from: float = -math.inf, t_to: float = math.inf) -> float:
+def driven(tr: np.ndarray | None, t_from: float = -math.inf, t_to: float = math.inf) -> float:
     """Path length of a track within [t_from, t_to]; steps below 1 mm (jitter of a parked body) are ignored."""
     if tr is None or len(tr) < 2:
         return 0.0
@@ -158,7 +158,8 @@ def build_report(run_dir: str | Path) -> dict:
             outcome = state if state in ("delivered", "late", "failed", "rejected") else "unfinished"
             actual = rec.get("actual")
             row.update(outcome=outcome, state=state, robot=rec.get("robot"), code=rec.get("code") or "",
-                       reason=rec.get("reason") or "", planned={k: (v - t0) for k, v in (rec.get("planned") or {}).items()},
+                       reason=rec.get("reason") or "",
+                       planned={k: (v - t0) for k, v in (rec.get("planned") or {}).items()},
                        actual=None if actual is None else round(actual - t0, 3))
             if outcome == "unfinished":
                 row["reason"] = f"still {state} when the run stopped at t = {t_end:.1f} s"
@@ -271,7 +272,8 @@ def build_report(run_dir: str | Path) -> dict:
         "world_speed": scen.get("world_speed"), "speed_factor": scen.get("speed_factor"),
         "arrival_rate": rate,
         "ended": (run.get("result") or {}).get("ended"), "world_duration_s": round(t_end, 2),
-        "wall_s": (run.get("result") or {}).get("wall_s"), "startup_wall_s": (run.get("result") or {}).get("startup_wall_s"),
+        "wall_s": (run.get("result") or {}).get("wall_s"),
+        "startup_wall_s": (run.get("result") or {}).get("startup_wall_s"),
         "counts": dict(counts, total=n, sum_ok=sum(counts.values()) == n),
         "on_time_share": round(on_time / n, 4) if n else None,
         "on_time_share_of_accepted": round(on_time / accepted, 4) if accepted else None,
@@ -294,8 +296,9 @@ def build_report(run_dir: str | Path) -> dict:
                      "rounds_missing_agents": sum(1 for e in plans if (e.get("data") or {}).get("missing"))},
         "events": handled,
         "event_counts": (status.get("events") or {}),
-        "ruf": {"n_percent": ruf, "from": "the coordinator's per-robot working flag (first start to last unloading end) polled every "
-                                         f"~0.2 s wall ({_resolution(samples)} world s median between samples)",
+        "ruf": {"n_percent": ruf,
+                "from": "the coordinator's per-robot working flag (first start to last unloading end) polled every "
+                        f"~0.2 s wall ({_resolution(samples)} world s median between samples)",
                 "coordinator_fraction_by_active": (status.get("utilisation") or {}).get("fraction_by_active")},
     }
     return report
@@ -382,7 +385,8 @@ def plot_map(report: dict, run_dir: Path, out: Path) -> None:
         if r.get("failed_at") is not None:
             ax.plot(v[-1, 1], v[-1, 2], marker="X", color="red", ms=12, mec="k")
         handles.append(Line2D([], [], color=col[r["id"]], marker="^", mec="k",
-                              label=f"{r['id']} ({r['class'] or '-'}): {r['driven_m']:.0f} m, {len(r['tasks_done'])} task(s)"))
+                              label=f"{r['id']} ({r['class'] or '-'}): {r['driven_m']:.0f} m, "
+                                    f"{len(r['tasks_done'])} task(s)"))
     many = len(report["tasks"]) > 12
     for t in report["tasks"]:
         c = {"delivered": "tab:green", "late": "tab:orange", "failed": "tab:red", "rejected": "tab:gray",
@@ -433,8 +437,8 @@ def plot_active(report: dict, out: Path) -> None:
         ax.axvline(x, color="tab:gray", lw=0.5, alpha=0.5)
     for e in report["events"]:
         ax.axvline(e["t"], color="red", ls="--", lw=1)
-        ax.annotate(e["kind"] + (f" {e.get('robot')}" if e.get("robot") else ""), (e["t"], ax.get_ylim()[1] * 0.95 or 1),
-                    rotation=90, fontsize=7, color="red", va="top")
+        ax.annotate(e["kind"] + (f" {e.get('robot')}" if e.get("robot") else ""),
+                    (e["t"], ax.get_ylim()[1] * 0.95 or 1), rotation=90, fontsize=7, color="red", va="top")
     ax.set_xlabel("world time since start (s)  [grey lines: deliveries]")
     ax.set_ylabel("robots")
     ax.set_xlim(0, max(report["world_duration_s"], 1))
@@ -483,7 +487,8 @@ def write_report(run_dir: str | Path, plots: bool = True, out=sys.stdout) -> dic
     if plots:
         plot_map(rep, run_dir, run_dir / "map.png")
         plot_active(rep, run_dir / "active.png")
-        label = f"Q = {rep['arrival_rate']:g} /s" if rep["arrival_rate"] else f"this run ({rep['counts']['total']} tasks)"
+        label = (f"Q = {rep['arrival_rate']:g} /s" if rep["arrival_rate"]
+                 else f"this run ({rep['counts']['total']} tasks)")
         plot_ruf({label: rep["ruf"]["n_percent"]}, run_dir / "ruf.png", f"{rep['scenario']}: RUF(n) of the run")
         files.update(map=str(run_dir / "map.png"), active=str(run_dir / "active.png"), ruf=str(run_dir / "ruf.png"))
     rep["files"] = files
@@ -509,8 +514,9 @@ def summary(rep: dict) -> str:
     lines = [f"== report {rep['scenario']} ({rep['world_duration_s']:.0f} world s, {rep['wall_s']} s wall, "
              f"world speed {rep['world_speed']}) ==",
              f"tasks {c['total']}: delivered on time {c['delivered']}, late {c['late']}, failed {c['failed']}, "
-             f"rejected {c['rejected']}, unfinished {c['unfinished']}  (on time {100 * (rep['on_time_share'] or 0):.1f} %"
-             f" of all, {100 * (rep['on_time_share_of_accepted'] or 0):.1f} % of accepted)"]
+             f"rejected {c['rejected']}, unfinished {c['unfinished']}  "
+             f"(on time {100 * (rep['on_time_share'] or 0):.1f} % of all, "
+             f"{100 * (rep['on_time_share_of_accepted'] or 0):.1f} % of accepted)"]
     if lat.get("n"):
         lines.append(f"delivery time offset (actual - due) over {lat['n']} deliveries: mean {lat['mean']:+.2f} s, "
                      f"p50 {lat['p50']:+.2f}, p95 {lat['p95']:+.2f}, max {lat['max']:+.2f} s")

@@ -33,7 +33,7 @@ from shared.costs import build_problem
 from shared.generate import poisson_times
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Mode, Robot, Task
-from shared.verify import verify
+from shared.verify import TaskTimes, verify
 
 
 def study(rate: float, duration: float, seed: int, robots: int = 10, speed: float = 1.0, radius: float = 0.3,
@@ -55,10 +55,10 @@ def study(rate: float, duration: float, seed: int, robots: int = 10, speed: floa
                                       round(float(rng.uniform(1, 3)), 2), round(float(rng.uniform(1, 3)), 2))))
     fleet = [Robot(f"R{i}", chargers[i % len(chargers)], speed, radius, frozenset(), Mode.REST) for i in range(robots)]
     pose = {r.id: r.pose for r in fleet}  # where an idle robot is (it stays at its last delivery)
-    committed: dict[str, list] = {r.id: [] for r in fleet}  # started tasks per robot: TaskTimes
-    executed: dict[str, object] = {}  # task id -> TaskTimes of the plan that started it
+    committed: dict[str, list[TaskTimes]] = {r.id: [] for r in fleet}  # started tasks per robot
+    executed: dict[str, TaskTimes] = {}  # task id -> TaskTimes of the plan that started it
     open_tasks: dict[str, Task] = {}
-    planned: dict[str, object] = {}  # open task id -> TaskTimes in the last plan
+    planned: dict[str, TaskTimes] = {}  # open task id -> TaskTimes in the last plan
     rejected: dict[str, str] = {}
     solve_ms = []
     t_wall = time.perf_counter()
@@ -125,7 +125,7 @@ def study(rate: float, duration: float, seed: int, robots: int = 10, speed: floa
     for rid, tts in committed.items():
         # Latest departure that still makes the delivery: tD - (travel + load) = deliver - (arrive - depart).
         ivs = sorted((max(tt.depart, tt.deliver - (tt.arrive_delivery - tt.depart)), tt.free) for tt in tts)
-        merged = []
+        merged: list[tuple[float, float]] = []
         for a, b in ivs:
             if merged and a <= merged[-1][1] + 1e-9:
                 merged[-1] = (merged[-1][0], max(merged[-1][1], b))
@@ -136,7 +136,8 @@ def study(rate: float, duration: float, seed: int, robots: int = 10, speed: floa
     top = max([int(n) for n, v in ruf.items() if v > 0] + [0])
     ruf = {n: v for n, v in ruf.items() if int(n) <= max(top, 1)}
     return {"rate": rate, "duration": duration, "seed": seed, "tasks": len(tasks), "served": len(executed),
-            "rejected": len(rejected), "rejected_by_code": {c: list(rejected.values()).count(c) for c in set(rejected.values())},
+            "rejected": len(rejected),
+            "rejected_by_code": {c: list(rejected.values()).count(c) for c in set(rejected.values())},
             "robots": robots, "robots_used": sum(1 for v in intervals.values() if v), "end": round(end, 2),
             "ruf_percent": ruf, "ruf_sum": round(sum(ruf.values()), 3),
             "mean_active": round(sum(int(n) * v for n, v in ruf.items()) / 100.0, 3),
@@ -168,8 +169,10 @@ def run_study(rates, duration, seed, out_dir, robots=10, speed_factor=0.8, lead=
             "results": results}
     (out_dir / "ruf.json").write_text(json.dumps(data, indent=1))
     if plot:
-        plot_ruf({f"Q = {r['rate']:g} /s ({r['tasks']} tasks)": r["ruf_percent"] for r in results}, out_dir / "ruf.png",
-                 f"RUF(n) per arrival rate: {robots} identical robots, {duration:g} s of arrivals, seed {seed} (offline)")
+        plot_ruf({f"Q = {r['rate']:g} /s ({r['tasks']} tasks)": r["ruf_percent"] for r in results},
+                 out_dir / "ruf.png",
+                 f"RUF(n) per arrival rate: {robots} identical robots, {duration:g} s of arrivals, seed {seed} "
+                 "(offline)")
     prog.say(f"[ruf] wrote {out_dir / 'ruf.json'}" + (f" and {out_dir / 'ruf.png'}" if plot else ""))
     return data
 
@@ -193,7 +196,8 @@ def parse_args(argv):
                     "the planning core (coordinator.solver.solve replans at every arrival; each robot's active "
                     "intervals come from its chain's times, shared.verify), no processes and no world. Writes "
                     "DIR/ruf.json and DIR/ruf.png.")
-    ap.add_argument("--rates", type=_rates, default=[0.05, 0.1, 0.2], help="arrival rates Q per second (default 0.05,0.1,0.2)")
+    ap.add_argument("--rates", type=_rates, default=[0.05, 0.1, 0.2],
+                    help="arrival rates Q per second (default 0.05,0.1,0.2)")
     ap.add_argument("--duration", type=float, default=600.0, help="seconds of arrivals per rate (default 600)")
     ap.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     ap.add_argument("--robots", type=int, default=10, help="fleet size available, identical robots (default 10)")
