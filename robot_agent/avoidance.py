@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from scipy import ndimage
@@ -34,6 +35,12 @@ class Neighbour:
     vy: float
     radius: float
     id: str = ""
+
+
+class Walls(Protocol):
+    """What the safety filter asks of the walls: WallField, or any other source of wall constraints."""
+
+    def near(self, x: float, y: float, reach: float) -> list[tuple[float, float, float]]: ...
 
 
 class WallField:
@@ -278,7 +285,7 @@ def brake_speed(gap: float, decel: float, lag: float) -> float:
 
 
 def safety_filter(pos, vel, radius: float, cmd, max_speed: float, max_accel: float, neighbours=(),
-                  walls: WallField | None = None, *, dt: float = 0.1, lag: float | None = None,
+                  walls: Walls | None = None, *, dt: float = 0.1, lag: float | None = None,
                   brake: float = 0.75, margin: float = 0.05, wall_margin: float = 0.05, share: float = 0.5,
                   sense_range: float = 3.0):
     """The command closest to `cmd` after which the robot's velocity toward every neighbour and every
