@@ -72,7 +72,9 @@ def timed(fn, repeat):
 
 
 def table_scaling(sizes, dense_max: int, log) -> list[str]:
-    lines = ["| tasks | paper i7-8700 (ms) | jitfleet build (ms) | jitfleet solve (ms) | dense build (ms) | dense scipy LSA (ms) | solve speed-up | robots jitfleet / dense | rejected | cost gap vs dense | jitfleet method |",
+    lines = ["| tasks | paper i7-8700 (ms) | jitfleet build (ms) | jitfleet solve (ms) | dense build (ms) "
+             "| dense scipy LSA (ms) | solve speed-up | robots jitfleet / dense | rejected | cost gap vs dense "
+             "| jitfleet method |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for M in sizes:
         log(f"  one class, {M} tasks ...")
@@ -107,7 +109,9 @@ def table_heterogeneous(sizes, seeds, log) -> list[str]:
     (`coverage_bound`, 100 subgradient steps): robots > bound - 1 (a plan's distance is below one
     robot unit), so at least floor(bound)."""
     top, verdict = max(sizes), []
-    lines = ["| tasks | seed | robots | jitfleet (ms) | MILP (ms) | speed-up | robots jitfleet / MILP | rejected jitfleet / MILP | distance gap | coverage Lagrangian: robots >= (bound) | literal rows: orphaned tasks |",
+    lines = ["| tasks | seed | robots | jitfleet (ms) | MILP (ms) | speed-up | robots jitfleet / MILP "
+             "| rejected jitfleet / MILP | distance gap | coverage Lagrangian: robots >= (bound) "
+             "| literal rows: orphaned tasks |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for M in sizes:
         for seed in seeds[M]:
@@ -123,7 +127,8 @@ def table_heterogeneous(sizes, seeds, log) -> list[str]:
             gap = f"{(fast.total_distance / exact.total_distance - 1) * 100:+.2f} %" if same else "(fleet differs)"
             lines.append(f"| {M} | {seed} | {n_robots} | {ms:.1f} | {exact.solve_ms:.0f} | "
                          f"{exact.solve_ms / ms:.0f}x | {fast.robots_used} / {exact.robots_used} | "
-                         f"{len(fast.rejected)} / {len(exact.rejected)} | {gap} | >= {int(np.floor(lb / unit + 1e-9))} ({lb / unit:.2f}) | {literal_orphans(problem)} |"
+                         f"{len(fast.rejected)} / {len(exact.rejected)} | {gap} | "
+                         f">= {int(np.floor(lb / unit + 1e-9))} ({lb / unit:.2f}) | {literal_orphans(problem)} |"
                          + ("" if exact.notes == ["MILP optimal"] else " MILP hit its time limit |"))
             if M == top:
                 verdict.append((seed, same, same and fast.total_distance <= exact.total_distance * 1.01,
@@ -138,7 +143,8 @@ def table_heterogeneous(sizes, seeds, log) -> list[str]:
 def table_gap_distribution(n: int, log) -> list[str]:
     """Random small heterogeneous instances in two regimes, each beside the MILP optimum."""
     rng = np.random.default_rng(2026)
-    lines = ["| regime | instances | extra rejections (0 / 1 / 2+) | extra robots, same rejections (0 / 1 / 2+) | distance gap, same fleet: median / p90 / max |",
+    lines = ["| regime | instances | extra rejections (0 / 1 / 2+) | extra robots, same rejections (0 / 1 / 2+) "
+             "| distance gap, same fleet: median / p90 / max |",
              "|---|---:|---:|---:|---:|"]
     for regime, (lo, hi) in (("saturated (3-5 robots)", (3, 6)), ("enough robots (8-14)", (8, 15))):
         log(f"  gap distribution, {regime} ...")
@@ -203,9 +209,11 @@ def table_incremental(log) -> list[str]:
         cold.field_of_node(int(n))
     field_ms = (time.perf_counter() - t) * 1e3 / 5
     return [
-        "| map | free nodes | fields for the 500-task problem | add a task, delivery at a packing station | add a task, delivery at a new point | one new distance field |",
+        "| map | free nodes | fields for the 500-task problem | add a task, delivery at a packing station "
+        "| add a task, delivery at a new point | one new distance field |",
         "|---|---:|---:|---:|---:|---:|",
-        f"| 500 x 300 cells (150,000) | {g.n_nodes} | {build_ms:.0f} ms | {station_ms:.2f} ms | {new_ms:.1f} ms | {field_ms:.1f} ms |",
+        f"| 500 x 300 cells (150,000) | {g.n_nodes} | {build_ms:.0f} ms | {station_ms:.2f} ms | {new_ms:.1f} ms "
+        f"| {field_ms:.1f} ms |",
     ]
 
 

@@ -151,7 +151,7 @@ def run_stream(n_robots: int, sim_s: float, seed: int = 1) -> Result:
                 s = take(a, pickups)
                 if s is not None and go(a, s, pickups[s]):
                     a.state = "to_pick"
-            elif a.state == "to_pick" and f.done:
+            elif a.state == "to_pick" and f is not None and f.done:  # (go() set f before it left)
                 a.state, a.until = "loading", t + LOAD
             elif a.state == "loading" and t >= a.until - 1e-9:
                 s = take(a, [d for d in drops if d != a.target])
@@ -162,7 +162,7 @@ def run_stream(n_robots: int, sim_s: float, seed: int = 1) -> Result:
                 a.arrived = None
                 if go(a, s, drops[s], a.t_deliver):
                     a.state = "to_drop"
-            elif a.state == "to_drop" and f.done:
+            elif a.state == "to_drop" and f is not None and f.done:
                 a.arrived = f.arrived_at
                 a.state = "waiting"
             if a.state == "waiting" and t >= a.t_deliver - 1e-9:

@@ -19,7 +19,8 @@ def agent_rows(req: PlanRequest, reg: Register, omap=None) -> CostRows:
     """What an agent answers: its own first row at its availability, and its shard of class rows."""
     a = req.robots[reg.robot]
     spec = reg.spec
-    robot = Robot(spec.id, tuple(a.pose), spec.speed, spec.radius, frozenset(spec.skills), Mode(a.mode), a.time)
+    robot = Robot(spec.id, (a.pose[0], a.pose[1]), spec.speed, spec.radius, frozenset(spec.skills), Mode(a.mode),
+                  a.time)
     tasks = req.tasks.tasks()
     oracle = oracle_for(omap, spec.radius)
     fr = first_row(robot, tasks, oracle, req.t_ref, req.speed_factor)

@@ -40,6 +40,7 @@ def test_state_changes_reach_the_ledger_and_reload_into_a_new_state():
     st.on_register(reg, 0.0)
     st.submit(submit((1, 0), (2, 0), 30.0, tid="t1"), 0.0, 0.0, None)
     rnd = st.begin_round(0.0, 0.0)
+    assert rnd is not None
     st.add_rows(agent_rows(rnd.request, reg), 0.0)
     st.finish_round(0.0, 0.0)
     led.save(st.drain_dirty())

@@ -26,7 +26,7 @@ class Pub:
 
 class FakeQuery:
     def __init__(self) -> None:
-        self.replies = []
+        self.replies: list = []
 
     def reply(self, key, data) -> None:
         self.replies.append(decode(data))
@@ -40,7 +40,8 @@ def test_world_is_held_from_plan_request_to_assignment():
     st = make(A, B)
     clock = WorldClock()
     clock.update(5.0, 0.0)  # a lockstep world: speed 0, time moves only with its samples
-    svc = Service(Config(ledger=":memory:"), None, st, Ledger(":memory:"), clock)
+    svc = Service(Config(ledger=":memory:"), None, st,  # type: ignore[arg-type]  # no Zenoh session here
+                  Ledger(":memory:"), clock)
     for name in ("request", "assign", "events", "hold"):
         setattr(svc, f"pub_{name}", Pub(name, log))
     q = FakeQuery()
@@ -57,8 +58,8 @@ def test_world_is_held_from_plan_request_to_assignment():
         assert st.add_rows(agent_rows(req, regs[rid]), time.monotonic()) is None
     log.clear()
     svc.tick()
-    kinds = [k for k, _ in log]
-    assert "assign" in kinds and "hold" in kinds and kinds.index("assign") < kinds.index("hold"), kinds
+    keys = [k for k, _ in log]
+    assert "assign" in keys and "hold" in keys and keys.index("assign") < keys.index("hold"), keys
     rel = next(m for k, m in log if k == "hold")
     assert isinstance(rel, WorldHold) and rel.holder == "coordinator" and math.isinf(rel.until) and rel.until > 0
     assert isinstance(next(m for k, m in log if k == "assign"), Assignment)
@@ -70,7 +71,8 @@ def test_a_coordinator_without_a_world_sends_no_hold():
     st = make(A)
     clock = WorldClock()
     clock.update(0.0, 1.0)
-    svc = Service(Config(ledger=":memory:", world=False), None, st, Ledger(":memory:"), clock)
+    svc = Service(Config(ledger=":memory:", world=False), None, st,  # type: ignore[arg-type]  # no Zenoh session
+                  Ledger(":memory:"), clock)
     for name in ("request", "assign", "events", "hold"):
         setattr(svc, f"pub_{name}", Pub(name, log))
     st.submit(submit((1, 0), (3, 0), 40.0, tid="t1"), 0.0, time.monotonic(), Query(Topic.SUBMIT, FakeQuery()))

@@ -10,7 +10,7 @@ from coordinator.service import Config, Service
 from coordinator.state import CoordinatorState
 from shared.clock import WallClock
 from shared.maps import OccupancyMap, default_map_path
-from shared.paths import FIELDS, STATION_KINDS, oracle_for
+from shared.paths import FIELDS, STATION_KINDS, GridPaths, oracle_for
 from tests.coordinator.helpers import register
 
 RADIUS = 0.217  # no other test uses this footprint, so its fields are not in the shared cache already
@@ -18,6 +18,7 @@ RADIUS = 0.217  # no other test uses this footprint, so its fields are not in th
 
 def station_keys(omap, radius):
     g = oracle_for(omap, radius)
+    assert isinstance(g, GridPaths)  # on a map: the grid planner, which has nodes_of
     pts = [p for kind in STATION_KINDS for p in omap.station_points(kind).values()]
     return {(omap.name, omap.version, round(radius, 6), int(n)) for n in g.nodes_of(pts)}
 
@@ -25,7 +26,8 @@ def station_keys(omap, radius):
 def test_a_registration_warms_every_station_field_once_per_map_version():
     omap = OccupancyMap.load(default_map_path())
     st = CoordinatorState(omap, speed_factor=1.0, row_deadline=0.5, initial_delay=0.0)
-    svc = Service(Config(ledger=":memory:"), None, st, Ledger(":memory:"), WallClock())
+    svc = Service(Config(ledger=":memory:"), None, st,  # type: ignore[arg-type]  # no Zenoh session here
+                  Ledger(":memory:"), WallClock())
     pose = next(iter(omap.station_points("charging").values()))
     st.on_alive("W", True, 0.0)
     assert st.on_register(register("W", pose, radius=RADIUS), 0.0) is None

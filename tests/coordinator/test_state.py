@@ -7,7 +7,7 @@ import pytest
 from coordinator.records import COMMITTED, TaskRec, TaskState, Trigger
 from coordinator.state import CoordinatorState
 from shared.model import Mode, Task
-from shared.msgs_fleet import AgentReport, Availability, chain_from_links
+from shared.msgs_fleet import AgentReport, Availability, ReportKind, chain_from_links
 from shared.plan import RejectCode
 from tests.coordinator.helpers import agent_rows, register, submit
 
@@ -138,7 +138,7 @@ def test_t_ref_projects_the_planning_delay_in_world_time():
     st.finish_round(10.0, 0.1)  # took 0.1 s wall: the EWMA moves towards it
     assert 0.1 < st.delay_wall < 0.2
     # A committed robot is available at its delivery point after unloading.
-    st.on_report(AgentReport("A", "started", 12.0, (0, 0), "t1"), 12.0)
+    st.on_report(AgentReport("A", ReportKind.STARTED, 12.0, (0, 0), "t1"), 12.0)
     st.submit(submit((5, 0), (6, 0), 90.0, tid="t2"), 12.0, 1.0, "tok")
     rnd = st.begin_round(12.0, 1.0, speed=10.0)
     av = rnd.request.robots["A"]
@@ -157,8 +157,8 @@ def test_failure_reopens_unloaded_tasks_and_fails_the_loaded_one():
     st.submit(submit((3, 0), (4, 0), 30.0, tid="t3"), 0.0, 0.0, 3)
     _, res = run_round(st, [A, B])
     assert chain_of(res, "A") == ["t1", "t2", "t3"]
-    st.on_report(AgentReport("A", "started", 0.5, (0, 0), "t1"), 0.5)
-    st.on_report(AgentReport("A", "picked", 1.0, (1, 0), "t1"), 1.0)
+    st.on_report(AgentReport("A", ReportKind.STARTED, 0.5, (0, 0), "t1"), 0.5)
+    st.on_report(AgentReport("A", ReportKind.PICKED, 1.0, (1, 0), "t1"), 1.0)
     st.drain_events()
     st.on_alive("A", False, 2.0)
     t1, t2, t3 = (st.tasks[t] for t in ("t1", "t2", "t3"))
@@ -200,10 +200,10 @@ def test_restarted_agent_rejoins_as_rest():
 
 def test_reports_from_unknown_robots_and_for_unknown_tasks_are_errors():
     st = make(A)
-    assert "unknown robot" in st.on_report(AgentReport("Z", "idle", 0.0, (0, 0)), 0.0)
-    assert "unknown task" in st.on_report(AgentReport("A", "picked", 0.0, (0, 0), "nope"), 0.0)
+    assert "unknown robot" in st.on_report(AgentReport("Z", ReportKind.IDLE, 0.0, (0, 0)), 0.0)
+    assert "unknown task" in st.on_report(AgentReport("A", ReportKind.PICKED, 0.0, (0, 0), "nope"), 0.0)
     with pytest.raises(ValueError, match="report kind 'dance' is not one of"):  # refused on decode already
-        AgentReport("A", "dance", 0.0, (0, 0))
+        AgentReport("A", "dance", 0.0, (0, 0))  # type: ignore[arg-type]  # an unknown kind, on purpose
 
 
 def test_delivery_on_time_late_and_early():
@@ -213,17 +213,17 @@ def test_delivery_on_time_late_and_early():
     run_round(st, [A])
     st.triggers.clear()
     for tid in ("t0",):
-        st.on_report(AgentReport("A", "started", 1.0, (0, 0), tid), 1.0)
-        st.on_report(AgentReport("A", "picked", 2.0, (0, 0), tid), 2.0)
-        st.on_report(AgentReport("A", "delivered", 10.2, (0.5, 0), tid), 10.2)
+        st.on_report(AgentReport("A", ReportKind.STARTED, 1.0, (0, 0), tid), 1.0)
+        st.on_report(AgentReport("A", ReportKind.PICKED, 2.0, (0, 0), tid), 2.0)
+        st.on_report(AgentReport("A", ReportKind.DELIVERED, 10.2, (0.5, 0), tid), 10.2)
     assert st.tasks["t0"].state == TaskState.DELIVERED and st.tasks["t0"].actual == 10.2
     assert not st.triggers  # within tolerance: no replan
-    st.on_report(AgentReport("A", "started", 11.0, (0.5, 0), "t1"), 11.0)
-    st.on_report(AgentReport("A", "delivered", 21.5, (1.5, 0), "t1"), 21.5)
+    st.on_report(AgentReport("A", ReportKind.STARTED, 11.0, (0.5, 0), "t1"), 11.0)
+    st.on_report(AgentReport("A", ReportKind.DELIVERED, 21.5, (1.5, 0), "t1"), 21.5)
     assert st.tasks["t1"].state == TaskState.LATE and Trigger.DELIVERY_OFF_PLAN in st.triggers
     st.triggers.clear()
-    st.on_report(AgentReport("A", "started", 22.0, (1.5, 0), "t2"), 22.0)
-    st.on_report(AgentReport("A", "delivered", 28.0, (2.5, 0), "t2"), 28.0)
+    st.on_report(AgentReport("A", ReportKind.STARTED, 22.0, (1.5, 0), "t2"), 22.0)
+    st.on_report(AgentReport("A", ReportKind.DELIVERED, 28.0, (2.5, 0), "t2"), 28.0)
     assert st.tasks["t2"].state == TaskState.DELIVERED and Trigger.DELIVERY_OFF_PLAN in st.triggers
     kinds = [e.kind for e in st.drain_events()]
     assert kinds.count("delivered") == 2 and kinds.count("late") == 1
@@ -277,7 +277,7 @@ def test_plan_is_discarded_when_a_task_was_committed_elsewhere_meanwhile():
     rnd = st.begin_round(0.0, 0.0)
     for reg in (A, B):
         st.add_rows(agent_rows(rnd.request, reg), 0.0)
-    st.on_report(AgentReport("B", "started", 0.1, (10, 0), "t1"), 0.1)  # B took it (agent's truth)
+    st.on_report(AgentReport("B", ReportKind.STARTED, 0.1, (10, 0), "t1"), 0.1)  # B took it (agent's truth)
     res = st.finish_round(0.1, 0.1)
     assert res.discarded and st.tasks["t1"].state in COMMITTED and st.tasks["t1"].robot == "B"
     assert [p.task.id for p in st.pending] == ["t2"] and Trigger.STALE_PLAN in st.triggers
@@ -293,7 +293,7 @@ def test_own_first_task_started_during_round_is_spliced_off():
     st.submit(submit((3, 0), (4, 0), 30.0, tid="t3"), 0.0, 0.0, 3)
     rnd = st.begin_round(0.0, 0.0)
     st.add_rows(agent_rows(rnd.request, A), 0.0)
-    st.on_report(AgentReport("A", "started", 0.0, (0, 0), "t1"), 0.0)
+    st.on_report(AgentReport("A", ReportKind.STARTED, 0.0, (0, 0), "t1"), 0.0)
     res = st.finish_round(0.0, 0.0)
     assert not res.discarded and res.assignment.first == {"A": "t2"} and res.assignment.next == {"t2": "t3"}
     assert st.tasks["t1"].state == TaskState.STARTED and st.robots["A"].chain == ["t2", "t3"]
@@ -304,8 +304,8 @@ def test_conflict_report_commits_the_agents_task_and_replans():
     st.submit(submit((1, 0), (2, 0), 30.0, tid="t1"), 0.0, 0.0, 1)
     run_round(st, [A, B])
     st.triggers.clear()
-    err = st.on_report(AgentReport("B", "conflict", 1.0, (10, 0), "t1",
-                                   availability=Availability((2, 0), 30.0, "active", "t1")), 1.0)
+    err = st.on_report(AgentReport("B", ReportKind.CONFLICT, 1.0, (10, 0), "t1",
+                                   availability=Availability((2, 0), 30.0, Mode.ACTIVE, "t1")), 1.0)
     assert err is None and st.tasks["t1"].robot == "B" and st.tasks["t1"].state == TaskState.STARTED
     assert Trigger.CONFLICT in st.triggers and st.robots["A"].chain == []
 
@@ -316,13 +316,13 @@ def test_a_raced_start_names_the_winner_in_the_next_assignment_and_the_release_i
     run_round(st, [A, B])
     assert st.tasks["t1"].robot == "A"
     # A started t1 under the first plan; B (under a plan made before A's report) started it too
-    assert st.on_report(AgentReport("A", "started", 1.0, (0, 0), "t1"), 1.0) is None
-    err = st.on_report(AgentReport("B", "state", 1.1, (10, 0), None,
-                                   availability=Availability((2, 0), 30.0, "active", "t1")), 1.1)
+    assert st.on_report(AgentReport("A", ReportKind.STARTED, 1.0, (0, 0), "t1"), 1.0) is None
+    err = st.on_report(AgentReport("B", ReportKind.STATE, 1.1, (10, 0), None,
+                                   availability=Availability((2, 0), 30.0, Mode.ACTIVE, "t1")), 1.1)
     assert err is not None and "committed to A" in err and st.tasks["t1"].robot == "A"
     _, res = run_round(st, [A, B], now=1.2, wall=1.2)
     assert res.assignment.committed == {"A": "t1"}  # B learns that A holds it, and gives it up
-    assert st.on_report(AgentReport("B", "released", 1.3, (10, 0), "t1", "committed to A"), 1.3) is None
+    assert st.on_report(AgentReport("B", ReportKind.RELEASED, 1.3, (10, 0), "t1", detail="committed to A"), 1.3) is None
     assert st.tasks["t1"].robot == "A" and st.tasks["t1"].state == TaskState.STARTED
     assert "released" in [ev.kind for ev in st.drain_events()]
 
@@ -429,8 +429,8 @@ def test_committed_task_without_delivery_report_fails_after_tolerance_and_grace(
     st = make(A, B, overdue_grace=5.0)  # tolerance 1.0
     st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok")
     run_round(st, [A, B])
-    assert st.on_report(AgentReport("A", "started", 1.0, (0, 0), "t1"), 1.0) is None
-    assert st.on_report(AgentReport("A", "picked", 3.0, (1, 0), "t1"), 3.0) is None
+    assert st.on_report(AgentReport("A", ReportKind.STARTED, 1.0, (0, 0), "t1"), 1.0) is None
+    assert st.on_report(AgentReport("A", ReportKind.PICKED, 3.0, (1, 0), "t1"), 3.0) is None
     st.triggers.clear()
     assert st.check_overdue(26.0) == []  # 20 + 1 + 5 = 26: not yet
     assert st.check_overdue(26.5) == ["t1"]
@@ -442,7 +442,8 @@ def test_committed_task_without_delivery_report_fails_after_tolerance_and_grace(
     ev = [e for e in st.drain_events() if e.kind == "task_failed"]
     assert ev and ev[-1].task == "t1"
     # the agent still claims it for a moment (it gives up by itself): no error, no resurrection
-    rep = AgentReport("A", "state", 27.0, (1, 0), None, availability=Availability((3, 0), 21.0, "active", "t1"))
+    rep = AgentReport("A", ReportKind.STATE, 27.0, (1, 0), None,
+                      availability=Availability((3, 0), 21.0, Mode.ACTIVE, "t1"))
     assert st.on_report(rep, 27.0) is None and st.tasks["t1"].state == TaskState.FAILED
     assert st.check_overdue(40.0) == []
 
@@ -463,9 +464,9 @@ def test_a_refused_claim_replans_once_not_on_every_state_report():
     st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok")
     st.submit(submit((9, 0), (8, 0), 30.0, tid="t2"), 0.0, 0.0, "tok")
     run_round(st, [A, B])
-    assert st.on_report(AgentReport("A", "started", 1.0, (0, 0), "t1"), 1.0) is None
+    assert st.on_report(AgentReport("A", ReportKind.STARTED, 1.0, (0, 0), "t1"), 1.0) is None
     st.triggers.clear()
-    claim = AgentReport("B", "state", 1.5, (10, 0), None, 0, Availability((10, 0), 1.5, "active", "t1"))
+    claim = AgentReport("B", ReportKind.STATE, 1.5, (10, 0), None, 0, Availability((10, 0), 1.5, Mode.ACTIVE, "t1"))
     err = st.on_report(claim, 1.5)
     assert err and "committed to A" in err and st.wants_round()
     assert any(e.kind == "conflict" and e.task == "t1" for e in st.drain_events())
@@ -475,7 +476,7 @@ def test_a_refused_claim_replans_once_not_on_every_state_report():
         assert "committed to A" in st.on_report(claim, 2.0 + k)
         assert not st.wants_round()
     assert st.tasks["t1"].robot == "A" and st.tasks["t1"].state == TaskState.STARTED
-    other = AgentReport("B", "state", 6.0, (10, 0), None, 0, Availability((9, 0), 6.0, "active", "t2"))
+    other = AgentReport("B", ReportKind.STATE, 6.0, (10, 0), None, 0, Availability((9, 0), 6.0, Mode.ACTIVE, "t2"))
     assert st.on_report(other, 6.0) is None and st.wants_round()
     assert st.tasks["t2"].robot == "B" and st.tasks["t2"].state == TaskState.STARTED
 

@@ -13,9 +13,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from coordinator.solver import solve
 from deploy.demo import SCENARIOS
 from deploy.scenario import load_scenario, run_scenario
 from shared.bus.node import StopFlag
+from shared.costs import build_problem
+from shared.maps import OccupancyMap
+from shared.model import Mode, Robot, Task
 
 pytestmark = pytest.mark.integration
 
@@ -58,11 +62,6 @@ def _plots_ok(rep: dict, run_dir: Path) -> None:
 
 def _offline_feasible(scen) -> set[str]:
     """Tasks the planning core finds feasible from the initial poses at t = 0 (the paper's worked plan)."""
-    from coordinator.solver import solve
-    from shared.costs import build_problem
-    from shared.maps import OccupancyMap
-    from shared.model import Mode, Robot, Task
-
     omap = OccupancyMap.load(scen.fleet.map)
     robots = [Robot(r.id, r.pose, r.speed, r.radius, frozenset(r.skills), Mode.ACTIVE) for r in scen.fleet.robots]
     tasks = [Task(t.id, t.pickup, t.delivery, t.delivery_time, t.load_time, t.unload_time, frozenset(t.skills))

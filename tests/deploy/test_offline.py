@@ -6,13 +6,15 @@ import json
 import math
 
 import pytest
-from PIL import Image
+from PIL import GifImagePlugin, Image
 
 from deploy.demo import SCENARIOS
 from deploy.errors import ConfigError
+from deploy.replay import render
 from deploy.report import build_report, ruf_from_intervals, write_report
+from deploy.ruf import run_study
 from deploy.scenario import load_scenario
-from shared.maps import OccupancyMap
+from shared.maps import OccupancyMap, default_map_path
 
 
 def test_paper_scenario_is_shifted_onto_free_space():
@@ -60,8 +62,6 @@ def test_ruf_from_intervals_sums_to_100():
 
 
 def test_ruf_offline_tiny_run(tmp_path):
-    from deploy.ruf import run_study
-
     data = run_study([0.05, 0.2], 120.0, 3, tmp_path, robots=4)
     assert (tmp_path / "ruf.json").exists() and (tmp_path / "ruf.png").stat().st_size > 5000
     for r in data["results"]:
@@ -74,38 +74,39 @@ def test_ruf_offline_tiny_run(tmp_path):
 
 def _fake_run(d):
     """A tiny recorded run: two robots, two tasks (one delivered, one rejected), a closure."""
-    from shared.maps import default_map_path
-
     poses = [{"t": 10 + 0.5 * k, "v": 0, "poses": {"a": [2 + 0.2 * k, 3.0, 0.4, 0], "b": [5.2, 3.0, 0, 0]},
               "failed": []} for k in range(40)]
     (d / "poses.jsonl").write_text("\n".join(json.dumps(p) for p in poses) + "\n")
     run = {"scenario": {"name": "tiny", "file": "x.toml", "map": str(default_map_path()), "world_speed": "5",
                         "speed_factor": 0.8, "generator": None, "notes": []},
-           "robots": [{"id": "a", "class": "std", "pose": [2, 3], "speed": 1, "radius": 0.3, "skills": [], "mode": "active"},
-                      {"id": "b", "class": "std", "pose": [5.2, 3], "speed": 1, "radius": 0.3, "skills": [], "mode": "rest"}],
-           "tasks": [{"id": "T0", "submit_at": 0, "pickup": [4, 3], "delivery": [8, 3], "delivery_time": 18, "load_time": 1,
-                      "unload_time": 1, "skills": []},
-                     {"id": "T1", "submit_at": 2, "pickup": [4, 3], "delivery": [9, 3], "delivery_time": 3, "load_time": 1,
-                      "unload_time": 1, "skills": []}],
+           "robots": [{"id": "a", "class": "std", "pose": [2, 3], "speed": 1, "radius": 0.3, "skills": [],
+                       "mode": "active"},
+                      {"id": "b", "class": "std", "pose": [5.2, 3], "speed": 1, "radius": 0.3, "skills": [],
+                       "mode": "rest"}],
+           "tasks": [{"id": "T0", "submit_at": 0, "pickup": [4, 3], "delivery": [8, 3], "delivery_time": 18,
+                      "load_time": 1, "unload_time": 1, "skills": []},
+                     {"id": "T1", "submit_at": 2, "pickup": [4, 3], "delivery": [9, 3], "delivery_time": 3,
+                      "load_time": 1, "unload_time": 1, "skills": []}],
            "t0": 10.0, "submitted": {"T0": 0.0, "T1": 2.0},
-           "replies": {"T0": {"accepted": True, "robot": "a", "t": 0.5}, "T1": {"accepted": False, "code": "too_late",
-                                                                              "reason": "a would arrive 9 s late", "t": 2.5}},
-           "events": [{"t": 0.5, "kind": "plan", "robot": None, "task": None, "detail": "", "data": {"robots_used": 1, "solve_ms": 0.4, "rows_ms": 30}},
+           "replies": {"T0": {"accepted": True, "robot": "a", "t": 0.5},
+                       "T1": {"accepted": False, "code": "too_late", "reason": "a would arrive 9 s late", "t": 2.5}},
+           "events": [{"t": 0.5, "kind": "plan", "robot": None, "task": None, "detail": "",
+                       "data": {"robots_used": 1, "solve_ms": 0.4, "rows_ms": 30}},
                       {"t": 5.1, "kind": "map_changed", "robot": None, "task": None, "detail": "version 1", "data": {}},
-                      {"t": 5.3, "kind": "plan", "robot": None, "task": None, "detail": "", "data": {"robots_used": 1, "solve_ms": 0.5, "rows_ms": 40}}],
+                      {"t": 5.3, "kind": "plan", "robot": None, "task": None, "detail": "",
+                       "data": {"robots_used": 1, "solve_ms": 0.5, "rows_ms": 40}}],
            "samples": [{"t": 0.0, "modes": {"a": "rest", "b": "rest"}, "live": {"a": True, "b": True}},
                        {"t": 1.0, "modes": {"a": "active", "b": "rest"}, "live": {"a": True, "b": True}},
                        {"t": 19.0, "modes": {"a": "rest", "b": "rest"}, "live": {"a": True, "b": True}}],
            "performed": [{"kind": "close_road", "t": 5.0, "rect": [12, 2, 13, 4], "id": "c", "ok": True}],
            "result": {"ok": True, "t_end": 20.0, "wall_s": 1.0, "ended": "every task ended",
-                      "status": {"tasks": {"T0": {"state": "delivered", "robot": "a", "actual": 28.02, "planned": {}, "reason": ""}},
+                      "status": {"tasks": {"T0": {"state": "delivered", "robot": "a", "actual": 28.02, "planned": {},
+                                                  "reason": ""}},
                                  "events": {"plan": 2}, "utilisation": {}}}}
     (d / "run.json").write_text(json.dumps(run))
 
 
 def test_report_and_replay_of_a_tiny_run(tmp_path):
-    from deploy.replay import render
-
     _fake_run(tmp_path)
     rep = build_report(tmp_path)
     assert rep["counts"] == {"delivered": 1, "late": 0, "failed": 0, "rejected": 1, "unfinished": 0, "total": 2,
@@ -123,4 +124,5 @@ def test_report_and_replay_of_a_tiny_run(tmp_path):
             assert im.format == "PNG"
     gif = render(tmp_path, tmp_path / "tiny.gif", fps=4, speedup=10, dpi=40)
     with Image.open(gif) as im:
-        assert im.format == "GIF" and im.n_frames == 9  # 20 world s at 2.5 world s per frame, both ends
+        assert isinstance(im, GifImagePlugin.GifImageFile) and im.format == "GIF"
+        assert im.n_frames == 9  # 20 world s at 2.5 world s per frame, both ends

@@ -7,18 +7,30 @@ Clients are run through the `jitfleet` command line where the test checks what a
 
 from __future__ import annotations
 
+import argparse
 import json
+import queue
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
+import zenoh
 
+from coordinator.service import parse_args
+from coordinator.state import DEFAULT_SPEED_FACTOR, CoordinatorState
+from deploy.clients import fetch_status, status_dict
 from deploy.process import Child, free_port, python_module
+from shared.bus.session import client_config
+from shared.costs import KAPPA
+from shared.keys import Keys
 from shared.maps import OccupancyMap
+from shared.msgs_fleet import CostRows, FleetEvent, StatusReply
+from shared.wire import ErrorReply, decode, encode, pack
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
@@ -88,7 +100,8 @@ class Fleet:
         self.map = small_map(tmp)
         self.ledger = tmp / "runs" / "ledger.sqlite"
         self.children: list[Child] = []
-        self.router = self.start(Child("router", python_module("deploy.router", "--listen", self.endpoint), cwd=ROOT))
+        self.router = self.start(Child("router", python_module("deploy.router", "--listen", self.endpoint),
+                                       cwd=str(ROOT)))
         self.coordinator = self.start_coordinator()
         self.agents = {}
         for rid, pose in (("A", (2.0, 2.0)), ("B", (16.0, 16.0)))[:agents]:
@@ -107,12 +120,13 @@ class Fleet:
     def start_coordinator(self) -> Child:
         return self.start(Child("coordinator", python_module(
             "deploy.cli", "coordinator", "--connect", self.endpoint, "--ns", NS, "--map", str(self.map),
-            "--no-world", "--ledger", str(self.ledger), "--speed-factor", "1.0", "--row-deadline", "0.5"), cwd=ROOT))
+            "--no-world", "--ledger", str(self.ledger), "--speed-factor", "1.0", "--row-deadline", "0.5"),
+            cwd=str(ROOT)))
 
     def start_agent(self, rid: str, pose) -> Child:
         cfg = {"id": rid, "ns": NS, "endpoint": self.endpoint, "map": str(self.map), "pose": list(pose),
                "speed": 2.0, "radius": 0.3, "skills": []}
-        return self.start(Child(f"agent-{rid}", [sys.executable, "-c", AGENT, json.dumps(cfg)], cwd=ROOT))
+        return self.start(Child(f"agent-{rid}", [sys.executable, "-c", AGENT, json.dumps(cfg)], cwd=str(ROOT)))
 
     def cli(self, *args: str, timeout: float = 5.0) -> subprocess.CompletedProcess:
         return subprocess.run(python_module("deploy.cli", *args, "--connect", self.endpoint, "--ns", NS,
@@ -126,15 +140,12 @@ class Fleet:
 
     def wait_status(self, pred, timeout: float, what: str) -> dict:
         """Poll the coordinator's status (one in-process session) until `pred` holds."""
-        import argparse
-
-        from deploy.clients import fetch_status, status_dict
-
         args = argparse.Namespace(connect=self.endpoint, ns=NS, timeout=2.0)
         deadline = time.monotonic() + timeout
         last = None
         while time.monotonic() < deadline:
             rep = fetch_status(args)
+            assert isinstance(rep, StatusReply), f"the coordinator refused a status query: {rep}"
             last = status_dict(rep)
             if pred(last):
                 return last
@@ -180,7 +191,7 @@ def test_accept_reject_status_and_kill(fleet):
     assert text.returncode == 0 and "near" in text.stdout and "cold1" in text.stdout and "ROBOT" in text.stdout
 
     events = fleet.start_child(Child("events", python_module(
-        "deploy.cli", "events", "--json", "--count", "20", "--connect", fleet.endpoint, "--ns", NS), cwd=ROOT))
+        "deploy.cli", "events", "--json", "--count", "20", "--connect", fleet.endpoint, "--ns", NS), cwd=str(ROOT)))
     events.wait_for(lambda ln: ln.startswith("streaming events"), 10)
     fleet.agents["A"].signal(signal.SIGKILL)
     t0 = time.monotonic()
@@ -195,12 +206,6 @@ def test_accept_reject_status_and_kill(fleet):
 
 
 def test_bad_input_never_crashes_and_duplicates_are_refused(fleet):
-    import zenoh
-
-    from shared.bus.session import client_config
-    from shared.keys import Keys
-    from shared.wire import ErrorReply, decode, encode
-
     fleet.wait_status(both_live, 10, "both agents registered")
     keys = Keys(NS)
     with zenoh.open(client_config(fleet.endpoint)) as s:
@@ -232,17 +237,10 @@ def test_bad_input_never_crashes_and_duplicates_are_refused(fleet):
 def bad_rows_are_refused_with_their_reason(s, keys) -> None:
     """Packed rows that are malformed (wrong length, wrong dtype, NaN) or for a stale plan: each is a
     bad_message event naming the reason; the coordinator keeps running (checked by the caller)."""
-    import queue
-
-    import msgpack
-
-    from shared.costs import KAPPA
-    from shared.msgs_fleet import CostRows, FleetEvent
-    from shared.wire import decode, encode, pack
-
     got: queue.Queue[bytes] = queue.Queue()
     sub = s.declare_subscriber(keys.events, lambda smp: got.put(smp.payload.to_bytes()))
-    stale = CostRows(1, "A", 0, [1.0], [1.0], [0.0], {}, KAPPA, 0.1)  # plan 1: long before this coordinator
+    stale = CostRows(1, "A", 0, np.array([1.0]), np.array([1.0]), np.array([0.0]), {}, KAPPA,
+                     0.1)  # plan 1: long before this coordinator
 
     def with_first(first) -> bytes:
         raw = msgpack.unpackb(encode(stale), raw=False, strict_map_key=False)
@@ -287,7 +285,7 @@ def test_clients_say_plainly_when_no_coordinator_answers(tmp_path):
     cmd = python_module("deploy.cli", "status", "--connect", endpoint, "--ns", NS, "--timeout", "1")
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=20)
     assert p.returncode == 1 and f"no coordinator answered on {endpoint} within 1 s" in p.stderr
-    router = Child("router", python_module("deploy.router", "--listen", endpoint), cwd=ROOT)
+    router = Child("router", python_module("deploy.router", "--listen", endpoint), cwd=str(ROOT))
     try:
         router.wait_ready(20)
         for args in (["status"], ["submit", "1,1", "2,2", "+10"], ["events", "--count", "1"]):
@@ -301,9 +299,6 @@ def test_clients_say_plainly_when_no_coordinator_answers(tmp_path):
 
 
 def test_default_speed_factor_is_the_measured_one():
-    from coordinator.service import parse_args
-    from coordinator.state import DEFAULT_SPEED_FACTOR, CoordinatorState
-
     assert parse_args([]).speed_factor == DEFAULT_SPEED_FACTOR == 0.7
     assert CoordinatorState(None).speed_factor == DEFAULT_SPEED_FACTOR
     assert parse_args([]).overdue_grace == 10.0

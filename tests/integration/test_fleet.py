@@ -6,14 +6,17 @@ Each test gets a free port and its own namespace; every process is torn down by 
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import time
 
 import pytest
 
+from deploy.launcher import commands, load_config, main
+from deploy.process import Child, free_port
 from shared.maps import OccupancyMap, default_map_path
-from shared.msgs_fleet import Assignment, SubmitTask, TaskMsg
+from shared.msgs_fleet import Assignment, SubmitTask, TaskMsg, TaskTable
 from shared.wire import encode
 
 integration = pytest.mark.integration
@@ -36,7 +39,7 @@ def test_agent_drives_its_body_in_the_world_and_delivers_at_the_exact_time(fleet
     fleet.start_agent("r1", CHG["C01"])
     t0 = fleet.wait_for(lambda: fleet.reports_of("state", "r1"), 10, "a state report")[-1].t
     task = TaskMsg("a", PICK["P00"], PACK["K0"], t0 + 40.0, 2.0, 2.0)
-    fleet.session.put(fleet.keys.assignment, encode(Assignment(1, t0, {"r1": "a"}, {}, [task], [], [])))
+    fleet.session.put(fleet.keys.assignment, encode(Assignment(1, t0, {"r1": "a"}, {}, TaskTable.of([task]), [], [])))
     d = fleet.wait_for(lambda: fleet.reports_of("delivered", "r1", "a"), 15, "the delivery")[0]
     assert abs(actual_of(d) - task.delivery_time) <= 0.5, d.detail
     kinds = [r.kind for r in fleet.reports_of(robot="r1") if r.kind != "state"]
@@ -158,8 +161,6 @@ def _config(tmp_path, body: str) -> str:
 
 
 def test_launcher_rejects_a_bad_config_with_clear_lines(tmp_path, capsys):
-    from deploy.launcher import main
-
     path = _config(tmp_path, """
 map = "missing.yaml"
 colour = "red"
@@ -202,8 +203,6 @@ delivery_time = "+x"
 
 
 def test_launcher_assigns_distinct_chargers():
-    from deploy.launcher import commands, load_config
-
     cfg = load_config("deploy/configs/fleet.toml")
     chargers = [r.charger for r in cfg.robots]
     assert len(set(chargers)) == len(chargers) == 4
@@ -213,10 +212,6 @@ def test_launcher_assigns_distinct_chargers():
 
 @integration
 def test_jitfleet_up_runs_the_scripted_fleet_and_writes_the_final_status(tmp_path):
-    import json
-
-    from deploy.process import Child, free_port
-
     src = open("deploy/configs/fleet.toml").read()
     src = src.replace('router = "tcp/127.0.0.1:7447"', f'router = "tcp/127.0.0.1:{free_port()}"')
     src = src.replace('ns = "demo"', f'ns = "up{free_port()}"').replace('map = "warehouse.yaml"', "")

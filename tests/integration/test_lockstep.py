@@ -12,6 +12,8 @@ import time
 import pytest
 
 from shared.maps import OccupancyMap, default_map_path
+from shared.msgs_world import WorldHold
+from shared.wire import encode
 
 pytestmark = pytest.mark.integration
 
@@ -89,9 +91,6 @@ def test_frozen_agent_costs_the_timeout_once_is_reported_and_rejoins(fleet):
 
 
 def test_hold_stops_the_world_at_a_world_time_until_released(fleet):
-    from shared.msgs_world import WorldHold
-    from shared.wire import encode
-
     fleet.start_router()
     fleet.start_world("max", "--lockstep-timeout", "0.5")
     fleet.start_agent("a", POSES[0])

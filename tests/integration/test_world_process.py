@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import queue
 import signal
 import sys
 import time
 import uuid
 
 import pytest
+import zenoh
 
 from deploy.process import Child, free_port, python_module
+from shared.bus.session import client_config
+from shared.keys import Keys
+from shared.msgs_world import CloseRoad, ControlReply, FailRobot, MapChange, SpawnRobot, StatusRequest, WorldStatus
+from shared.wire import decode, encode
 
 pytestmark = pytest.mark.integration
 
@@ -33,13 +39,6 @@ finally:
 
 
 def query_status(endpoint: str, ns: str):
-    import zenoh
-
-    from shared.bus.session import client_config
-    from shared.keys import Keys
-    from shared.msgs_world import StatusRequest, WorldStatus
-    from shared.wire import decode, encode
-
     with zenoh.open(client_config(endpoint)) as s:
         for r in s.get(Keys(ns).world_status, payload=encode(StatusRequest()), timeout=5.0):
             if r.ok:
@@ -104,16 +103,8 @@ def test_two_followers_cross_aisles_without_contact(fleet):
 
 
 def test_world_answers_control_and_stops_on_sigterm(fleet):
-    import zenoh
-
-    from shared.bus.session import client_config
-    from shared.keys import Keys
-    from shared.msgs_world import CloseRoad, ControlReply, FailRobot, MapChange, SpawnRobot
-    from shared.wire import decode, encode
-
     endpoint, ns, children = fleet
     k = Keys(ns)
-    import queue
 
     maps: queue.Queue[MapChange] = queue.Queue()
     with zenoh.open(client_config(endpoint)) as s:
@@ -138,6 +129,7 @@ def test_world_answers_control_and_stops_on_sigterm(fleet):
         assert ev.version == 1 and ev.closures == [[19.5, 6.0, 21.5, 8.0]]
         bad = None
         for r in s.get(k.world_control, payload=b"\x01garbage", timeout=5.0):
+            assert r.ok is not None, "the world answers a bad request with an error reply, not an error"
             bad = decode(r.ok.payload.to_bytes(), ControlReply)
         assert bad is not None and not bad.ok and "bad control request" in bad.reason
         del sub

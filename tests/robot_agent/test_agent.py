@@ -6,18 +6,33 @@ from __future__ import annotations
 
 import queue
 import signal
+import threading
 import time
 
 import numpy as np
 import pytest
 
-from robot_agent.agent import AgentConfig, chain_for, cost_rows, nearest_charger, parse_args
+from deploy.process import Child, free_port, python_module
+from robot_agent.agent import Agent, AgentConfig, chain_for, cost_rows, nearest_charger, parse_args
+from shared.bus.session import open_client
 from shared.costs import KAPPA, first_row, subsequent_rows
+from shared.keys import Keys
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Mode, Robot, RobotClass
-from shared.msgs_fleet import Assignment, Availability, PlanRequest, TaskMsg
-from shared.paths import oracle_for
+from shared.msgs_fleet import (
+    AgentReport,
+    AgentStatus,
+    Assignment,
+    Availability,
+    CostRows,
+    PlanRequest,
+    Register,
+    TaskMsg,
+    TaskTable,
+)
+from shared.paths import FieldCache, GridPaths, oracle_for
 from shared.spec import RobotSpec
+from shared.wire import decode, encode
 
 MAP = OccupancyMap.load(default_map_path())
 ST = MAP.station_points("pickup")
@@ -35,7 +50,8 @@ def tasks():
 
 def request(plan_id=7, shards=None):
     return PlanRequest(plan_id, 10.0, 0.5, 0, 0.8, tasks(),
-                       {"r1": Availability((1.2, 3.0), 10.0, "active"), "r2": Availability((1.2, 6.0), 10.0, "rest")},
+                       {"r1": Availability((1.2, 3.0), 10.0, Mode.ACTIVE),
+                        "r2": Availability((1.2, 6.0), 10.0, Mode.REST)},
                        shards if shards is not None else {"r1": [0, 2], "r2": [1, 3]})
 
 
@@ -55,6 +71,7 @@ def test_cost_rows_match_the_planning_core():
     cfg = RobotSpec("r1", (1.2, 3.0), speed=1.0, radius=0.3, skills=("cold",))
     oracle = oracle_for(MAP, 0.3)
     rows = cost_rows(cfg, request(), oracle, 0)
+    assert rows is not None
     ts = [m.task() for m in tasks()]
     ref = first_row(Robot("r1", (1.2, 3.0), 1.0, 0.3, frozenset(["cold"]), available_at=10.0), ts, oracle, 10.0, 0.8)
     assert rows.plan_id == 7 and rows.robot == "r1" and rows.kappa == KAPPA
@@ -66,6 +83,7 @@ def test_cost_rows_match_the_planning_core():
     np.testing.assert_allclose(rows.rows[2], sub[1])
     # a robot without the skill: kappa for the cold task in its first row
     rows2 = cost_rows(RobotSpec("r2", (1.2, 6.0)), request(), oracle, 0)
+    assert rows2 is not None
     assert rows2.first[2] == KAPPA and rows2.first[0] < KAPPA and sorted(rows2.rows) == [1, 3]
     # not a candidate of this plan: no rows
     assert cost_rows(RobotSpec("r9", (1.2, 6.0)), request(), oracle, 0) is None
@@ -82,9 +100,6 @@ def test_chain_for_builds_algorithm_2_chains():
 # --- one agent process over a real router ---------------------------------------------------
 @pytest.fixture
 def fleet_bus():
-    from deploy.process import Child, free_port, python_module
-    from shared.bus.session import open_client
-
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     router = Child("router", python_module("deploy.router", "--listen", ep))
@@ -117,11 +132,6 @@ def _recv(q, pred, timeout):
 
 @pytest.mark.integration
 def test_agent_process_rows_chain_status_and_clean_stop(fleet_bus):
-    from deploy.process import Child, python_module
-    from shared.keys import Keys
-    from shared.msgs_fleet import AgentReport, AgentStatus, CostRows, Register
-    from shared.wire import decode, encode
-
     ep, s, procs = fleet_bus
     k = Keys("t1")
     got: queue.Queue = queue.Queue()
@@ -152,7 +162,7 @@ def test_agent_process_rows_chain_status_and_clean_stop(fleet_bus):
     # its chain from the links; the task is delivered at its exact (wall-clock) time
     t_now = _recv(got, lambda m: isinstance(m, AgentReport), 5).t
     near = TaskMsg("n0", (2.2, 3.0), (3.2, 4.0), t_now + 6.0, 0.5, 0.5)
-    asg = Assignment(12, t_now, {"r1": "n0", "r2": "t1"}, {}, [near, tasks()[1]], [], [])
+    asg = Assignment(12, t_now, {"r1": "n0", "r2": "t1"}, {}, TaskTable.of([near, tasks()[1]]), [], [])
     s.put(k.assignment, encode(asg))
     started = _recv(got, lambda m: isinstance(m, AgentReport) and m.kind in ("started",), 5)
     assert started.task == "n0" and started.availability.committed == "n0" and started.plan_id == 12
@@ -175,11 +185,6 @@ def test_agent_process_rows_chain_status_and_clean_stop(fleet_bus):
 
 
 def test_warm_up_computes_every_station_field_before_the_first_round():
-    import threading
-
-    from robot_agent.agent import Agent
-    from shared.paths import FieldCache, GridPaths
-
     cfg = AgentConfig(RobotSpec("w1", (1.2, 3.0), radius=0.3), world=False)
     agent = Agent(cfg, None, threading.Event())
     agent.oracle = GridPaths(agent.map, cfg.spec.radius, cache=FieldCache())  # a private, cold cache

@@ -10,6 +10,7 @@ import numpy as np
 from robot_agent.agent import Agent, AgentConfig, TaskCache, cost_rows
 from shared.bus.node import StopFlag
 from shared.maps import OccupancyMap, default_map_path
+from shared.model import Mode
 from shared.msgs_fleet import Availability, CostRows, PlanRequest, TaskMsg, TaskTable
 from shared.paths import oracle_for
 from shared.spec import RobotSpec
@@ -22,7 +23,7 @@ PK = MAP.station_points("packing")
 
 def request(plan_id, tasks, rid="r1"):
     return PlanRequest(plan_id, 10.0, 0.5, 0, 0.8, TaskTable.of(tasks),
-                       {rid: Availability((1.2, 3.0), 10.0, "active")}, {rid: list(range(len(tasks)))})
+                       {rid: Availability((1.2, 3.0), 10.0, Mode.ACTIVE)}, {rid: list(range(len(tasks)))})
 
 
 def tasks(n=3, due=100.0):
@@ -36,12 +37,15 @@ def test_the_task_cache_reuses_unchanged_tasks_and_recomputes_changed_ones():
     first = cost_rows(cfg, request(1, tasks()), oracle, 0, cache)
     assert cache.misses == 3 and cache.hits == 0
     again = cost_rows(cfg, request(2, tasks()), oracle, 0, cache)
+    assert first is not None and again is not None
     assert cache.hits == 3 and np.array_equal(first.first, again.first)
     moved = tasks()
     moved[1] = TaskMsg("t1", moved[1].pickup, moved[2].delivery, moved[1].delivery_time, 1.0, 1.0)  # same id
     fresh = cost_rows(cfg, request(3, moved), oracle, 0, cache)
+    uncached = cost_rows(cfg, request(3, moved), oracle, 0)
     assert cache.misses == 4
-    np.testing.assert_array_equal(fresh.first, cost_rows(cfg, request(3, moved), oracle, 0).first)
+    assert fresh is not None and uncached is not None
+    np.testing.assert_array_equal(fresh.first, uncached.first)
     cost_rows(cfg, request(4, moved), oracle, 1, cache)  # another map version: nothing reused
     assert cache.misses == 7 and len(cache.items) == 3
 

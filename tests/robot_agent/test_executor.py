@@ -9,7 +9,7 @@ import pytest
 from robot_agent.executor import Executor, Phase, default_follower_factory
 from shared.maps import OccupancyMap, Rect
 from shared.model import Task
-from shared.paths import oracle_for
+from shared.paths import GridPaths, oracle_for
 
 # 24 m x 10 m at 0.5 m cells, a wall in the middle with a gap at the top
 ASCII = "\n".join(
@@ -255,12 +255,14 @@ def test_map_change_with_a_detour_keeps_the_task(omap):
     run(ex, body, 0.0, 50.0, until=lambda ex, ev: ex.phase in (Phase.TO_SPOT, Phase.TO_DELIVERY))
     before = list(ex.follower.path)
     closed = omap.with_closures([Rect(6.0, 4.0, 8.0, 7.5)])  # a box on the way to the gap
-    assert not all(oracle_for(closed, RADIUS).segment_free(a, b) for a, b in zip(before, before[1:]))
-    ex.set_oracle(oracle_for(closed, RADIUS), closed,
+    closed_paths = oracle_for(closed, RADIUS)
+    assert isinstance(closed_paths, GridPaths)  # on a map: the grid planner, which has segment_free
+    assert not all(closed_paths.segment_free(a, b) for a, b in zip(before, before[1:]))
+    ex.set_oracle(closed_paths, closed,
                   default_follower_factory(SPEED, ACCEL, RADIUS, closed, dt=DT))
     assert not [e for e in ex.drain() if e.kind == "failed"]
     for a, b in zip(ex.follower.path, ex.follower.path[1:]):
-        assert oracle_for(closed, RADIUS).segment_free(a, b)
+        assert closed_paths.segment_free(a, b)
     _, events = run(ex, body, 0.0, 150.0, until=lambda ex, ev: ex.phase == Phase.RESTING)
     assert [e.data["actual"] for e in events if e.kind == "delivered"] == [pytest.approx(100.0, abs=0.11)]
 

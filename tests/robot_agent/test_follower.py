@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 
 import pytest
 
@@ -11,7 +12,7 @@ from robot_agent.follower import Follower, cruise_speed, travel_time
 from shared.maps import OccupancyMap, default_map_path
 from shared.paths import GridPaths
 from sim2d.world import RobotSpec, World
-from tests.harness import drive_until_done
+from tests.harness import control_tick, drive_until_done
 
 R = 0.3
 
@@ -155,8 +156,6 @@ def test_safety_filter_reaches_a_safe_velocity_within_one_period():
 def test_random_commands_through_the_filter_never_touch(warehouse, walls, filtered):
     """Six robots in one aisle and its cross-aisle corner driven by random commands for 60 s: through the
     safety filter no robot touches another or a wall; without it they do (so the test can fail)."""
-    import random
-
     rng = random.Random(7)
     w = World(warehouse, dt=0.1, substeps=5)
     starts = [(17.0, 6.6), (18.5, 7.4), (20.5, 6.0), (20.5, 8.5), (22.5, 7.0), (24.0, 6.6)]
@@ -200,7 +199,6 @@ def test_detour_passes_a_standing_robot_on_the_open_side(warehouse, planner, wal
     ys = []
     t_end = 30.0
     while w.time < t_end and not f.done:
-        from tests.harness import control_tick
         control_tick(w, {"a": f})
         x, y, _, _ = w.pose("a")
         if 13.0 < x < 15.0:

@@ -10,7 +10,7 @@ from robot_agent.executor import Executor, default_follower_factory
 from robot_agent.waiting import waiting_spot
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Task
-from shared.paths import oracle_for
+from shared.paths import GridPaths, oracle_for
 from sim2d.world import RobotSpec, World
 from tests.harness import neighbours_of
 
@@ -27,6 +27,7 @@ def stations(omap):
 def test_spot_is_a_free_visible_cell_beside_the_station_away_from_other_stations(warehouse):
     for radius in (0.3, 0.4):
         paths = oracle_for(warehouse, radius)
+        assert isinstance(paths, GridPaths)  # on a map: the grid planner, which has segment_free
         for name, st in warehouse.station_points("packing").items():
             others = [p for p in stations(warehouse) if p != st]
             spot = waiting_spot(paths, st, avoid=others)

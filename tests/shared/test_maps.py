@@ -72,7 +72,7 @@ def test_distances_follow_the_walls_and_paths_are_free():
     d = g.distance((1.5, 1.5), far)
     assert d == pytest.approx(7.0)
     p = g.path(a, far)
-    assert p[0] == a and p[-1] == far
+    assert p is not None and p[0] == a and p[-1] == far
     assert all(g.segment_free(u, v) for u, v in zip(p, p[1:], strict=False))
     assert path_length(p) <= g.distance(a, far) + 1e-9
 
@@ -82,16 +82,17 @@ def test_a_path_reuses_the_start_field_when_only_that_one_is_cached():
     cache = FieldCache()
     g = GridPaths(m, 0.3, cache)
     a, b = (3.0, 3.0), (35.0, 20.0)
-    for p in (a, b):
-        m.check_point(p, "test point")
+    for pt in (a, b):
+        m.check_point(pt, "test point")
     g.distances(a, [b])  # a's field only, as an agent has from costing its rows
     assert len(cache) == 1
     p = g.path(a, b)
     assert len(cache) == 1, "the path computed a new field for its goal"
-    assert p[0] == a and p[-1] == b
+    assert p is not None and p[0] == a and p[-1] == b
     assert all(g.segment_free(u, v) for u, v in zip(p, p[1:], strict=False))
     # the same length, within smoothing, as the path descended from the goal's own field
     q = GridPaths(m, 0.3, FieldCache()).path(a, b)
+    assert q is not None
     assert path_length(p) == pytest.approx(path_length(q), rel=0.02)
     assert path_length(p) <= g.distance(a, b) + 1e-6
 

@@ -2,6 +2,8 @@ import msgpack
 import numpy as np
 import pytest
 
+from shared.errors import WireError
+from shared.model import Mode
 from shared.msgs_fleet import (
     Assignment,
     Availability,
@@ -12,12 +14,13 @@ from shared.msgs_fleet import (
     TaskTable,
     chain_from_links,
 )
-from shared.wire import SCHEMA_VERSION, WireError, decode, encode
+from shared.wire import SCHEMA_VERSION, decode, encode
 
 
 def test_round_trip_keeps_types():
-    req = PlanRequest(7, 1.5, 0.5, 2, 0.8, [TaskMsg("T1", (0.0, 1.0), (2.0, 3.0), 10.0, 1.0, 2.0, ["cold"])],
-                      {"R1": Availability((0.0, 0.0), 1.5, "active", None)}, {"R1": [0]})
+    req = PlanRequest(7, 1.5, 0.5, 2, 0.8,
+                      TaskTable.of([TaskMsg("T1", (0.0, 1.0), (2.0, 3.0), 10.0, 1.0, 2.0, ["cold"])]),
+                      {"R1": Availability((0.0, 0.0), 1.5, Mode.ACTIVE, None)}, {"R1": [0]})
     back = decode(encode(req), PlanRequest)
     assert back == req and isinstance(back.tasks, TaskTable)
     t = back.tasks.tasks()[0]
@@ -26,7 +29,9 @@ def test_round_trip_keeps_types():
 
 
 def test_ints_become_floats_and_infinity_survives():
-    rows = CostRows(1, "R1", 0, [1, float("inf")], [1.0, float("inf")], [0.0, 3.0], {0: [float("inf"), 2]}, 1e6, 1)
+    # plain lists (and ints) on purpose: the message makes them float64 arrays
+    rows = CostRows(1, "R1", 0, [1, float("inf")], [1.0, float("inf")], [0.0, 3.0],  # type: ignore[arg-type]
+                    {0: [float("inf"), 2]}, 1e6, 1)  # type: ignore[dict-item]
     back = decode(encode(rows), CostRows)
     assert back.first.dtype == np.float64 and back.first.tolist() == [1.0, float("inf")]
     assert back.rows[0].tolist() == [float("inf"), 2.0] and back.first.flags.writeable
@@ -35,7 +40,8 @@ def test_ints_become_floats_and_infinity_survives():
 # --- packed rows: what a bad agent (or a bit flip) can send -----------------------------------------
 
 def _rows_body(**change):
-    good = CostRows(5, "R1", 0, [1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [0.0, -1.0, -2.0], {1: [np.inf, 4.0, 5.0]}, 1e6, 0.1)
+    good = CostRows(5, "R1", 0, np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0]), np.array([0.0, -1.0, -2.0]),
+                    {1: np.array([np.inf, 4.0, 5.0])}, 1e6, 0.1)
     raw = msgpack.unpackb(encode(good), raw=False, strict_map_key=False)
     raw["body"].update(change)
     return msgpack.packb(raw, use_bin_type=True)
@@ -91,7 +97,7 @@ def test_a_bad_packed_row_is_a_wire_error_with_its_reason(change, words):
 ])
 def test_a_bad_task_table_is_a_wire_error(change, words):
     tab = TaskTable.of([TaskMsg(i, (0.0, 1.0), (2.0, 3.0), 10.0 + k, 1.0, 2.0) for k, i in enumerate("abc")])
-    req = PlanRequest(7, 1.5, 0.5, 2, 0.8, tab, {"R1": Availability((0.0, 0.0), 1.5, "active", None)}, {"R1": [0]})
+    req = PlanRequest(7, 1.5, 0.5, 2, 0.8, tab, {"R1": Availability((0.0, 0.0), 1.5, Mode.ACTIVE, None)}, {"R1": [0]})
     raw = msgpack.unpackb(encode(req), raw=False, strict_map_key=False)
     raw["body"]["tasks"].update(change)
     with pytest.raises(WireError, match=words):
@@ -108,9 +114,9 @@ def test_a_shard_row_outside_the_task_table_is_a_wire_error():
 def test_task_table_keeps_ids_times_and_skills():
     msgs = [TaskMsg("x", (1.0, 2.0), (3.0, 4.0), 50.0, 1.5, 2.5, ["cold", "heavy"]),
             TaskMsg("y", (5.0, 6.0), (7.0, 8.0), 60.0)]
-    back = decode(encode(Assignment(9, 0.0, {"R1": "x"}, {"x": "y"}, msgs, [], [])), Assignment)
+    back = decode(encode(Assignment(9, 0.0, {"R1": "x"}, {"x": "y"}, TaskTable.of(msgs), [], [])), Assignment)
     assert back.tasks.tasks() == [m.task() for m in msgs] and back.tasks.skills == {0: ["cold", "heavy"]}
-    assert len(decode(encode(Assignment(1, 0.0, {}, {}, [], [], [])), Assignment).tasks) == 0
+    assert len(decode(encode(Assignment(1, 0.0, {}, {}, TaskTable.of([]), [], [])), Assignment).tasks) == 0
 
 
 @pytest.mark.parametrize("payload, words", [
@@ -120,7 +126,8 @@ def test_task_table_keeps_ids_times_and_skills():
     (msgpack.packb({"v": SCHEMA_VERSION, "kind": "nope", "body": {}}), "unknown message kind"),
     (msgpack.packb({"v": SCHEMA_VERSION, "kind": "submit", "body": {"pickup": [0, 0]}}), "missing field 'delivery'"),
     (msgpack.packb({"v": SCHEMA_VERSION, "kind": "submit",
-                    "body": {"pickup": [0, 0], "delivery": [1, 1], "delivery_time": "soon"}}), "expected float, got str"),
+                    "body": {"pickup": [0, 0], "delivery": [1, 1], "delivery_time": "soon"}}),
+     "expected float, got str"),
     (msgpack.packb({"v": SCHEMA_VERSION, "kind": "submit",
                     "body": {"pickup": [0], "delivery": [1, 1], "delivery_time": 3}}), "expected 2 items"),
 ])
@@ -131,7 +138,7 @@ def test_bad_payloads_are_reported_not_raised_as_crashes(payload, words):
 
 def test_an_unexpected_kind_is_refused():
     with pytest.raises(WireError, match="expected submit"):
-        decode(encode(Assignment(1, 0.0, {}, {}, [], [], [])), SubmitTask)
+        decode(encode(Assignment(1, 0.0, {}, {}, TaskTable.of([]), [], [])), SubmitTask)
 
 
 def test_chain_from_links_is_the_papers_algorithm_2_and_stops_on_a_cycle():

@@ -10,6 +10,7 @@ import pytest
 from robot_agent.follower import Follower
 from shared.maps import OccupancyMap, default_map_path
 from sim2d.world import RobotSpec, World
+from tests.bench import bench_world
 from tests.harness import control_tick, neighbours_of
 
 
@@ -41,8 +42,6 @@ def test_control_tick_commands_followers_and_leaves_failed_robots_alone(warehous
 
 
 def test_bench_world_main_prints_a_section_with_a_total_row():
-    from tests.bench import bench_world
-
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         rc = bench_world.main(["--quick", "--no-speed", "--seeds", "1,2"])

@@ -1,17 +1,24 @@
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import maximum_bipartite_matching
 
-from coordinator.solver import literal_orphans, solve, solve_class
+from coordinator.solver import coverage_bound, literal_orphans, solve, solve_class
+from coordinator.solver.classsolve import _Classes
+from coordinator.solver.heterogeneous import _eligible
+from coordinator.solver.lagrangians import DISTANCE_PRED, DISTANCE_ROBOTS, _CoverMatchings
+from deploy.plan_cmd import main
 from shared.costs import KAPPA, build_problem
-from shared.generate import heterogeneous
+from shared.generate import heterogeneous, random_tasks
 from shared.instance import load_instance
+from shared.maps import default_map_path
 from shared.model import Mode, Robot, Task
 from shared.plan import RejectCode
 from shared.verify import verify
@@ -67,7 +74,7 @@ def test_one_class_uses_the_minimum_path_cover_and_the_milp_distance(raw, speed)
     assert verify(plan, problem).ok
     served = [j for j, t in enumerate(tasks) if t.id not in {r.task for r in plan.rejected}]
     for rej in plan.rejected:  # alone infeasible: nobody can reach it in time
-        assert rej.code is RejectCode.TOO_LATE and rej.short_by > 0
+        assert rej.code is RejectCode.TOO_LATE and rej.short_by is not None and rej.short_by > 0
     if served:
         assert plan.robots_used == min_path_cover(problem, served)
     exact = solve(problem, "milp")
@@ -165,8 +172,6 @@ def test_rejected_task_never_carries_a_successor():
 
 
 def test_sparse_candidates_match_the_exact_solve_on_one_class():
-    from shared.generate import random_tasks
-
     rng = np.random.default_rng(3)
     robots = [Robot(f"R{i}", (float(x), float(y)), 1.0) for i, (x, y) in enumerate(rng.uniform(0, 40, (40, 2)))]
     tasks = random_tasks(600, rng, rate=0.5)
@@ -181,8 +186,6 @@ def test_sparse_candidates_match_the_exact_solve_on_one_class():
 
 
 def test_large_instances_go_sparse_and_stay_verified():
-    from shared.generate import random_tasks
-
     rng = np.random.default_rng(5)
     robots = [Robot(f"R{i}", (float(x), float(y)), 1.0) for i, (x, y) in enumerate(rng.uniform(0, 40, (40, 2)))]
     tasks = random_tasks(2000, rng, rate=0.5)
@@ -193,8 +196,6 @@ def test_large_instances_go_sparse_and_stay_verified():
 
 
 def test_plan_cli_json_and_errors(tmp_path, capsys):
-    from deploy.plan_cmd import main
-
     assert main([str(EXAMPLES / "paper-hardware.json"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["chains"] == {"R1": ["T1", "T3", "T5"], "R2": ["T2", "T4"]}
@@ -212,10 +213,7 @@ def test_plan_cli_json_and_errors(tmp_path, capsys):
 
 
 def test_plan_on_a_map_instance(tmp_path, capsys):
-    from deploy.plan_cmd import main
-    from shared.maps import default_map_path
-
-    inst = {
+    inst: dict[str, Any] = {
         "map": str(default_map_path()),
         "robots": [{"id": "R1", "pose": [1.2, 3.0], "speed": 1.0, "radius": 0.3}],
         "tasks": [{"id": "T1", "pickup": [10.0, 6.5], "delivery": [15.0, 1.2], "delivery_time": 60}],
@@ -236,21 +234,17 @@ def test_plan_on_a_map_instance(tmp_path, capsys):
 @SETTINGS
 @given(tasks_strategy(max_tasks=20), st.floats(0.5, 2.0))
 def test_class_cover_is_the_minimum_path_cover(raw, speed):
-    from coordinator.solver.classsolve import _Classes
-
     tasks = make_tasks(raw)
     robots = [Robot(f"R{i}", (10.0, 10.0), speed) for i in range(len(tasks))]
     problem = build_problem(robots, tasks, 0.0)
     K = _Classes(problem, np.ones(len(robots), dtype=bool), np.ones(len(robots)), None)
-    for served in (range(len(tasks)), range(0, len(tasks), 2)):
-        served = list(served)
+    for picked in (range(len(tasks)), range(0, len(tasks), 2)):
+        served = list(picked)
         assert K.cover(0, frozenset(served)) == min_path_cover(problem, served)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_coverage_bound_is_below_the_milp_optimum(seed):
-    from coordinator.solver import coverage_bound
-
     robots, tasks = heterogeneous(24, 16, seed, rate=0.3)
     problem = build_problem(robots, tasks, 0.0)
     exact = solve(problem, "milp")
@@ -267,11 +261,6 @@ def test_cover_matchings_are_each_class_optimum(seed):
     """_CoverMatchings (the distance Lagrangian's sparse per-class matchings) against a dense LSA of the
     same costs, written out independently: robots cost first + mu * weight, leaving a task out costs
     its price, a task only this class can do may not be left out. Small enough that nothing is pruned."""
-    from scipy.optimize import linear_sum_assignment
-
-    from coordinator.solver.heterogeneous import _eligible
-    from coordinator.solver.lagrangians import DISTANCE_PRED, DISTANCE_ROBOTS, _CoverMatchings
-
     robots, tasks = heterogeneous(DISTANCE_PRED, DISTANCE_ROBOTS * 3, seed, rate=0.3)
     problem = build_problem(robots, tasks, 0.0)
     ok = np.ones(len(robots), dtype=bool)
