@@ -1,7 +1,8 @@
 """The coordinator's SQLite ledger: every accepted (or rejected) task and each of its state changes.
 
 Tables: `tasks` (the current record of each task), `history` (one row per state change, append-only),
-`meta` (key/value: the last plan id, so plan ids keep growing across restarts). On restart
+`meta` (key/value: the last plan id, so plan ids keep growing across restarts; the decommissioned robots),
+`controls` (one row per operator control request: cancel, decommission, ..., done or refused). On restart
 `load_tasks()` gives every task back, so nothing accepted is lost. Writes are committed at once
 (autocommit): a crash loses at most the change being written. `":memory:"` is allowed (tests).
 """
@@ -44,6 +45,16 @@ CREATE TABLE IF NOT EXISTS history (
     wall REAL NOT NULL
 );
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS controls (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    action TEXT NOT NULL,
+    target TEXT NOT NULL,
+    ok INTEGER NOT NULL,
+    code TEXT NOT NULL DEFAULT '',
+    reason TEXT NOT NULL DEFAULT '',
+    t REAL NOT NULL,
+    wall REAL NOT NULL
+);
 """
 
 
@@ -102,6 +113,16 @@ class Ledger:
     def set_meta(self, key: str, value: object) -> None:
         self.db.execute("INSERT INTO meta (key, value) VALUES (?, ?) ON CONFLICT(key) DO UPDATE SET "
                         "value=excluded.value", (key, str(value)))
+
+    def record_control(self, action: str, target: str, ok: bool, code: str, reason: str, t: float) -> None:
+        """Append one operator control request and its outcome (fleet time `t`)."""
+        self.db.execute("INSERT INTO controls (action, target, ok, code, reason, t, wall) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                        (action, target, int(ok), code, reason, t, time.time()))
+
+    def controls(self) -> list[tuple[str, str, bool, str, str]]:
+        """Every recorded control request as (action, target, ok, code, reason), oldest first."""
+        return [(a, tg, bool(ok), c, r) for a, tg, ok, c, r in self.db.execute(
+            "SELECT action, target, ok, code, reason FROM controls ORDER BY seq")]
 
     def close(self) -> None:
         self.db.close()

@@ -42,11 +42,13 @@ class TaskState(str, Enum):  # noqa: UP042 (StrEnum would change str() and forma
     LATE = "late"
     FAILED = "failed"
     REJECTED = "rejected"
+    CANCELLED = "cancelled"  # an operator cancelled it before its pick-up
 
 
 OPEN = frozenset({TaskState.ACCEPTED, TaskState.PLANNED})
 COMMITTED = frozenset({TaskState.STARTED, TaskState.PICKED})
-TERMINAL = frozenset({TaskState.DELIVERED, TaskState.LATE, TaskState.FAILED, TaskState.REJECTED})
+TERMINAL = frozenset({TaskState.DELIVERED, TaskState.LATE, TaskState.FAILED, TaskState.REJECTED,
+                      TaskState.CANCELLED})
 
 
 class Trigger(str, Enum):  # noqa: UP042 (as TaskState)
@@ -63,6 +65,7 @@ class Trigger(str, Enum):  # noqa: UP042 (as TaskState)
     STALE_PLAN = "stale_plan"
     STARTUP = "startup"
     OVERDUE = "overdue"
+    OPERATOR = "operator"  # a task cancelled, a robot decommissioned or recommissioned
 
 
 def as_point(p: Sequence[float]) -> Point:
@@ -123,6 +126,8 @@ class RobotRec:
     failed_reason: str = ""
     busy_until: float = -float("inf")  # fleet time the unloading of its last delivered task ends
     refused: str | None = None  # the task this robot last claimed that is committed to another robot
+    decommissioned: bool = False  # an operator took it out of service: no candidate, takes no new work
+    distance: float = 0.0  # metres between its reported poses
 
     def active_at(self, t: float) -> bool:
         """Counted active (RUF): from its first task's start until its last task's unloading ends."""
@@ -130,8 +135,8 @@ class RobotRec:
 
     @property
     def candidate(self) -> bool:
-        """Plannable: live, registered and not failed."""
-        return self.live and self.spec is not None and self.mode != Mode.FAILED
+        """Plannable: live, registered, not failed and not decommissioned."""
+        return self.live and self.spec is not None and self.mode != Mode.FAILED and not self.decommissioned
 
     def robot_class(self) -> RobotClass:
         s = self.spec
@@ -157,7 +162,8 @@ class RobotRec:
         s = self.spec
         return RobotStatus(self.mode, self.live, self.pose, self.committed, self.loaded, list(self.chain),
                            self.last_seen, self.last_report, s.speed if s else None, s.radius if s else None,
-                           list(s.skills) if s else [], self.failed_reason, self.active_at(now))
+                           list(s.skills) if s else [], self.failed_reason, self.active_at(now),
+                           self.decommissioned, round(self.distance, 3))
 
 
 @dataclass(slots=True)

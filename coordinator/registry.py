@@ -25,6 +25,9 @@ class Registry:
         self.out = out
         self.robots: dict[str, RobotRec] = {}
         self.util = Utilisation()
+        # robot -> a task it started and must give up before loading (cancelled, or it was decommissioned);
+        # sent in every assignment until the agent reports it released (or the robot is gone)
+        self.releases: dict[str, str] = {}
 
     def ensure(self, rid: str) -> RobotRec:
         """The record of `rid`, created (unregistered, not live) if unknown."""

@@ -171,6 +171,10 @@ class Rounds:
     def _stale(self, rnd: Round, plan: Plan) -> str:
         """Why the plan no longer fits the task book (tasks committed or closed meanwhile), or ''."""
         pending = {p.task.id for p in rnd.pending}
+        for rid in rnd.robots:
+            rr = self.registry.robots.get(rid)
+            if rr is not None and rr.decommissioned:
+                return f"{rid} was decommissioned during the round"
         for t in rnd.tasks:
             if t.id in pending:
                 continue
@@ -288,8 +292,10 @@ class Rounds:
                        f"{plan.robots_used} robot(s), {n_rej} rejected{more}, missing {missing or 'none'}",
                        plan_id=rnd.plan_id, robots_used=plan.robots_used, missing=missing, deferred=deferred,
                        solve_ms=round(plan.solve_ms, 3), rows_ms=round(result.rows_ms, 3))
+        out_of_service = [r.id for r in self.registry.robots.values() if r.decommissioned and r.live]
         return Assignment(rnd.plan_id, rnd.request.t_ref, first, nxt, msgs,
-                          [r for r in plan.activated if r in first], sorted(rest), missing, self.book.held())
+                          [r for r in plan.activated if r in first], sorted({*rest, *out_of_service}), missing,
+                          self.book.held(), dict(self.registry.releases))
 
     def _decide(self, plan: Plan, problem: Problem, rnd: Round, missing: list[str], now: float,
                 result: RoundResult, wall: float | None, times: dict[str, TaskTimes]) -> list[str]:

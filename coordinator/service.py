@@ -9,7 +9,8 @@ in shared/msgs_fleet.py.
 - `agent/*/register`, `agent/*/report`, `plan/rows/*`: agents' specs, task events, cost rows
 - `world/clock`, `world/map` (with --world): the fleet's time and road closures
 - queryables `coordinator/tasks` (SubmitTask -> SubmitReply, answered when the plan that decides it is
-  verified) and `coordinator/status` (StatusQuery -> StatusReply)
+  verified), `coordinator/status` (StatusQuery -> StatusReply) and `coordinator/control` (ControlRequest ->
+  ControlResult: cancel, decommission, recommission, clear, close/open a road; coordinator/controls.py)
 - publishes `plan/request` (Hello at start, then PlanRequests), `plan/assignment`, `events`
 """
 
@@ -17,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import gc
+import json
 import logging
+import math
 import os
 import queue
 import sys
@@ -44,6 +47,10 @@ from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import (
     AgentReport,
     ClockStatus,
+    ControlAction,
+    ControlCode,
+    ControlRequest,
+    ControlResult,
     CostRows,
     EventKind,
     Hello,
@@ -53,7 +60,7 @@ from shared.msgs_fleet import (
     SubmitReply,
     SubmitTask,
 )
-from shared.msgs_world import ControlReply, FailRobot, MapChange, WorldHold
+from shared.msgs_world import CloseRoad, ControlReply, FailRobot, MapChange, OpenRoad, RemoveRobot, WorldHold
 from shared.msgs_world import WorldClock as ClockMsg
 from shared.paths import oracle_for, warm_fields
 from shared.wire import decode, encode, error_payload
@@ -131,6 +138,7 @@ class Topic(Enum):
     SUBMIT = "submit"
     STATUS = "status"
     WORLD_REPLY = "world_reply"
+    CONTROL = "control"
 
 
 @dataclass(slots=True)
@@ -144,6 +152,16 @@ class Sample:
     topic: Topic
     key: str
     data: bytes
+
+
+@dataclass(slots=True)
+class RoadAnswer:
+    """The world's answer to a road request made for an operator's control query (replied by the loop)."""
+
+    query: Query
+    req: ControlRequest
+    reply: ControlReply | None  # None: the world did not answer
+    error: str = ""
 
 
 @dataclass(slots=True)
@@ -167,7 +185,7 @@ class Service:
         self.ledger = ledger
         self.clock = clock
         self.keys = Keys(cfg.ns)
-        self.inbox: queue.Queue[Alive | Sample | Query] = queue.Queue()
+        self.inbox: queue.Queue[Alive | Sample | Query | RoadAnswer] = queue.Queue()
         self.started_wall = time.monotonic()
         self.reconciled = False
         self._hello_wall = 0.0
@@ -210,6 +228,7 @@ class Service:
             s.declare_subscriber(k.plan_rows_all, self._sub(Topic.ROWS)),
             s.declare_queryable(k.tasks, lambda q: self.inbox.put(Query(Topic.SUBMIT, q))),
             s.declare_queryable(k.status, lambda q: self.inbox.put(Query(Topic.STATUS, q))),
+            s.declare_queryable(k.control, lambda q: self.inbox.put(Query(Topic.CONTROL, q))),
         ]
         if self.cfg.world:
             self._decl += [s.declare_subscriber(k.world_clock, self._clock),
@@ -278,14 +297,16 @@ class Service:
                     item = None
             self.tick()
 
-    def handle(self, item: Alive | Sample | Query) -> None:
+    def handle(self, item: Alive | Sample | Query | RoadAnswer) -> None:
         try:
             if isinstance(item, Alive):
                 self.st.on_alive(item.robot, item.alive, self.now())
                 if item.alive and self.st.needs_register(item.robot) and time.monotonic() - self._hello_wall > 0.5:
                     self.hello()  # a token without a spec: ask everyone to (re-)register
             elif isinstance(item, Query):
-                (self.on_submit if item.topic == Topic.SUBMIT else self.on_status)(item)
+                {Topic.SUBMIT: self.on_submit, Topic.CONTROL: self.on_control}.get(item.topic, self.on_status)(item)
+            elif isinstance(item, RoadAnswer):
+                self.on_road_answer(item)
             elif isinstance(item, Sample):
                 self.on_sample(item)
         except Exception:  # never crash on one bad item
@@ -335,7 +356,8 @@ class Service:
             if error is not None:
                 q.query.reply_err(error_payload(error))
             else:
-                q.query.reply(self.keys.tasks if q.topic == Topic.SUBMIT else self.keys.status, encode(msg))
+                key = {Topic.SUBMIT: self.keys.tasks, Topic.CONTROL: self.keys.control}.get(q.topic, self.keys.status)
+                q.query.reply(key, encode(msg))
         except Exception as e:  # the asker may be gone
             log.info("could not reply to a %s query: %s", q.topic.value, e)
         finally:
@@ -359,6 +381,113 @@ class Service:
         if rep is not None:
             log.info("submission %s answered at once: %s %s", rep.task, rep.code or "accepted", rep.reason)
             self.reply(q, rep)
+
+    # --- an operator's controls ------------------------------------------------------------------------
+    def on_control(self, q: Query) -> None:
+        try:
+            req = decode(q.payload(), ControlRequest)
+        except WireError as e:
+            self.bad(f"control: {e}")
+            self.reply(q, error=f"malformed control request: {e}")
+            return
+        now = self.now()
+        if req.action in (ControlAction.CLOSE_ROAD, ControlAction.OPEN_ROAD):
+            self.road(q, req, now)
+            return
+        if not req.target:
+            self.done(q, ControlResult(False, req.action, "", f"{req.action.value} needs a target (a "
+                                       f"{'task' if req.action == ControlAction.CANCEL else 'robot'} id)",
+                                       ControlCode.INVALID, now))
+            return
+        act = {ControlAction.CANCEL: self.st.cancel, ControlAction.DECOMMISSION: self.st.decommission,
+               ControlAction.RECOMMISSION: self.st.recommission, ControlAction.CLEAR: self.st.clear}[req.action]
+        res = act(req.target, now)
+        if res.ok and req.action == ControlAction.CLEAR and self.cfg.world:
+            self.ask_world(RemoveRobot(req.target), f"remove {req.target}")
+        if res.ok and req.action in (ControlAction.DECOMMISSION, ControlAction.RECOMMISSION):
+            out = sorted(r.id for r in self.st.robots.values() if r.decommissioned)
+            self.ledger.set_meta("decommissioned", json.dumps(out))
+        self.done(q, res)
+
+    def done(self, q: Query, res: ControlResult) -> None:
+        """Record a control request's outcome in the ledger, log it and answer it."""
+        try:
+            self.ledger.record_control(res.action.value, res.target, res.ok, res.code.value, res.reason, res.t)
+        except Exception:
+            log.exception("could not record control %s %s in the ledger", res.action.value, res.target)
+        (log.info if res.ok else log.warning)("control %s %s: %s%s", res.action.value, res.target,
+                                              "done: " if res.ok else f"refused ({res.code.value}): ", res.reason)
+        self.reply(q, res)
+        self.flush()
+
+    def road(self, q: Query, req: ControlRequest, now: float) -> None:
+        """Close or open a road: the world does it (and publishes the map change); answered when it replies."""
+        a = req.action
+        if not self.cfg.world:
+            self.done(q, ControlResult(False, a, req.target, "no world runs (--no-world): roads are the world's",
+                                       ControlCode.WORLD, now))
+            return
+        msg: CloseRoad | OpenRoad
+        if a == ControlAction.OPEN_ROAD:
+            if not req.target:
+                self.done(q, ControlResult(False, a, "", "open_road needs a target: the road id", ControlCode.INVALID,
+                                           now))
+                return
+            msg = OpenRoad(req.target)
+        else:
+            r = req.rect
+            bad = len(r) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in r)
+            if bad or not (r[0] < r[2] and r[1] < r[3]):
+                self.done(q, ControlResult(False, a, req.target, f"rect must be [x0, y0, x1, y1] with x0 < x1 and "
+                                           f"y0 < y1, got {r}", ControlCode.INVALID, now))
+                return
+            msg = CloseRoad(float(r[0]), float(r[1]), float(r[2]), float(r[3]), req.target)
+
+        def on_reply(rep: zenoh.Reply) -> None:  # zenoh thread: decode and enqueue
+            try:
+                if rep.ok is not None:
+                    self.inbox.put(RoadAnswer(q, req, decode(rep.ok.payload.to_bytes(), ControlReply)))
+                else:
+                    self.inbox.put(RoadAnswer(q, req, None, rep.err.payload.to_bytes().decode("utf-8", "replace")))
+            except WireError as e:
+                self.inbox.put(RoadAnswer(q, req, None, f"bad reply from the world: {e}"))
+
+        try:
+            self.s.get(self.keys.world_control, handler=on_reply, payload=encode(msg), timeout=2.0)
+        except Exception as e:
+            self.done(q, ControlResult(False, a, req.target, f"could not ask the world: {e}", ControlCode.WORLD, now))
+
+    def on_road_answer(self, ans: RoadAnswer) -> None:
+        now, a, req = self.now(), ans.req.action, ans.req
+        w = ans.reply
+        if w is None or not w.ok:
+            why = (w.reason if w is not None else ans.error) or "no answer"
+            code = ControlCode.NOT_FOUND if w is not None and "no closure" in why else ControlCode.WORLD
+            self.st.event(now, EventKind.CONTROL_REFUSED, detail=f"{a.value} {req.target}: {why}", action=a.value,
+                          target=req.target, code=code.value)
+            self.done(ans.query, ControlResult(False, a, req.target, f"the world refused: {why}", code, now))
+            return
+        rid = w.closure or req.target
+        if a == ControlAction.CLOSE_ROAD:
+            self.st.event(now, EventKind.ROAD_CLOSED, detail=f"road {rid} closed: {req.rect}", road=rid,
+                          rect=list(req.rect), map_version=w.map_version)
+            text = f"road {rid} closed"
+        else:
+            self.st.event(now, EventKind.ROAD_OPENED, detail=f"road {rid} opened", road=rid,
+                          map_version=w.map_version)
+            text = f"road {rid} opened"
+        self.done(ans.query, ControlResult(True, a, rid, text, ControlCode.NONE, now,
+                                           {"road": rid, "map_version": w.map_version}))
+
+    def ask_world(self, msg: RemoveRobot, what: str) -> None:
+        """A request to the world whose answer is only logged (like tell_world)."""
+        def on_reply(r: zenoh.Reply) -> None:
+            self.inbox.put(Sample(Topic.WORLD_REPLY, f"{what}: {'ok' if r.ok is not None else 'error reply'}", b""))
+
+        try:
+            self.s.get(self.keys.world_control, handler=on_reply, payload=encode(msg), timeout=2.0)
+        except Exception as e:
+            log.info("could not ask the world to %s: %s", what, e)
 
     def on_status(self, q: Query) -> None:
         data = q.payload()
@@ -505,6 +634,11 @@ def run(cfg: Config) -> int:
                              tolerance=cfg.tolerance, first_plan_id=first_id, submit_timeout=cfg.submit_timeout,
                              overdue_grace=cfg.overdue_grace)
     state.restore(recs)
+    try:
+        for rid in json.loads(ledger.get_meta("decommissioned", "[]") or "[]"):
+            state.registry.ensure(str(rid)).decommissioned = True
+    except ValueError:
+        log.warning("the ledger's list of decommissioned robots is unreadable; none restored")
     clock = WorldClock() if cfg.world else WallClock(start=time.time())
 
     def serve(node: Node) -> int:

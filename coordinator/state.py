@@ -29,6 +29,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Generic, TypeVar, cast
 
+from coordinator import controls
 from coordinator.assembly import assemble
 from coordinator.outbox import Outbox
 from coordinator.records import (
@@ -55,6 +56,7 @@ from shared.model import RobotClass
 from shared.msgs_fleet import (
     AgentReport,
     Availability,
+    ControlResult,
     CostRows,
     EventKind,
     FleetEvent,
@@ -181,6 +183,7 @@ class CoordinatorState:
         r = self.registry.fail(rid, now, why)
         if r is None:
             return
+        self.registry.releases.pop(rid, None)
         self.book.robot_failed(r, now)
         r.forget_work()
         self.rounds.robot_lost(rid)
@@ -265,6 +268,23 @@ class CoordinatorState:
 
     def finish_round(self, now: float, wall: float) -> RoundResult:
         return self.rounds.finish_round(now, wall, self.map)
+
+    # --- an operator's controls (coordinator/controls.py) -------------------------------------------
+    def cancel(self, tid: str, now: float) -> ControlResult:
+        """Cancel a task before its pick-up; refused (with a code) once it is loaded or ended."""
+        return controls.cancel(tid, now, self.book, self.registry, self.out,
+                               self.round.pending if self.round else [])
+
+    def decommission(self, rid: str, now: float) -> ControlResult:
+        """Take a robot out of service: its unloaded tasks are replanned, it takes no work."""
+        return controls.decommission(rid, now, self.book, self.registry, self.out)
+
+    def recommission(self, rid: str, now: float) -> ControlResult:
+        return controls.recommission(rid, now, self.registry, self.out)
+
+    def clear(self, rid: str, now: float) -> ControlResult:
+        """Forget a failed robot whose body a person removed."""
+        return controls.clear(rid, now, self.registry, self.out)
 
     # --- status ------------------------------------------------------------------------------------
     def status(self, now: float) -> StatusReply:

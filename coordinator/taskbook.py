@@ -204,6 +204,7 @@ class TaskBook:
             return f"report from unknown robot {rep.robot!r}"
         if r.mode == Mode.FAILED:
             return f"report from failed robot {rep.robot!r} (it must restart and register)"
+        r.distance += ((rep.pose[0] - r.pose[0]) ** 2 + (rep.pose[1] - r.pose[1]) ** 2) ** 0.5 if r.last_seen else 0.0
         r.pose, r.last_seen, r.last_report = as_point(rep.pose), now, rep.kind
         if rep.availability is not None:
             r.reported = rep.availability
@@ -240,6 +241,8 @@ class TaskBook:
             self.out.event(now, EventKind.RELEASED, r.id, rep.task, rep.detail)
             if r.refused == rep.task:
                 r.refused = None
+            if rep.task and self.registry.releases.get(r.id) == rep.task:
+                del self.registry.releases[r.id]
             return None
         if rep.kind in ("conflict", "state", "idle", "resting"):
             return self._state_report(r, rep, now)
@@ -316,6 +319,8 @@ class TaskBook:
             if other is not None:
                 other.chain = [x for x in other.chain if x != rec.task.id]
             self.out.trigger(Trigger.CONFLICT)
+        if r.decommissioned and state == TaskState.STARTED and r.committed != rec.task.id:
+            return f"{r.id} reported started for {rec.task.id}, but it is decommissioned: it takes no work"
         if r.committed and r.committed != rec.task.id:
             prev = self.tasks.get(r.committed)
             if prev is not None and prev.state in COMMITTED:

@@ -97,16 +97,48 @@ def parse_submit(argv):
                                  description="Submit a task: pick up at PICKUP, deliver at DELIVERY exactly at TIME. "
                                              "Prints the acceptance (robot, planned times) or the reason it was "
                                              "rejected.")
-    ap.add_argument("pickup", type=point, help="pick-up point X,Y (metres)")
-    ap.add_argument("delivery", type=point, help="delivery point X,Y (metres)")
+    ap.add_argument("pickup", help="pick-up point X,Y (metres) or a station name of the map (e.g. P00)")
+    ap.add_argument("delivery", help="delivery point X,Y (metres) or a station name of the map (e.g. K1)")
     ap.add_argument("time", type=_when, help="delivery time: absolute fleet seconds, or +SECONDS from now")
     ap.add_argument("--load", type=float, default=0.0, help="loading time, s")
     ap.add_argument("--unload", type=float, default=0.0, help="unloading time, s")
     ap.add_argument("--skills", default="", help="comma-separated skills the task needs (e.g. heavy,cold)")
     ap.add_argument("--id", default=None, help="task id (default: the coordinator names it)")
     ap.add_argument("--json", action="store_true", help="print the reply as JSON")
+    ap.add_argument("--map", default=None, help="the fleet's map YAML, for station names (default: the bundled map)")
     _common(ap)
-    return ap.parse_args(argv)
+    a = ap.parse_args(argv)
+    for name in ("pickup", "delivery"):
+        try:
+            setattr(a, name, station_or_point(getattr(a, name), a.map))
+        except ValueError as e:
+            ap.error(f"{name}: {e}")
+    return a
+
+
+def station_or_point(v, map_path=None, omap=None) -> tuple[float, float]:
+    """'X,Y', [x, y] or a station name of the map (loaded from `map_path`, default the bundled map)."""
+    if isinstance(v, (list, tuple)):
+        if len(v) == 2 and all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
+                               for a in v):
+            return (float(v[0]), float(v[1]))
+        raise ValueError(f"a point is [x, y] (two finite numbers), got {v!r}")
+    if not isinstance(v, str):
+        raise ValueError(f"a point is [x, y] or a station name, got {v!r}")
+    if "," in v:
+        try:
+            return point(v)
+        except argparse.ArgumentTypeError as e:
+            raise ValueError(str(e)) from None
+    if omap is None:
+        from shared.maps import OccupancyMap, default_map_path
+        omap = OccupancyMap.load(map_path or default_map_path())
+    for named in omap.stations.values():
+        if v in named:
+            return (float(named[v][0]), float(named[v][1]))
+    names = sorted(n for named in omap.stations.values() for n in named)
+    raise ValueError(f"no station named {v!r} on the map (stations: {', '.join(names[:12])}"
+                     f"{', ...' if len(names) > 12 else ''})")
 
 
 def main_submit(argv=None) -> int:

@@ -494,7 +494,7 @@ class Agent:
     def on_assignment(self, asg) -> None:
         chain, elsewhere = chain_for(self.spec.id, asg)
         if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.spec.id in asg.rest,
-                               committed=asg.committed):
+                               committed=asg.committed, release=asg.release):
             if self.spec.id in asg.rest and not chain:
                 self.executor.go_rest()
             self.flush_events()

@@ -150,7 +150,7 @@ class Executor:
         return self.phase in LOADED_PHASES
 
     def apply(self, plan_id: int, chain: list[Task], elsewhere: Iterable[str] = (), rest: bool = False,
-              committed: dict[str, str] | None = None) -> bool:
+              committed: dict[str, str] | None = None, release: dict[str, str] | None = None) -> bool:
         """Apply an assignment's chain for this robot; `elsewhere`: task ids other robots were given;
         `committed`: robot -> task the coordinator held committed to it when it made the plan.
 
@@ -162,7 +162,15 @@ class Executor:
         elsewhere = set(elsewhere)
         cur = self.committed
         owner = next((r for r, t in (committed or {}).items() if cur is not None and t == cur.id and r != self.robot), None)
-        if owner is not None and not self.loaded:
+        if cur is not None and not self.loaded and (release or {}).get(self.robot) == cur.id:
+            # cancelled before its pick-up, or this robot was decommissioned: give it up before loading
+            self._emit("released", cur.id, f"plan {plan_id} releases {cur.id} (cancelled or decommissioned); "
+                                           f"{self.robot} gives it up before loading")
+            self.current = None
+            self.phase = Phase.IDLE
+            self.follower = _StoppedFollower()
+            cur = None
+        if owner is not None and cur is not None and not self.loaded:
             # Two robots started this task in a race (each under the plan it held) and the coordinator
             # took the other one's claim: give it up, so that one robot, not two, goes for the item.
             self._emit("released", cur.id, f"task {cur.id} is committed to {owner} (plan {plan_id}); "

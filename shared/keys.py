@@ -115,6 +115,11 @@ class Keys:
         return f"{self.root}/coordinator/status"
 
     @property
+    def control(self) -> str:
+        """Queryable: an operator's ControlRequest (cancel, decommission, recommission, clear, roads)."""
+        return f"{self.root}/coordinator/control"
+
+    @property
     def events(self) -> str:
         """The fleet's event stream (coordinator -> anyone)."""
         return f"{self.root}/events"

@@ -65,6 +65,13 @@ class EventKind(StrEnum):
     BAD_MESSAGE = "bad_message"
     CONFLICT = "conflict"
     RELEASED = "released"
+    TASK_CANCELLED = "task_cancelled"  # an operator cancelled it before its pick-up
+    ROBOT_DECOMMISSIONED = "robot_decommissioned"  # an operator took it out of service: it takes no work
+    ROBOT_RECOMMISSIONED = "robot_recommissioned"
+    ROBOT_CLEARED = "robot_cleared"  # a failed robot's body was removed (by a person), and the robot forgotten
+    ROAD_CLOSED = "road_closed"
+    ROAD_OPENED = "road_opened"
+    CONTROL_REFUSED = "control_refused"  # an operator's control request was refused (detail: why)
 
 
 class ReplyCode(StrEnum):
@@ -86,6 +93,7 @@ class ReplyCode(StrEnum):
     ROBOT_FAILED = "robot_failed"  # accepted, then its robot failed with the item on board
     AGENT_FAILED = "agent_failed"  # accepted, then its agent reported that it failed
     OVERDUE = "overdue"  # accepted, and no delivery report came by its delivery time plus grace
+    CANCELLED = "cancelled"  # accepted, then cancelled by an operator before its pick-up
 
 
 def _enum(cls: type[Enum], v: Any, what: str) -> Any:
@@ -308,6 +316,8 @@ class Assignment:
     # started a task this map gives to another robot gives it up (two robots started it in a race, and
     # the coordinator took the other claim); a task merely planned for another robot it keeps.
     committed: dict[str, str] = field(default_factory=dict)
+    # robot -> a task it has started but must give up before loading (cancelled, or its robot decommissioned)
+    release: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.tasks = _table(self.tasks)
@@ -390,6 +400,8 @@ class RobotStatus:
     skills: list[str] = field(default_factory=list)
     failed_reason: str = ""
     working: bool = False  # counted active in the utilisation (RUF) now
+    decommissioned: bool = False  # taken out of service by an operator: planned for no task
+    distance: float = 0.0  # metres driven, from its reported poses
 
     def __post_init__(self) -> None:
         self.mode = _enum(Mode, self.mode, "mode")
@@ -399,7 +411,7 @@ class RobotStatus:
 class TaskStatus:
     """One task's record (world seconds, metres)."""
 
-    state: str  # accepted | planned | started | picked | delivered | late | failed | rejected
+    state: str  # accepted | planned | started | picked | delivered | late | failed | rejected | cancelled
     robot: str | None
     delivery_time: float
     pickup: Point
@@ -530,3 +542,59 @@ class AgentStatus:
 
     def __post_init__(self) -> None:
         self.mode = _enum(Mode, self.mode, "mode")
+
+
+class ControlAction(StrEnum):
+    """What an operator's `ControlRequest` asks the coordinator (keys.control)."""
+
+    CANCEL = "cancel"  # target: a task id. Before its pick-up only: a loaded item is always delivered
+    DECOMMISSION = "decommission"  # target: a robot id. Its unloaded tasks are replanned; it takes no work
+    RECOMMISSION = "recommission"  # target: a robot id. It takes work again
+    CLEAR = "clear"  # target: a failed robot. Its body is removed from the world and the robot forgotten
+    CLOSE_ROAD = "close_road"  # rect [x0, y0, x1, y1]; target: an optional road id
+    OPEN_ROAD = "open_road"  # target: a road id
+
+
+class ControlCode(StrEnum):
+    """Why a control request was refused (`ControlResult.code`); empty when it was done."""
+
+    NONE = ""
+    NOT_FOUND = "not_found"  # no such task, robot or road
+    PICKED = "picked"  # cancel: the item is on board; it is delivered
+    ENDED = "ended"  # cancel: the task has ended already
+    PENDING = "pending"  # cancel: the submission is still being decided; try again
+    ALREADY = "already"  # decommission/recommission: it is so already
+    NOT_FAILED = "not_failed"  # clear: only a failed robot's body can be cleared
+    INVALID = "invalid"  # the request itself is malformed (the reason names the field)
+    WORLD = "world"  # the world refused or did not answer
+
+
+@message("control")
+@dataclass(slots=True)
+class ControlRequest:
+    """An operator's request to the coordinator (`ControlAction`); answered with a `ControlResult`."""
+
+    action: ControlAction
+    target: str = ""
+    rect: list[float] = field(default_factory=list)  # close_road: [x0, y0, x1, y1] metres
+
+    def __post_init__(self) -> None:
+        self.action = _enum(ControlAction, self.action, "control action")
+
+
+@message("control_result")
+@dataclass(slots=True)
+class ControlResult:
+    """The answer to a ControlRequest: done (`ok`) or refused with a code and a reason a person understands."""
+
+    ok: bool
+    action: ControlAction
+    target: str
+    reason: str = ""
+    code: ControlCode = ControlCode.NONE
+    t: float = 0.0  # fleet time
+    detail: dict[str, Any] = field(default_factory=dict)  # e.g. the tasks replanned, a road's map version
+
+    def __post_init__(self) -> None:
+        self.action = _enum(ControlAction, self.action, "control action")
+        self.code = _enum(ControlCode, self.code, "control code")

@@ -83,6 +83,7 @@ class MapChange:
     t: float
     version: int
     closures: list[list[float]] = field(default_factory=list)  # each [x0, y0, x1, y1]
+    ids: list[str] = field(default_factory=list)  # the road id of each closure (OpenRoad takes it)
 
 
 @message("world.status_request")
@@ -112,6 +113,7 @@ class WorldStatus:
     dropped: dict[str, str] = field(default_factory=dict)  # robot -> why it is no longer waited for
     held_by: list[str] = field(default_factory=list)  # holders of a WorldHold in force
     lockstep_wait_s: float = 0.0  # wall seconds spent waiting past the timeout for robots that did not answer
+    closure_ids: list[str] = field(default_factory=list)  # the road id of each of `closures`
 
 
 @message("world.hold")

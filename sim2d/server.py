@@ -169,7 +169,7 @@ class Service:
         w, b = self.world, self.barrier
         st = WorldStatus(w.time, self.speed, robot_states(w), w.counts["robot-robot"], w.counts["robot-wall"],
                          w.counts["robot-failed"], w.map_version, [r.to_list() for r in w.closures],
-                         self.measured, lockstep=b is not None, seq=self.seq)
+                         self.measured, lockstep=b is not None, seq=self.seq, closure_ids=list(w.closure_ids()))
         if b is not None:
             st.waited, st.stale, st.missed, st.dropped = b.waited(), b.stale(), dict(b.missed), dict(b.dropped)
             st.held_by, st.lockstep_wait_s = list(self.held), round(b.timed_out_s, 3)
@@ -301,7 +301,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
             for c in world.drain_contacts():
                 pub_contacts.put(encode(ContactEvent(c.t, c.kind, c.a, c.b, c.x, c.y)))
             for ev in world.drain_map_events():
-                pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures])))
+                pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures], list(ev.ids))))
 
         def handle(item) -> None:
             kind = item[0]
@@ -320,7 +320,8 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                         reply = ControlReply(False, f"bad control request: {e}", world.time)
                     q.reply(keys.world_control, encode(reply))
                     for ev in world.drain_map_events():
-                        pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures])))
+                        pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures],
+                                                     list(ev.ids))))
             elif kind == "hold":
                 service.hold(item[1], time.monotonic())
             elif kind == "alive":

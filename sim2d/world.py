@@ -61,6 +61,7 @@ class MapEvent:
     t: float
     version: int
     closures: tuple[Rect, ...]
+    ids: tuple[str, ...] = ()  # the road id of each closure
 
 
 @dataclass
@@ -279,7 +280,8 @@ class World:
                 del self._closures[cid]
         if changed:
             self.map_version += 1
-            self._map_events.append(MapEvent(self.time, self.map_version, self.closures))
+            self._map_events.append(MapEvent(self.time, self.map_version, self.closures,
+                                             tuple(self.closure_ids())))
 
     # --- stepping ---------------------------------------------------------------------------------
     def step(self, n: int = 1) -> None:
