@@ -94,6 +94,7 @@ class FleetConfig:
     agent_args: list[str] = field(default_factory=list)
     fleet: FleetSpec = field(default_factory=lambda: FleetSpec(()))
     run_dir: Path | None = None  # where the fleet's files go (spec for the agents); default runs/<ns>
+    dashboard: str | None = None  # HOST:PORT to serve the dashboard on (started after the coordinator); None: none
 
     @property
     def robots(self) -> tuple[RobotSpec, ...]:
@@ -323,6 +324,14 @@ def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
     return out
 
 
+def dashboard_command(cfg: FleetConfig) -> list[str] | None:
+    """The dashboard's argv (deploy/dashboard/server.py), or None when the fleet runs without one."""
+    if not cfg.dashboard:
+        return None
+    return python_module("deploy.dashboard.server", "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map),
+                         "--listen", cfg.dashboard)
+
+
 def robot_line(rid: str, r: RobotStatus) -> str:
     """One robot of the live view: mode, pose, current task, what follows."""
     pose, chain, mode = r.pose, r.chain, r.mode.value
@@ -358,7 +367,25 @@ class Launcher:
         for name, args in head:
             if stop.is_set() or not self._start_wait([(name, args)]):
                 return False
+        self.start_dashboard()
         return not stop.is_set() and self._start_wait(agents)
+
+    def start_dashboard(self) -> None:
+        """Start the dashboard after the coordinator; a dashboard that cannot start (its port taken) is said
+        plainly and the fleet runs on without it."""
+        args = dashboard_command(self.cfg)
+        if args is None:
+            return
+        c = Child("dashboard", args, echo=self.echo)
+        self.children.append(c)
+        try:
+            line = c.wait_ready(30.0)
+        except (TimeoutError, RuntimeError) as e:
+            self.say(f"jitfleet up: the dashboard did not start ({str(e)[-200:]}); the fleet runs without it")
+            return
+        url = next((w[4:] for w in line.split() if w.startswith("url=")), f"http://{self.cfg.dashboard}/")
+        self.say(f"started {c.name:<16} pid {c.pid}")
+        self.say(f"dashboard {url}")
 
     def _start_wait(self, group) -> bool:
 
@@ -551,7 +578,15 @@ def parse_args(argv):
     ap.add_argument("--view-every", type=float, default=5.0, help="wall seconds between views when not a tty")
     ap.add_argument("--echo", action="store_true", help="echo every process's output on stderr")
     ap.add_argument("--check", action="store_true", help="only validate the config and print the processes")
+    add_dashboard_arguments(ap)
     return ap.parse_args(argv)
+
+
+def add_dashboard_arguments(ap: argparse.ArgumentParser) -> None:
+    """`--no-dashboard` and `--dashboard-listen HOST:PORT` (jitfleet up, jitfleet demo)."""
+    ap.add_argument("--no-dashboard", action="store_true", help="do not start the web dashboard")
+    ap.add_argument("--dashboard-listen", default="127.0.0.1:8765", metavar="HOST:PORT",
+                    help="where the dashboard serves (default 127.0.0.1:8765; it prints `dashboard http://...`)")
 
 
 def run(a) -> int:
@@ -568,6 +603,7 @@ def run(a) -> int:
         cfg.ns = a.ns
     if a.world_speed:
         cfg.world_speed = a.world_speed
+    cfg.dashboard = None if a.no_dashboard else a.dashboard_listen
     if a.check:
         write_spec(cfg)
         for name, args in commands(cfg):

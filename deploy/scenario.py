@@ -776,10 +776,13 @@ def _status_dict(st: StatusReply | None) -> dict[str, Any] | None:
     return None if st is None else st.to_dict()
 
 
-def run_scenario(path, out_dir=None, speed=None, out=sys.stdout, stop=None, echo=False, plots=True) -> tuple[int, Path]:
-    """Run one scenario file; write RUN/run.json and the report. Returns (exit status, run dir)."""
+def run_scenario(path, out_dir=None, speed=None, out=sys.stdout, stop=None, echo=False, plots=True,
+                 dashboard: str | None = None) -> tuple[int, Path]:
+    """Run one scenario file; write RUN/run.json and the report. Returns (exit status, run dir).
+    `dashboard`: HOST:PORT to serve the web dashboard on while it runs (None: no dashboard)."""
 
     scen = load_scenario(path)
+    scen.fleet.dashboard = dashboard
     run_dir = Path(out_dir) if out_dir else Path("runs") / scen.name
     stop = stop or StopFlag()
     runner = Runner(scen, run_dir, speed, out=out, echo=echo)
