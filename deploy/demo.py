@@ -18,7 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-from deploy.launcher import ConfigError, add_dashboard_arguments
+from deploy.errors import ConfigError
+from deploy.launcher import add_dashboard_arguments
 from deploy.ruf import run_study
 from deploy.scenario import run_scenario
 from shared.bus.node import StopFlag
