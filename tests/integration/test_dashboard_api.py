@@ -98,9 +98,8 @@ def test_every_endpoint_and_error_path(fleet):
                         assert ev["robot"] == "r2"
                         break
         assert api.post("/api/robots/r2/recommission").json()["ok"]
-    kinds = [e.kind for _, e in fleet.events]
-    for k in ("road_closed", "road_opened", "robot_decommissioned", "robot_recommissioned", "control_refused"):
-        assert k in kinds, k
+    want = {"road_closed", "road_opened", "robot_decommissioned", "robot_recommissioned", "control_refused"}
+    fleet.wait_for(lambda: want <= {e.kind.value for _, e in fleet.events}, 5, f"the events {sorted(want)}")
 
 
 @integration
