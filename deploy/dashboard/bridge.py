@@ -12,6 +12,7 @@ Requests (`ask`) run on the web server's worker threads: a blocking `get` with a
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import logging
 import threading
@@ -123,7 +124,7 @@ class Bridge:
 
     def _open(self) -> bool:
         try:
-            s = open_session(BusConfig(self.bus.connect, self.bus.ns, None, 1000))
+            s = open_session(dataclasses.replace(self.bus, connect_timeout_ms=1000))  # keeps credentials
         except BusError as e:
             self.router, self.coordinator = False, False
             self.problem = f"the router cannot be reached on {self.bus.connect} ({str(e).split(' at ')[0]})"
