@@ -36,6 +36,8 @@ from coordinator.solver import METHODS
 from coordinator.state import DEFAULT_SPEED_FACTOR, CoordinatorState, RoundResult
 from shared.bus.node import Node, StopFlag, run_node
 from shared.bus.options import add_bus_arguments
+from shared.bus.qos import Role, declare_publisher
+from shared.bus.seq import SeqGaps
 from shared.bus.session import DEFAULT_ENDPOINT, BusConfig
 from shared.clock import WallClock, WorldClock
 from shared.errors import ValidationError, WireError
@@ -173,6 +175,7 @@ class Service:
         self._hello_wall = 0.0
         self._overdue_wall = 0.0
         self._decl: list[Any] = []
+        self.row_seq = SeqGaps()  # rows lost on the bus, per agent (CostRows.seq)
         self._warm_q: queue.SimpleQueue[tuple[OccupancyMap, float] | None] = queue.SimpleQueue()
         self._warmed: set[tuple[int, int, float]] = set()
         self._warmer = threading.Thread(target=self._warm, name="warm-fields", daemon=True)
@@ -199,10 +202,10 @@ class Service:
 
     def declare(self) -> None:
         k, s = self.keys, self.s
-        self.pub_request = s.declare_publisher(k.plan_request)
-        self.pub_assign = s.declare_publisher(k.assignment)
-        self.pub_events = s.declare_publisher(k.events)
-        self.pub_hold = s.declare_publisher(k.world_hold)
+        self.pub_request = declare_publisher(s, k.plan_request, Role.PLAN)
+        self.pub_assign = declare_publisher(s, k.assignment, Role.PLAN)
+        self.pub_events = declare_publisher(s, k.events, Role.EVENT)
+        self.pub_hold = declare_publisher(s, k.world_hold, Role.PLAN)
         self._decl += [
             s.liveliness().declare_subscriber(k.alive_all, self._on_alive, history=True),
             s.declare_subscriber(k.agent_register_all, self._sub(Topic.REGISTER)),
@@ -326,6 +329,9 @@ class Service:
         elif isinstance(msg, AgentReport):
             err = self.st.on_report(msg, self.now())
         else:
+            if gap := self.row_seq.see(rid, msg.seq):
+                log.warning("%d rows message(s) from %s lost on the bus (seq %d; %d lost in all)", gap, rid, msg.seq,
+                            self.row_seq.lost)
             err = self.st.add_rows(msg, time.monotonic())
         if err:
             self.bad(err, rid)

@@ -43,6 +43,7 @@ from pathlib import Path
 from coordinator.state import DEFAULT_SPEED_FACTOR
 from deploy.process import Child, python_module
 from shared.bus.node import StopFlag
+from shared.bus.qos import Role, declare_publisher
 from shared.bus.session import open_client
 from shared.clock import WorldClock
 from shared.errors import ValidationError
@@ -390,7 +391,7 @@ class Launcher:
             self.clock.update(m.t, m.speed)
 
         self._decl.append(self.session.declare_subscriber(self.keys.world_clock, on_clock))
-        self.pub_hold = self.session.declare_publisher(self.keys.world_hold)
+        self.pub_hold = declare_publisher(self.session, self.keys.world_hold, Role.PLAN)
 
     def hold(self, holder: str, until: float, lease: float = 3.0) -> None:
         """Lockstep: hold the world at world time `until` (inf releases); a free-running world ignores it."""

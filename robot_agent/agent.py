@@ -37,6 +37,7 @@ from robot_agent.avoidance import Neighbour
 from robot_agent.executor import Executor, Phase, default_follower_factory
 from shared.bus.node import Bad, Node, decoder, run_node
 from shared.bus.options import add_bus_arguments, point, positive
+from shared.bus.qos import Role, declare_publisher
 from shared.bus.session import BusConfig
 from shared.clock import WallClock, WorldClock
 from shared.costs import KAPPA, first_row, subsequent_rows, task_legs
@@ -373,10 +374,10 @@ class Agent:
     def declare(self) -> None:
         s, k, cfg = self.session, self.keys, self.cfg
         self.token = s.liveliness().declare_token(k.alive(self.spec.id))
-        self.pub_report = s.declare_publisher(k.agent_report(self.spec.id))
-        self.pub_rows = s.declare_publisher(k.plan_rows(self.spec.id))
-        self.pub_register = s.declare_publisher(k.agent_register(self.spec.id))
-        self.pub_cmd = s.declare_publisher(k.world_cmd(self.spec.id)) if cfg.world else None
+        self.pub_report = declare_publisher(s, k.agent_report(self.spec.id), Role.REPORT)
+        self.pub_rows = declare_publisher(s, k.plan_rows(self.spec.id), Role.ROWS)
+        self.pub_register = declare_publisher(s, k.agent_register(self.spec.id), Role.REPORT)
+        self.pub_cmd = declare_publisher(s, k.world_cmd(self.spec.id), Role.COMMAND) if cfg.world else None
         self.decl += [
             self.token, self.pub_report, self.pub_rows, self.pub_register,
             s.declare_subscriber(k.plan_request, decoder(self._on_plan_request, PlanRequest, Hello)),
@@ -488,8 +489,9 @@ class Agent:
         version = oracle.map.version if hasattr(oracle, "map") else self.map.version
         rows = cost_rows(self.spec, msg, oracle, version, self.task_cache)
         if rows is not None:
-            self.pub_rows.put(encode(rows))
             self.rows_sent += 1
+            rows.seq = self.rows_sent
+            self.pub_rows.put(encode(rows))
 
     def on_assignment(self, asg) -> None:
         chain, elsewhere = chain_for(self.spec.id, asg)

@@ -268,6 +268,7 @@ class CostRows:
     rows: dict[int, Floats]  # k -> this class's subsequent row C^s[k, :] (d2, kappa or inf), [M] each
     kappa: float
     compute_ms: float
+    seq: int = 0  # this agent's rows messages, 1, 2, ... (0: not counted): a gap is a message lost on the bus
 
     def __post_init__(self) -> None:
         f = self.first = np.asarray(self.first, dtype=np.float64)

@@ -33,6 +33,7 @@ import zenoh
 
 from shared.bus.node import Bad, Node, StopFlag, run_node
 from shared.bus.options import positive
+from shared.bus.qos import Role, declare_publisher
 from shared.bus.session import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import ValidationError, WireError
 from shared.keys import DEFAULT_NS, Keys, robot_from_key
@@ -278,10 +279,10 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
         if cfg.record is not None:
             record_fp = open(cfg.record, "w", buffering=1 << 16)
             world.record_to(record_fp, cfg.record_rate)
-        pub_poses = session.declare_publisher(keys.world_poses)
-        pub_clock = session.declare_publisher(keys.world_clock)
-        pub_contacts = session.declare_publisher(keys.world_contacts)
-        pub_map = session.declare_publisher(keys.world_map)
+        pub_poses = declare_publisher(session, keys.world_poses, Role.STATE)
+        pub_clock = declare_publisher(session, keys.world_clock, Role.STATE)
+        pub_contacts = declare_publisher(session, keys.world_contacts, Role.EVENT)
+        pub_map = declare_publisher(session, keys.world_map, Role.PLAN)  # closures: never dropped
         node.keep(pub_poses, pub_clock, pub_contacts, pub_map)
         node.subscribe(keys.world_cmd_all, put, VelocityCmd, wrap=lambda key, m: ("cmd", robot_from_key(key), m))
         node.keep(session.declare_queryable(keys.world_status, lambda q: inbox.put(("status", q))),

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import zenoh
 
 from shared.bus.errors import BusError
+from shared.bus.qos import runtime_env
 from shared.keys import DEFAULT_NS
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -61,7 +62,8 @@ def router_config(endpoint: str = DEFAULT_ENDPOINT) -> zenoh.Config:
 def open_session(bus: BusConfig) -> zenoh.Session:
     """Open a client session on `bus`; raises BusError with one plain line when the router is not there."""
     try:
-        return zenoh.open(client_config(bus.connect, bus.lease_ms, bus.connect_timeout_ms))
+        with runtime_env():
+            return zenoh.open(client_config(bus.connect, bus.lease_ms, bus.connect_timeout_ms))
     except Exception as e:  # zenoh raises ZError for an absent router or a bad endpoint
         raise BusError(f"cannot connect to {bus.connect}: {e}") from None
 
