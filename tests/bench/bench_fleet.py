@@ -1,6 +1,7 @@
 """Fleet benchmark (issue 4): replan latency with real processes, and failure detection after kill -9.
 
-    .venv/bin/python -m tests.bench.bench_fleet [--agents 5,10,20] [--tasks 50,200] [--samples 15]
+    .venv/bin/python -m tests.bench.bench_fleet [--agents 20] [--large 50] [--tasks 50,200] [--samples 15]
+        [--runs 5] [--bus legacy,tuned]
 
 For each agent count N a router, a coordinator (--no-world: wall clock) and N agent processes
 (--no-world: kinematic bodies, no sim2d) run on loopback. Tasks far in the future are submitted until
@@ -58,6 +59,10 @@ class Bus:
         self.plan_events: dict[int, dict] = {}
         self.rows: dict[int, dict[str, tuple[float, float]]] = {}  # plan id -> robot -> (arrived, compute_ms)
         self.failed: dict[str, float] = {}
+        from shared.bus.seq import SeqGaps
+        self.row_seq = SeqGaps()  # rows messages lost on the bus on their way to this client
+        self.row_bytes = self.row_msgs = 0
+        self.request_bytes: dict[int, int] = {}
 
         def on(kind, types):
             def cb(sample):
@@ -69,8 +74,12 @@ class Bus:
                 with self.cv:
                     if kind == "req" and isinstance(m, PlanRequest):
                         self.requests.setdefault(m.plan_id, now)
+                        self.request_bytes[m.plan_id] = len(sample.payload)
                     elif kind == "rows":
                         self.rows.setdefault(m.plan_id, {}).setdefault(m.robot, (now, m.compute_ms))
+                        self.row_seq.see(m.robot, m.seq)
+                        self.row_bytes += len(sample.payload)
+                        self.row_msgs += 1
                     elif kind == "asg":
                         self.assignments.setdefault(m.plan_id, now)
                     elif kind == "rep" and m.kind == "state" and m.detail.startswith("plan "):
@@ -128,6 +137,31 @@ class Bus:
         self.s.close()
 
 
+def tcp_counters() -> dict[str, int]:
+    """The machine's TCP retransmission counters (Linux /proc/net; empty elsewhere). Machine-wide: other
+    jobs on the machine add to them, so they are a hint, not a count of this bench's own segments."""
+    out: dict[str, int] = {}
+    try:
+        for f in ("/proc/net/netstat", "/proc/net/snmp"):
+            lines = open(f).read().splitlines()
+            for a, b in zip(lines[::2], lines[1::2]):
+                for k, v in zip(a.split()[1:], b.split()[1:]):
+                    if k in ("RetransSegs", "TCPTimeouts"):
+                        out[k] = int(v)
+    except OSError:
+        pass
+    return out
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc; nan elsewhere)."""
+    try:
+        f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def make_task(rng, omap, t_deliver: float, tid: str):
     from shared.msgs_fleet import SubmitTask
 
@@ -137,24 +171,26 @@ def make_task(rng, omap, t_deliver: float, tid: str):
 
 
 def open_count(st) -> int:
-    return sum(1 for t in st.tasks.values() if t["state"] in ("accepted", "planned"))
+    return sum(1 for t in st.tasks.values() if t.state in ("accepted", "planned"))
 
 
 def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, out: list, det: list,
-               echo: bool = False) -> None:
+               echo: bool = False, profile: str = "tuned", run: int = 0) -> None:
+    env = {"JF_BUS_PROFILE": profile}
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     ns = f"bench{n_agents}"
     procs: list[Child] = []
     bus = None
     try:
-        procs.append(Child("router", python_module("deploy.router", "--listen", ep), echo=echo))
+        procs.append(Child("router", python_module("deploy.router", "--listen", ep), env=env, echo=echo))
         procs[-1].wait_ready(20)
         bus = Bus(ep, ns)
         procs.append(Child("coordinator", python_module("coordinator.service", "--connect", ep, "--ns", ns,
                                                         "--no-world", "--ledger", ":memory:",
                                                         "--log-level", "WARNING", "--submit-timeout", "20"),
-                           echo=echo))
+                           env=env, echo=echo))
+        coord_pid = procs[-1].pid
         procs[-1].wait_ready(30)
         chargers = list(omap.station_points("charging").values())
         agents = []
@@ -162,7 +198,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
             c = chargers[i % len(chargers)]
             a = Child(f"agent-a{i}", python_module("robot_agent.agent", "--id", f"a{i}", "--connect", ep, "--ns", ns,
                                                  "--no-world", "--pose", f"{c[0]},{c[1]}",
-                                                 "--charger", f"{c[0]},{c[1]}"), echo=echo)
+                                                 "--charger", f"{c[0]},{c[1]}"), env=env, echo=echo)
             agents.append(a)
             procs.append(a)
         for a in agents:
@@ -195,6 +231,10 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
             st = bus.status()
             m_open = open_count(st)
             totals, rows, solves, pubs, reqs, lost, worst = [], [], [], [], [], 0, None
+            missing_rows = 0
+            with bus.lock:
+                rounds0, seq_lost0, rb0, rm0 = len(bus.plan_events), bus.row_seq.lost, bus.row_bytes, bus.row_msgs
+            tcp0, cpu0, wall0 = tcp_counters(), cpu_seconds(coord_pid), time.monotonic()
             for _ in range(samples):
                 seq += 1
                 horizon += rng.uniform(8.0, 14.0)
@@ -234,14 +274,29 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                 if worst is None or totals[-1] > worst[0]:
                     worst = (totals[-1], reqs[-1], float(ev.get("rows_ms", float("nan"))), (last - asg_t) * 1e3,
                              ev.get("missing"), len(totals) - 1, got - pid, slow)
+                missing_rows += len(ev.get("missing") or [])
                 rows.append(float(ev.get("rows_ms", float("nan"))))
                 solves.append(float(ev.get("solve_ms", float("nan"))))
                 pubs.append((last - asg_t) * 1e3)
+            tcp1, cpu1, wall1 = tcp_counters(), cpu_seconds(coord_pid), time.monotonic()
+            with bus.lock:
+                n_rounds = len(bus.plan_events) - rounds0
+                seq_lost = bus.row_seq.lost - seq_lost0
+                rbytes, rmsgs = bus.row_bytes - rb0, bus.row_msgs - rm0
+                req_bytes = [b for p, b in bus.request_bytes.items() if p in bus.plan_events][-max(n_rounds, 1):]
             out.append({"agents": n_agents, "open": m_open, "n": len(totals), "total": totals, "rows": rows,
-                        "solve": solves, "publish": pubs,
-                        "request": reqs, "lost": lost})
-            print(f"  N={n_agents} open={m_open}: {len(totals)} samples, p50 {pct(totals, 50):.0f} ms, "
-                  f"p99 {pct(totals, 99):.0f} ms, {lost} lost", file=sys.stderr, flush=True)
+                        "solve": solves, "publish": pubs, "profile": profile, "run": run,
+                        "request": reqs, "lost": lost, "missing_rows": missing_rows, "seq_lost": seq_lost,
+                        "retrans": {k: tcp1.get(k, 0) - tcp0.get(k, 0) for k in tcp1},
+                        "rounds": n_rounds, "cpu_round_ms": (cpu1 - cpu0) * 1e3 / max(n_rounds, 1),
+                        "coord_cpu_share": (cpu1 - cpu0) / max(wall1 - wall0, 1e-9),
+                        "row_bytes_round": rbytes / max(n_rounds, 1),
+                        "request_bytes": sum(req_bytes) / max(len(req_bytes), 1), "wall_s": wall1 - wall0,
+                        "row_msgs_round": rmsgs / max(n_rounds, 1)})
+            print(f"  [{profile} run {run}] N={n_agents} open={m_open}: {len(totals)} samples, p50 "
+                  f"{pct(totals, 50):.0f} ms, p99 {pct(totals, 99):.0f} ms, {lost} lost, {missing_rows} rows missing "
+                  f"at the deadline, {seq_lost} rows lost on the bus, coordinator {out[-1]['cpu_round_ms']:.1f} ms "
+                  f"CPU/round, tcp {out[-1]['retrans']}", file=sys.stderr, flush=True)
             if worst is not None:
                 print("    slowest: sample %d, total %.0f ms = request %.0f + rows %.0f + ... + publish->held %.0f; "
                       "missing %s; rounds discarded before it %d; last rows (robot, request->rows ms, its compute ms) %s"
@@ -253,12 +308,12 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
         t_kill = time.monotonic()
         os.kill(victim.pid, signal.SIGKILL)
         got = bus.wait(lambda: bus.failed.get("a0"), 5)
-        det.append(("kill -9", n_agents, (got - t_kill) * 1e3 if got else float("nan")))
+        det.append(("kill -9", n_agents, profile, (got - t_kill) * 1e3 if got else float("nan")))
         frozen = agents[1]
         t_stop = time.monotonic()
         os.kill(frozen.pid, signal.SIGSTOP)
         got = bus.wait(lambda: bus.failed.get("a1"), 10)
-        det.append(("SIGSTOP", n_agents, (got - t_stop) * 1e3 if got else float("nan")))
+        det.append(("SIGSTOP", n_agents, profile, (got - t_stop) * 1e3 if got else float("nan")))
         os.kill(frozen.pid, signal.SIGCONT)
     finally:
         if bus is not None:
@@ -267,37 +322,139 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
             p.stop(grace=5.0)
 
 
+def _runs_p99(rs) -> str:
+    return ", ".join(f"{pct(r['total'], 99):.0f}" for r in rs)
+
+
+def _group(out, **kw):
+    return [r for r in out if all(r[k] == v for k, v in kw.items())]
+
+
+def _fit(xs, ys):
+    """Least-squares line y = a + b x through the measured points (one point: through the origin)."""
+    if len(set(xs)) < 2:
+        return 0.0, (ys[0] / xs[0] if xs and xs[0] else 0.0)
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    b = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
+    return my - b * mx, b
+
+
+def projection(out, profile: str, n_target: int = 500) -> list[str]:
+    """Markdown lines: per-agent and per-round costs measured here, extrapolated linearly to n_target robots."""
+    lines = [f"\n### Projection to a {n_target}-robot fleet (from the `{profile}` rows above)\n",
+             "Linear fits over the agent counts measured in this run, per open-task count: bytes of cost rows per "
+             "round, plan request size, and the coordinator's CPU per round (all its work for a round: rows "
+             "intake, solve, verification, publishing; `/proc/<pid>/stat`). One round per arrival; rates are "
+             "given at 1 arrival per second.\n",
+             "| open tasks | measured at agents | rows per round (msgs) | row bytes per round | request bytes | "
+             f"coordinator CPU ms/round | at {n_target}: row bytes/round | request fan-out bytes/round | "
+             f"coordinator CPU ms/round | rounds/s one core sustains |",
+             "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    worst = None
+    for m_open in sorted({r["open"] for r in _group(out, profile=profile)}):
+        rs = [r for r in _group(out, profile=profile) if r["open"] == m_open and r["rounds"]]
+        if not rs:
+            continue
+        ns = [r["agents"] for r in rs]
+        a_b, b_b = _fit(ns, [r["row_bytes_round"] for r in rs])
+        a_q, b_q = _fit(ns, [r["request_bytes"] for r in rs])
+        a_c, b_c = _fit(ns, [r["cpu_round_ms"] for r in rs])
+        bytes_n = a_b + b_b * n_target
+        req_n = a_q + b_q * n_target
+        cpu_n = a_c + b_c * n_target
+        sustain = 1000.0 / cpu_n if cpu_n > 0 else float("inf")
+        worst = (m_open, cpu_n, sustain, req_n * n_target, bytes_n)
+        lines.append(f"| {m_open} | {sorted(set(ns))} | {sum(r['row_msgs_round'] for r in rs) / len(rs):.0f} | "
+                     f"{sum(r['row_bytes_round'] for r in rs) / len(rs) / 1e3:.0f} kB | "
+                     f"{sum(r['request_bytes'] for r in rs) / len(rs) / 1e3:.1f} kB | "
+                     f"{sum(r['cpu_round_ms'] for r in rs) / len(rs):.1f} | {bytes_n / 1e6:.2f} MB | "
+                     f"{req_n * n_target / 1e6:.1f} MB | {cpu_n:.0f} | {sustain:.1f} |")
+    if worst:
+        m_open, cpu_n, sustain, fan, rows_b = worst
+        lines.append(
+            f"\nAt {n_target} robots and {m_open} open tasks, one round costs the coordinator about {cpu_n:.0f} ms of "
+            f"CPU (so one core sustains {sustain:.1f} rounds/s), the router sends each robot the whole plan request "
+            f"({fan / 1e6:.1f} MB per round in all, {fan * 8 / 1e9:.2f} Gbit/s at one round per second) and receives "
+            f"{n_target} rows messages ({rows_b / 1e6:.2f} MB). What saturates first is the part whose cost grows with "
+            "robots x tasks: the request fan-out (every robot receives every open task and every robot's availability) "
+            "and the coordinator's per-round CPU; both are linear extrapolations from at most 50 agents on a 2-core "
+            "machine shared with other jobs, so read them as orders of magnitude. The remedy for the fan-out is a "
+            "delta request (only what changed since the last round) or per-robot candidate subsets.")
+    return lines
+
+
 def main(argv=None) -> int:
+    from shared.bus.qos import PROFILES
     from shared.maps import OccupancyMap, default_map_path
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--agents", default="5,10,20")
+    ap.add_argument("--agents", default="20", help="agent counts compared across bus profiles (default 20)")
+    ap.add_argument("--large", default="50", help="agent counts run once, with the last --bus profile, for "
+                                                   "fleet size (default 50; empty: none)")
     ap.add_argument("--tasks", default="50,200")
     ap.add_argument("--samples", type=int, default=15)
+    ap.add_argument("--runs", type=int, default=5, help="runs of each profile at --agents (default 5)")
+    ap.add_argument("--bus", default="legacy,tuned",
+                    help="bus profiles to compare side by side, interleaved run by run (shared/bus/qos.py; "
+                         "default legacy,tuned)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--echo", action="store_true")
     a = ap.parse_args(argv)
-    rng = random.Random(a.seed)
+    profiles = [p.strip() for p in a.bus.split(",") if p.strip()]
+    bad = [p for p in profiles if p not in PROFILES]
+    if bad:
+        ap.error(f"--bus: unknown profile(s) {', '.join(bad)}; known: {', '.join(PROFILES)}")
     omap = OccupancyMap.load(default_map_path())
+    tasks = [int(x) for x in a.tasks.split(",")]
     out, det = [], []
     t0 = time.monotonic()
-    for n in [int(x) for x in a.agents.split(",")]:
-        run_config(n, [int(x) for x in a.tasks.split(",")], a.samples, rng, omap, out, det, a.echo)
+    for n in [int(x) for x in a.agents.split(",") if x]:
+        for run in range(a.runs):
+            for prof in profiles:  # interleaved: both profiles see the same machine load, run by run
+                run_config(n, tasks, a.samples, random.Random(a.seed), omap, out, det, a.echo, prof, run)
+    for n in [int(x) for x in a.large.split(",") if x]:  # fleet size: the last profile, once
+        run_config(n, tasks, a.samples, random.Random(a.seed), omap, out, det, a.echo, profiles[-1], 0)
     print(f"\n### Fleet replan latency (trigger -> every agent holds its new chain), {os.cpu_count()} CPUs\n")
-    print("| agents | open tasks | samples | lost | total p50 ms | total p90 ms | total p99 ms | request p50 ms | "
-          "rows p50 ms | solve p50 ms | publish->held p50 ms |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in out:
-        print(f"| {r['agents']} | {r['open']} | {r['n']} | {r['lost']} | {pct(r['total'], 50):.1f} | "
-              f"{pct(r['total'], 90):.1f} | {pct(r['total'], 99):.1f} | {pct(r['request'], 50):.1f} | "
-              f"{pct(r['rows'], 50):.1f} | {pct(r['solve'], 50):.1f} | {pct(r['publish'], 50):.1f} |")
+    print("Bus profiles side by side in this one run (`JF_BUS_PROFILE`, shared/bus/qos.py): `legacy` = Zenoh's "
+          "defaults (DATA, DROP, six runtime threads per process), `tuned` = the per-role table (commands and state "
+          "ahead of plan messages ahead of rows; BLOCK for plan messages, rows and reports; fewer runtime threads). "
+          "Runs are interleaved (legacy, tuned, legacy, ...), same task stream (seed) in each. `rows missing` = "
+          "agents whose rows were not in by the coordinator's 500 ms row deadline (its plan events); `rows lost on "
+          "the bus` = gaps in the agents' rows sequence numbers (CostRows.seq) as this bench receives them; TCP "
+          "retransmits are machine-wide (/proc/net/snmp), other jobs included.\n")
+    print("| agents | open tasks | bus | runs | samples | lost samples | rows missing | rows lost on the bus | "
+          "total p50 ms | total p90 ms | total p99 ms | p99 of each run ms | request p50 ms | rows p50 ms | "
+          "solve p50 ms | publish->held p50 ms | coordinator CPU ms/round | TCP retransmits |")
+    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+    keys = sorted({(r["agents"], r["open"], r["profile"]) for r in out},
+                  key=lambda k: (k[0], k[1], profiles.index(k[2])))
+    for n, m, prof in keys:
+        rs = [r for r in out if (r["agents"], r["profile"]) == (n, prof) and r["open"] == m]
+        cat = {k: [x for r in rs for x in r[k]] for k in ("total", "request", "rows", "solve", "publish")}
+        print(f"| {n} | {m} | {prof} | {len(rs)} | {sum(r['n'] for r in rs)} | {sum(r['lost'] for r in rs)} | "
+              f"{sum(r['missing_rows'] for r in rs)} | {sum(r['seq_lost'] for r in rs)} | "
+              f"{pct(cat['total'], 50):.1f} | "
+              f"{pct(cat['total'], 90):.1f} | {pct(cat['total'], 99):.1f} | {_runs_p99(rs)} | "
+              f"{pct(cat['request'], 50):.1f} | {pct(cat['rows'], 50):.1f} | {pct(cat['solve'], 50):.1f} | "
+              f"{pct(cat['publish'], 50):.1f} | {sum(r['cpu_round_ms'] for r in rs) / len(rs):.1f} | "
+              f"{sum(r['retrans'].get('RetransSegs', 0) for r in rs)} |")
+    verdicts = []
+    for prof in profiles:
+        for n in [int(x) for x in a.agents.split(",") if x]:
+            rs = _group(out, profile=prof, agents=n)
+            ok = bool(rs) and all(pct(r["total"], 99) <= 150 and r["lost"] == 0 and r["missing_rows"] == 0
+                                  and r["seq_lost"] == 0 for r in rs)
+            verdicts.append(f"{prof} at {n} agents: {'met' if ok else 'missed'}")
+    print("\nTarget (issue 14): every run p99 <= 150 ms and zero lost rows, at both task counts: " +
+          "; ".join(verdicts) + ".")
+    for line in projection(out, profiles[-1]):
+        print(line)
     print("\n### Failure detection (signal -> coordinator's robot_failed event)\n")
-    print("| signal | agents | detection ms |")
-    print("|---|---:|---:|")
-    for kind, n, ms in det:
-        print(f"| {kind} | {n} | {ms:.0f} |")
-    print(f"\n(bench wall time {time.monotonic() - t0:.0f} s; targets: p99 <= 200 ms with 20 agents / 200 open "
-          f"tasks, detection <= 2000 ms)")
+    print("| signal | agents | bus | detection ms |")
+    print("|---|---:|---|---:|")
+    for kind, n, prof, ms in det:
+        print(f"| {kind} | {n} | {prof} | {ms:.0f} |")
+    print(f"\n(bench wall time {time.monotonic() - t0:.0f} s; detection target <= 2000 ms)")
     return 0
 
 
