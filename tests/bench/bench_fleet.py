@@ -298,9 +298,9 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                   f"at the deadline, {seq_lost} rows lost on the bus, coordinator {out[-1]['cpu_round_ms']:.1f} ms "
                   f"CPU/round, tcp {out[-1]['retrans']}", file=sys.stderr, flush=True)
             if worst is not None:
-                print("    slowest: sample %d, total %.0f ms = request %.0f + rows %.0f + ... + publish->held %.0f; "
-                      "missing %s; rounds discarded before it %d; last rows (robot, request->rows ms, its compute ms) %s"
-                      % (worst[5], worst[0], worst[1], worst[2], worst[3], worst[4], worst[6], worst[7]),
+                print(f"    slowest: sample {worst[5]}, total {worst[0]:.0f} ms = request {worst[1]:.0f} + rows "
+                      f"{worst[2]:.0f} + ... + publish->held {worst[3]:.0f}; missing {worst[4]}; rounds discarded "
+                      f"before it {worst[6]}; last rows (robot, request->rows ms, its compute ms) {worst[7]}",
                       file=sys.stderr,
                       flush=True)
         # failure detection: kill -9 one agent, SIGSTOP another
