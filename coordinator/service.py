@@ -78,6 +78,7 @@ class Config:
     grace: float = 3.0
     log_level: str = "INFO"
     overdue_grace: float = 10.0
+    auth: str | None = None  # client auth file of a secured fleet (--auth / $JITFLEET_AUTH)
 
 
 def parse_args(argv: list[str]) -> Config:
@@ -118,7 +119,7 @@ def parse_args(argv: list[str]) -> Config:
     if a.overdue_grace < 0:
         ap.error(f"--overdue-grace must be >= 0, got {a.overdue_grace}")
     return Config(a.connect, a.ns, a.map, a.method, a.speed_factor, a.row_deadline, a.ledger, a.world,
-                  a.tolerance, a.submit_timeout, a.grace, a.log_level, a.overdue_grace)
+                  a.tolerance, a.submit_timeout, a.grace, a.log_level, a.overdue_grace, a.auth)
 
 
 # --- what the callbacks enqueue -------------------------------------------------------------------
@@ -522,7 +523,7 @@ def run(cfg: Config) -> int:
         return 0
 
     try:
-        return run_node("coordinator", BusConfig(cfg.connect, cfg.ns), serve, stop=stop)
+        return run_node("coordinator", BusConfig(cfg.connect, cfg.ns, auth=cfg.auth), serve, stop=stop)
     finally:
         ledger.close()
 

@@ -19,8 +19,9 @@ from typing import Any
 
 import zenoh
 
+from shared.bus.errors import BusError
 from shared.bus.node import StopFlag
-from shared.bus.options import point
+from shared.bus.options import add_auth_argument, point
 from shared.bus.session import DEFAULT_ENDPOINT, client_config
 from shared.keys import DEFAULT_NS, Keys
 from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply, SubmitReply, SubmitTask
@@ -36,19 +37,28 @@ class NoAnswer(RuntimeError):
 def _common(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     ap.add_argument("--ns", default=DEFAULT_NS, help=f"fleet namespace (default {DEFAULT_NS})")
+    add_auth_argument(ap)
     ap.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the coordinator (default 5)")
 
 
 def _no_answer(args) -> str:
-    return f"no coordinator answered on {args.connect} within {args.timeout:g} s"
+    who = (f" (or the fleet refuses this request to the user of {args.auth})" if getattr(args, "auth", None)
+           else "")
+    return f"no coordinator answered on {args.connect} within {args.timeout:g} s{who}"
 
 
 def _open(args):
 
     try:
-        return zenoh.open(client_config(args.connect, connect_timeout_ms=max(1, int(args.timeout * 1000))))
-    except Exception as e:  # ZError: no router reachable
-        raise NoAnswer(f"{_no_answer(args)} (no router reachable there: {str(e).split(' at ')[0]})") from None
+        cfg = client_config(args.connect, connect_timeout_ms=max(1, int(args.timeout * 1000)), auth=args.auth)
+    except BusError as e:  # a missing or unreadable auth file
+        raise NoAnswer(str(e)) from None
+    try:
+        return zenoh.open(cfg)
+    except Exception as e:  # ZError: no router reachable, or the credentials were refused
+        why = (f"no router reachable there, or it refused the credentials of {args.auth}" if args.auth else
+               "no router reachable there, or it is secured and refuses clients without --auth FILE")
+        raise NoAnswer(f"{_no_answer(args)} ({why}: {str(e).split(' at ')[0]})") from None
 
 
 def _ask(session, key: str, payload: bytes, args, *types):

@@ -1,12 +1,19 @@
-"""`jitfleet router`: a Zenoh router as a plain Python session in router mode (no zenohd binary)."""
+"""`jitfleet router`: a Zenoh router as a plain Python session in router mode (no zenohd binary).
+
+A secured fleet's router runs with `--config DIR/router.json5` (made by `jitfleet secrets` or `jitfleet up`):
+the credentials dictionary, the access-control rules and, with TLS, its certificate. Access control filters
+only links from other processes, so this process hosts nothing but the router.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 import zenoh
 
+from shared.bus.errors import BusError
 from shared.bus.node import StopFlag, ready
 from shared.bus.session import DEFAULT_ENDPOINT, router_config
 
@@ -14,7 +21,11 @@ from shared.bus.session import DEFAULT_ENDPOINT, router_config
 def parse_args(argv):
     ap = argparse.ArgumentParser(prog="jitfleet router",
                                  description="Run a Zenoh router that every jitfleet process connects to.")
-    ap.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"endpoint to listen on (default {DEFAULT_ENDPOINT})")
+    ap.add_argument("--listen", default=None,
+                    help=f"endpoint to listen on (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    ap.add_argument("--config", metavar="FILE", default=None,
+                    help="router config of a secured fleet, DIR/router.json5 from `jitfleet secrets` "
+                         "(credentials, access control, TLS); default: an open router")
     return ap.parse_args(argv)
 
 
@@ -22,12 +33,22 @@ def run(cfg) -> int:
 
     stop = StopFlag()
     try:
-        session = zenoh.open(router_config(cfg.listen))
-    except Exception as e:  # zenoh raises ZError for a busy or bad endpoint
-        print(f"jitfleet router: cannot listen on {cfg.listen}: {e}", file=sys.stderr)
+        zcfg = router_config(cfg.listen, cfg.config)
+    except BusError as e:
+        print(f"jitfleet router: {e}", file=sys.stderr)
         return 1
     try:
-        ready("router", listen=cfg.listen, zid=session.zid())
+        listen = json.loads(zcfg.get_json("listen/endpoints"))
+    except Exception:  # not readable back: report what was asked for
+        listen = [cfg.listen]
+    shown = ",".join(listen) if isinstance(listen, list) else str(listen)
+    try:
+        session = zenoh.open(zcfg)
+    except Exception as e:  # zenoh raises ZError for a busy or bad endpoint, or a bad security section
+        print(f"jitfleet router: cannot listen on {shown}: {str(e).split(' at /')[0]}", file=sys.stderr)
+        return 1
+    try:
+        ready("router", listen=shown, zid=session.zid(), secured="yes" if cfg.config else "no")
         while not stop.wait(0.5):
             pass
     finally:

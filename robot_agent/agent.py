@@ -148,7 +148,7 @@ def parse_args(argv: list[str]) -> AgentConfig:
         spec = RobotSpec.from_dict(base)
     except ValidationError as e:
         ap.error(str(e))
-    return AgentConfig(spec=spec, bus=BusConfig(a.connect, a.ns, a.lease_ms), map=a.map, world=a.world,
+    return AgentConfig(spec=spec, bus=BusConfig(a.connect, a.ns, a.lease_ms, auth=a.auth), map=a.map, world=a.world,
                        control_dt=a.control_dt, margin=a.margin)
 
 
@@ -403,7 +403,7 @@ class Agent:
         last = "no answer from the world's control queryable"
         while time.monotonic() < deadline and not self.stop.is_set():
             reply = None
-            for r in self.session.get(self.keys.world_control, payload=encode(req), timeout=3.0):
+            for r in self.session.get(self.keys.world_body(sp.id), payload=encode(req), timeout=3.0):
                 if r.ok is not None:
                     try:
                         reply = decode(r.ok.payload.to_bytes(), ControlReply)
@@ -420,7 +420,8 @@ class Agent:
                     # where the old one stands (the same robot rebooted)
                     replaced = True
                     old = self.world_body()
-                    list(self.session.get(self.keys.world_control, payload=encode(RemoveRobot(self.spec.id)), timeout=3.0))
+                    list(self.session.get(self.keys.world_body(self.spec.id), payload=encode(RemoveRobot(self.spec.id)),
+                                          timeout=3.0))
                     if old is not None:
                         req.x, req.y = old.x, old.y
                         self.spec = self.spec.with_(pose=(old.x, old.y))

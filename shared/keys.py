@@ -58,6 +58,14 @@ class Keys:
         """Queryable: spawn a robot, mark one failed, remove one, close or open a road."""
         return f"{self.root}/world/control"
 
+    def world_body(self, robot: str) -> str:
+        """Queryable: spawn or remove this robot's own body (its agent -> world): SpawnRobot, RemoveRobot."""
+        return f"{self.root}/world/body/{robot}"
+
+    @property
+    def world_body_all(self) -> str:
+        return f"{self.root}/world/body/*"
+
     # --- fleet (agents and coordinator) ---------------------------------------------------------
     def alive(self, robot: str) -> str:
         """Liveliness token of one agent."""

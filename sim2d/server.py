@@ -32,7 +32,7 @@ from typing import Any
 import zenoh
 
 from shared.bus.node import Bad, Node, StopFlag, run_node
-from shared.bus.options import positive
+from shared.bus.options import add_auth_argument, positive
 from shared.bus.session import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import ValidationError, WireError
 from shared.keys import DEFAULT_NS, Keys, robot_from_key
@@ -84,6 +84,7 @@ class Config:
     lockstep: bool | None = None  # None: on exactly when speed is max; with a finite speed also paced to it
     lockstep_timeout: float = 2.0  # wall seconds the world waits for one agent's answer to one step
     paused: bool = False  # lockstep: start held by "start" until a WorldHold("start", inf) releases it
+    auth: str | None = None  # client auth file of a secured fleet (--auth / $JITFLEET_AUTH)
 
     @property
     def is_lockstep(self) -> bool:
@@ -114,6 +115,7 @@ def parse_args(argv) -> Config:
     ap = argparse.ArgumentParser(prog="jitfleet world", description="The jitfleet 2-D warehouse world (Pymunk) over Zenoh.")
     ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     ap.add_argument("--ns", default=DEFAULT_NS, help="fleet namespace: keys live under jitfleet/<ns>/")
+    add_auth_argument(ap)
     ap.add_argument("--map", dest="map_path", type=Path, default=default_map_path(), help="map.yaml (ROS map_server format)")
     ap.add_argument("--speed", type=_speed, default=1.0, help="simulated seconds per wall second, or 'max'")
     ap.add_argument("--rate", type=positive("--rate"), default=20.0, help="poses/clock per simulated second")
@@ -138,7 +140,7 @@ def parse_args(argv) -> Config:
     if a.substeps < 1:
         ap.error("--substeps must be >= 1")
     cfg = Config(a.connect, a.ns, a.map_path, a.speed, a.rate, a.record, a.record_rate, a.closure,
-                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused)
+                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused, a.auth)
     if cfg.paused and not cfg.is_lockstep:
         ap.error("--paused needs lockstep (--speed max or --lockstep)")
     return cfg
@@ -247,8 +249,8 @@ def run(cfg: Config, stop: StopFlag | None = None) -> int:
     except ValidationError as e:
         log.error("%s", e)
         return 2
-    return run_node("sim2d", BusConfig(cfg.connect, cfg.ns), lambda node: _serve(cfg, omap, node), stop=stop,
-                    prog="sim2d")
+    return run_node("sim2d", BusConfig(cfg.connect, cfg.ns, auth=cfg.auth), lambda node: _serve(cfg, omap, node),
+                    stop=stop, prog="sim2d")
 
 
 def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
@@ -285,7 +287,8 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
         node.keep(pub_poses, pub_clock, pub_contacts, pub_map)
         node.subscribe(keys.world_cmd_all, put, VelocityCmd, wrap=lambda key, m: ("cmd", robot_from_key(key), m))
         node.keep(session.declare_queryable(keys.world_status, lambda q: inbox.put(("status", q))),
-                  session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))))
+                  session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))),
+                  session.declare_queryable(keys.world_body_all, lambda q: inbox.put(("body", q))))
         if lockstep:
             node.subscribe(keys.world_hold, put, WorldHold, wrap=lambda key, m: ("hold", m))
             node.keep(session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True))
@@ -321,6 +324,18 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                     q.reply(keys.world_control, encode(reply))
                     for ev in world.drain_map_events():
                         pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures])))
+            elif kind == "body":  # a robot's own body: the id in the key must be the id in the request
+                with item[1] as q:
+                    rid = str(q.key_expr).rsplit("/", 1)[-1]
+                    payload = q.payload
+                    try:
+                        msg = decode(payload.to_bytes() if payload is not None else b"", SpawnRobot, RemoveRobot)
+                        reply = (service.control(msg) if msg.id == rid else
+                                 ControlReply(False, f"{keys.world_body(rid)} is for {rid}'s body, not {msg.id}'s",
+                                              world.time))
+                    except WireError as e:
+                        reply = ControlReply(False, f"bad body request: {e}", world.time)
+                    q.reply(keys.world_body(rid), encode(reply))
             elif kind == "hold":
                 service.hold(item[1], time.monotonic())
             elif kind == "alive":

@@ -9,7 +9,7 @@ import argparse
 import math
 from collections.abc import Callable
 
-from shared.bus.session import DEFAULT_ENDPOINT, BusConfig
+from shared.bus.session import AUTH_ENV, DEFAULT_ENDPOINT, BusConfig, auth_from_env
 from shared.keys import DEFAULT_NS
 
 
@@ -39,15 +39,25 @@ def positive(name: str) -> Callable[[str], float]:
     return conv
 
 
+AUTH_HELP = (f"client auth file of a secured fleet, DIR/<user>.json5 from `jitfleet secrets` or `jitfleet up` "
+             f"(default: ${AUTH_ENV}; none: connect without credentials)")
+
+
+def add_auth_argument(ap: argparse.ArgumentParser) -> None:
+    """`--auth FILE`, defaulting to $JITFLEET_AUTH: the same option on every command that opens a session."""
+    ap.add_argument("--auth", metavar="FILE", default=auth_from_env(), help=AUTH_HELP)
+
+
 def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
-    """`--connect ENDPOINT` and `--ns NAME`, with the same defaults and help on every command."""
+    """`--connect ENDPOINT`, `--ns NAME` and `--auth FILE`, with the same defaults and help on every command."""
     ap.add_argument("--connect", default=DEFAULT_ENDPOINT,
                     help=f"the fleet's Zenoh router endpoint (default {DEFAULT_ENDPOINT})")
     ap.add_argument("--ns", default=DEFAULT_NS,
                     help=f"fleet namespace: every key lives under jitfleet/<ns>/ (default {DEFAULT_NS})")
+    add_auth_argument(ap)
 
 
 def bus_from_args(a: argparse.Namespace, *, lease_ms: int | None = None,
                   connect_timeout_ms: int = 10000) -> BusConfig:
     """The BusConfig of parsed `add_bus_arguments` options."""
-    return BusConfig(a.connect, a.ns, lease_ms, connect_timeout_ms)
+    return BusConfig(a.connect, a.ns, lease_ms, connect_timeout_ms, getattr(a, "auth", None))

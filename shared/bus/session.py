@@ -4,12 +4,20 @@ Every process but the router is a client of one router on a configured endpoint,
 scouting off (a fleet must never depend on multicast). Agents announce a short lease so that a frozen
 agent is noticed in about a second (the lease is announced by the monitored node: setting it on the
 router alone changes nothing).
+
+A secured fleet (deploy/secrets.py makes the files) gives each client an auth file, `DIR/<user>.json5`: a
+Zenoh client configuration fragment with the user's password (and, with TLS, its certificate). `BusConfig.auth`
+names it; it is loaded with `zenoh.Config.from_file` and the connect endpoint, scouting, timeout and lease
+are inserted on top. File paths inside a fragment (certificates, the router's dictionary) may be relative to
+the fragment's own directory, so a secrets directory can be copied to another host as it is.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -17,6 +25,12 @@ from shared.bus.errors import BusError
 from shared.keys import DEFAULT_NS
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+AUTH_ENV = "JITFLEET_AUTH"  # the auth file when no --auth is given
+
+# config keys whose values are file paths (resolved against the fragment's directory when relative)
+PATH_KEYS = ("transport/auth/usrpwd/dictionary_file", "transport/link/tls/root_ca_certificate",
+             "transport/link/tls/listen_private_key", "transport/link/tls/listen_certificate",
+             "transport/link/tls/connect_private_key", "transport/link/tls/connect_certificate")
 
 
 @dataclass(frozen=True, slots=True)
@@ -28,18 +42,47 @@ class BusConfig:
         ns: the fleet's namespace; every key lives under ``jitfleet/<ns>/``.
         lease_ms: the Zenoh lease this process announces (None: Zenoh's default, 10 s).
         connect_timeout_ms: how long opening the session waits for the router.
+        auth: the client auth file (`DIR/<user>.json5`) of a secured fleet; None: no credentials.
     """
 
     connect: str = DEFAULT_ENDPOINT
     ns: str = DEFAULT_NS
     lease_ms: int | None = None
     connect_timeout_ms: int = 10000
+    auth: str | None = None
+
+
+def auth_from_env(auth: str | None = None) -> str | None:
+    """`auth` if given, else the JITFLEET_AUTH environment variable (empty: none)."""
+    return auth or os.environ.get(AUTH_ENV) or None
+
+
+def load_fragment(path: str | Path) -> zenoh.Config:
+    """A Zenoh config file loaded as it is, with relative file paths made relative to its directory.
+
+    Raises BusError with one plain line when the file is missing or not a valid Zenoh config."""
+    p = Path(path)
+    if not p.is_file():
+        raise BusError(f"auth file {p}: no such file")
+    try:
+        c = zenoh.Config.from_file(str(p))
+    except Exception as e:  # zenoh raises ZError for bad JSON5 or an unknown key
+        raise BusError(f"auth file {p}: not a Zenoh config: {str(e).splitlines()[0]}") from None
+    for key in PATH_KEYS:
+        try:
+            v = json.loads(c.get_json(key))  # get_json gives the value as JSON text
+        except Exception:  # the key is absent in this config
+            continue
+        if isinstance(v, str) and v and not Path(v).is_absolute():
+            c.insert_json5(key, json.dumps(str((p.parent / v).resolve())))
+    return c
 
 
 def client_config(endpoint: str = DEFAULT_ENDPOINT, lease_ms: int | None = None,
-                  connect_timeout_ms: int = 10000) -> zenoh.Config:
-    """A client session's config: connect to `endpoint`, no scouting, an optional lease (ms)."""
-    c = zenoh.Config()
+                  connect_timeout_ms: int = 10000, auth: str | None = None) -> zenoh.Config:
+    """A client session's config: connect to `endpoint`, no scouting, an optional lease (ms), and the
+    credentials of the auth file `auth` (a client fragment, see `load_fragment`) when given."""
+    c = load_fragment(auth) if auth else zenoh.Config()
     c.insert_json5("mode", json.dumps("client"))
     c.insert_json5("connect/endpoints", json.dumps([endpoint]))
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -49,23 +92,32 @@ def client_config(endpoint: str = DEFAULT_ENDPOINT, lease_ms: int | None = None,
     return c
 
 
-def router_config(endpoint: str = DEFAULT_ENDPOINT) -> zenoh.Config:
-    """A router session's config: listen on `endpoint` (always give one: the default binds every address)."""
-    c = zenoh.Config()
+def router_config(endpoint: str | None = DEFAULT_ENDPOINT, config: str | None = None) -> zenoh.Config:
+    """A router session's config: listen on `endpoint` (always give one: the default binds every address).
+
+    `config` is a router config file (a secured fleet's `DIR/router.json5`: credentials dictionary, access
+    control, TLS); `endpoint` None keeps the file's listen endpoints."""
+    c = load_fragment(config) if config else zenoh.Config()
     c.insert_json5("mode", json.dumps("router"))
-    c.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    if endpoint is not None or not config:
+        c.insert_json5("listen/endpoints", json.dumps([endpoint or DEFAULT_ENDPOINT]))
     c.insert_json5("scouting/multicast/enabled", "false")
     return c
 
 
 def open_session(bus: BusConfig) -> zenoh.Session:
     """Open a client session on `bus`; raises BusError with one plain line when the router is not there."""
+    cfg = client_config(bus.connect, bus.lease_ms, bus.connect_timeout_ms, bus.auth)
     try:
-        return zenoh.open(client_config(bus.connect, bus.lease_ms, bus.connect_timeout_ms))
-    except Exception as e:  # zenoh raises ZError for an absent router or a bad endpoint
-        raise BusError(f"cannot connect to {bus.connect}: {e}") from None
+        return zenoh.open(cfg)
+    except Exception as e:  # zenoh raises ZError for an absent router, a bad endpoint or refused credentials
+        reason = str(e).split(" at /")[0].strip()
+        hint = (f"the router is down, unreachable, or refused the credentials of {bus.auth}" if bus.auth else
+                "the router is down or unreachable, or it is secured and refuses clients without --auth FILE")
+        raise BusError(f"cannot connect to {bus.connect}: {reason} ({hint})") from None
 
 
-def open_client(endpoint: str = DEFAULT_ENDPOINT, lease_ms: int | None = None) -> zenoh.Session:
+def open_client(endpoint: str = DEFAULT_ENDPOINT, lease_ms: int | None = None,
+                auth: str | None = None) -> zenoh.Session:
     """A client session on `endpoint` (tests and tools that need nothing else); raises BusError."""
-    return open_session(BusConfig(endpoint, lease_ms=lease_ms))
+    return open_session(BusConfig(endpoint, lease_ms=lease_ms, auth=auth))
