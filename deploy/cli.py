@@ -11,7 +11,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("deploy.demo", "run the whole fleet locally on the bundled warehouse and write a report"),
     "up": ("deploy.launcher", "start router, world, coordinator and one agent per robot from a fleet TOML"),
     "router": ("deploy.router", "run a Zenoh router (a Python session in router mode)"),
-    "secrets": ("deploy.secrets", "make a fleet's credentials, access rules and TLS certificates for a multi-host run"),
+    "secrets": ("deploy.secrets_cmd", "make a fleet's credentials, access rules and TLS certificates"),
     "world": ("sim2d.server", "run the sim2d Pymunk world as a Zenoh process"),
     "coordinator": ("coordinator.service", "run the coordinator (task intake, ledger, planning, status)"),
     "agent": ("robot_agent.agent", "run one robot agent"),

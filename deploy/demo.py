@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from deploy.launcher import ConfigError
+from deploy.launcher import ConfigError, add_security_arguments
 from deploy.ruf import run_study
 from deploy.scenario import run_scenario
 from shared.bus.node import StopFlag
@@ -38,6 +38,7 @@ def parse_args(argv):
                          "fast as the fleet can follow)")
     ap.add_argument("--only", choices=[Path(d).stem for d in DEMO], default=None, help="run one scenario only")
     ap.add_argument("--no-ruf", action="store_true", help="skip the offline RUF study")
+    add_security_arguments(ap)
     return ap.parse_args(argv)
 
 
@@ -56,7 +57,9 @@ def main(argv=None) -> int:
             break
         print(f"\n=== jitfleet demo: scenario {SCENARIOS / name} ===", flush=True)
         try:
-            code, run_dir = run_scenario(SCENARIOS / name, out / Path(name).stem, a.speed, stop=stop)
+            sec = a if a.secrets is None else argparse.Namespace(insecure=a.insecure, tls=a.tls,
+                                                                 secrets=a.secrets / Path(name).stem)
+            code, run_dir = run_scenario(SCENARIOS / name, out / Path(name).stem, a.speed, stop=stop, security=sec)
         except ConfigError as e:
             print(f"jitfleet demo: {name}: " + "; ".join(e.errors), file=sys.stderr)
             return 2

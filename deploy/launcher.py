@@ -42,6 +42,8 @@ from pathlib import Path
 
 from coordinator.state import DEFAULT_SPEED_FACTOR
 from deploy.process import Child, python_module
+from deploy.secrets import make_secrets, tls_endpoint
+from shared.access import COORDINATOR, OPERATOR, WORLD, AccessError, users
 from shared.bus.node import StopFlag
 from shared.bus.session import open_client
 from shared.clock import WorldClock
@@ -94,6 +96,23 @@ class FleetConfig:
     agent_args: list[str] = field(default_factory=list)
     fleet: FleetSpec = field(default_factory=lambda: FleetSpec(()))
     run_dir: Path | None = None  # where the fleet's files go (spec for the agents); default runs/<ns>
+    secure: bool = True  # credentials and access control on the bus (--insecure: off)
+    tls: bool = False  # secure, over mutual-TLS links (--tls)
+    secrets_dir: Path | None = None  # where the secrets go; default <state_dir>/secrets
+
+    @property
+    def secrets(self) -> Path:
+        """The directory of the fleet's secrets (deploy/secrets.py): secrets_dir, or <state_dir>/secrets."""
+        return self.secrets_dir if self.secrets_dir is not None else self.state_dir / "secrets"
+
+    @property
+    def endpoint(self) -> str:
+        """The router's endpoint the processes use: the config's, made tls/ with TLS."""
+        return tls_endpoint(self.router) if self.secure and self.tls else self.router
+
+    def auth(self, user: str) -> list[str]:
+        """`--auth DIR/<user>.json5` for a secured fleet's process of `user`; nothing when insecure."""
+        return ["--auth", str(self.secrets / f"{user}.json5")] if self.secure else []
 
     @property
     def robots(self) -> tuple[RobotSpec, ...]:
@@ -308,19 +327,32 @@ def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
     """Every process of the fleet as (name, argv): router, world, coordinator, then one agent per robot."""
     # a lockstep world starts paused: world time does not run while agents warm up; released once they are up
     paused = ["--paused"] if lockstep(cfg) and "--paused" not in cfg.world_args else []
+    ep = cfg.endpoint
+    router_cfg = ["--config", str(cfg.secrets / "router.json5")] if cfg.secure else []
     out = [
-        ("router", python_module("deploy.router", "--listen", cfg.router)),
-        ("world", python_module("sim2d.server", "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map),
-                                "--speed", cfg.world_speed, *cfg.world_args, *paused)),
-        ("coordinator", python_module("coordinator.service", "--connect", cfg.router, "--ns", cfg.ns,
+        ("router", python_module("deploy.router", "--listen", ep, *router_cfg)),
+        ("world", python_module("sim2d.server", "--connect", ep, "--ns", cfg.ns, *cfg.auth(WORLD),
+                                "--map", str(cfg.map), "--speed", cfg.world_speed, *cfg.world_args, *paused)),
+        ("coordinator", python_module("coordinator.service", "--connect", ep, "--ns", cfg.ns, *cfg.auth(COORDINATOR),
                                       "--map", str(cfg.map), "--speed-factor", f"{cfg.speed_factor:g}",
                                       *cfg.coordinator_args)),
     ]
     spec = spec_file(cfg)
     for r in cfg.robots:
-        args = ["--fleet", str(spec), "--id", r.id, "--connect", cfg.router, "--ns", cfg.ns, "--map", str(cfg.map)]
+        args = ["--fleet", str(spec), "--id", r.id, "--connect", ep, "--ns", cfg.ns, *cfg.auth(r.id),
+                "--map", str(cfg.map)]
         out.append((f"agent-{r.id}", python_module("robot_agent.agent", *args, *cfg.agent_args)))
     return out
+
+
+def write_secrets(cfg: FleetConfig, say=print) -> None:
+    """A secured fleet: fresh credentials, access rules (and TLS certificates) in cfg.secrets, said where."""
+    if not cfg.secure:
+        say("jitfleet up: INSECURE: no authentication or access control (--insecure)")
+        return
+    sec = make_secrets(cfg.secrets, cfg.ns, [r.id for r in cfg.robots], cfg.router, cfg.tls)
+    say(f"secrets: {sec.dir}/ ({len(sec.users)} users, access control{', mutual TLS' if cfg.tls else ''}; "
+        f"clients use --auth {sec.dir}/<user>.json5, e.g. operator.json5)")
 
 
 def robot_line(rid: str, r: RobotStatus) -> str:
@@ -352,6 +384,7 @@ class Launcher:
 
     def start_all(self, stop) -> bool:
         write_spec(self.cfg)
+        write_secrets(self.cfg, self.say)
         cmds = commands(self.cfg)
         # router, world and coordinator one after the other (each needs the previous), agents together
         head, agents = cmds[:3], cmds[3:]
@@ -379,7 +412,8 @@ class Launcher:
     def open_session(self) -> None:
 
         self.keys = Keys(self.cfg.ns)
-        self.session = open_client(self.cfg.router)
+        auth = str(self.cfg.secrets / f"{OPERATOR}.json5") if self.cfg.secure else None
+        self.session = open_client(self.cfg.endpoint, auth=auth)
         self.clock = WorldClock()
 
         def on_clock(s):
@@ -466,7 +500,7 @@ class Launcher:
             if lock and self.cfg.tasks:  # a lockstep world waits at each scripted submission until it is sent
                 self.hold("launcher", t_start + self.cfg.tasks[0].submit_at)
             self.release_start()
-            self.say(f"fleet up: ns={self.cfg.ns} router={self.cfg.router} world t={t_start:.2f}; "
+            self.say(f"fleet up: ns={self.cfg.ns} router={self.cfg.endpoint} world t={t_start:.2f}; "
                      f"Ctrl-C stops it")
             pending = list(self.cfg.tasks)
             reported: set = set()
@@ -551,7 +585,35 @@ def parse_args(argv):
     ap.add_argument("--view-every", type=float, default=5.0, help="wall seconds between views when not a tty")
     ap.add_argument("--echo", action="store_true", help="echo every process's output on stderr")
     ap.add_argument("--check", action="store_true", help="only validate the config and print the processes")
+    add_security_arguments(ap)
     return ap.parse_args(argv)
+
+
+def add_security_arguments(ap) -> None:
+    """--insecure, --tls, --secrets DIR: the same on `jitfleet up`, `demo` and `scenario`."""
+    ap.add_argument("--insecure", action="store_true",
+                    help="no authentication and no access control on the bus (experiments only; default: secured, "
+                         "each process with its own credentials and only the keys its role needs)")
+    ap.add_argument("--tls", action="store_true", help="secured over mutual-TLS links (a fleet CA and one "
+                                                       "certificate per process)")
+    ap.add_argument("--secrets", type=Path, default=None, metavar="DIR",
+                    help="where to write the fleet's secrets (default runs/<ns>/secrets/, or the run directory's "
+                         "secrets/)")
+
+
+def apply_security(cfg: FleetConfig, a) -> str | None:
+    """Set the config's security from parsed `add_security_arguments`; an error line, or None."""
+    if a.insecure and a.tls:
+        return "--tls needs security: drop --insecure"
+    cfg.secure, cfg.tls = not a.insecure, bool(a.tls)
+    if a.secrets is not None:
+        cfg.secrets_dir = a.secrets
+    if cfg.secure:
+        try:
+            users([r.id for r in cfg.robots])
+        except AccessError as e:
+            return f"{e} (or run --insecure)"
+    return None
 
 
 def run(a) -> int:
@@ -568,6 +630,10 @@ def run(a) -> int:
         cfg.ns = a.ns
     if a.world_speed:
         cfg.world_speed = a.world_speed
+    err = apply_security(cfg, a)
+    if err:
+        print(f"jitfleet up: {err}", file=sys.stderr)
+        return 2
     if a.check:
         write_spec(cfg)
         for name, args in commands(cfg):

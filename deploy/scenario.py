@@ -69,7 +69,17 @@ from typing import Any
 
 import numpy as np
 
-from deploy.launcher import ConfigError, FleetConfig, Launcher, _num, _unknown, load_config, lockstep
+from deploy.launcher import (
+    ConfigError,
+    FleetConfig,
+    Launcher,
+    _num,
+    _unknown,
+    add_security_arguments,
+    apply_security,
+    load_config,
+    lockstep,
+)
 from deploy.process import free_port
 from deploy.report import write_report
 from shared.bus.node import StopFlag
@@ -462,7 +472,7 @@ class Progress:
 
 class Runner:
     def __init__(self, scen: Scenario, run_dir: Path, speed: str | None = None, out=sys.stdout,
-                 echo: bool = False) -> None:
+                 echo: bool = False, security=None) -> None:
 
         self.scen = scen
         self.dir = run_dir
@@ -473,6 +483,10 @@ class Runner:
         if speed is not None:
             cfg.world_speed = speed
         cfg.run_dir = run_dir
+        if security is not None:  # parsed add_security_arguments (default: secured)
+            err = apply_security(cfg, security)
+            if err:
+                raise ConfigError([err])
         self.poses = run_dir / "poses.jsonl"
         cfg.world_args = [a for a in cfg.world_args] + ["--record", str(self.poses)]
         self.progress = Progress(out)
@@ -776,13 +790,15 @@ def _status_dict(st: StatusReply | None) -> dict[str, Any] | None:
     return None if st is None else st.to_dict()
 
 
-def run_scenario(path, out_dir=None, speed=None, out=sys.stdout, stop=None, echo=False, plots=True) -> tuple[int, Path]:
-    """Run one scenario file; write RUN/run.json and the report. Returns (exit status, run dir)."""
+def run_scenario(path, out_dir=None, speed=None, out=sys.stdout, stop=None, echo=False, plots=True,
+                 security=None) -> tuple[int, Path]:
+    """Run one scenario file; write RUN/run.json and the report. Returns (exit status, run dir).
+    `security`: parsed add_security_arguments (--insecure, --tls, --secrets); None: secured, the defaults."""
 
     scen = load_scenario(path)
     run_dir = Path(out_dir) if out_dir else Path("runs") / scen.name
     stop = stop or StopFlag()
-    runner = Runner(scen, run_dir, speed, out=out, echo=echo)
+    runner = Runner(scen, run_dir, speed, out=out, echo=echo, security=security)
     result = runner.run(stop)
     if not result.get("ok"):
         print(f"jitfleet scenario: {scen.name}: {result.get('error', 'no final status')}; logs in {run_dir / 'logs'}",
@@ -805,6 +821,7 @@ def parse_args(argv):
     ap.add_argument("--check", action="store_true", help="only load and validate the scenario, print its tasks")
     ap.add_argument("--no-plots", action="store_true", help="write report.json only")
     ap.add_argument("--echo", action="store_true", help="echo every process's output on stderr")
+    add_security_arguments(ap)
     a = ap.parse_args(argv)
     if a.speed is not None and a.speed != "max":
         try:
@@ -828,7 +845,7 @@ def main(argv=None) -> int:
             for e in scen.events:
                 print(f"event {e.kind} at {e.at:g} s: {e.robot or e.rect}")
             return 0
-        rc, _ = run_scenario(a.file, a.out, a.speed, plots=not a.no_plots, echo=a.echo)
+        rc, _ = run_scenario(a.file, a.out, a.speed, plots=not a.no_plots, echo=a.echo, security=a)
         return rc
     except ConfigError as e:
         for err in e.errors:

@@ -1,4 +1,4 @@
-"""`jitfleet secrets CONFIG --out DIR [--tls]`: the credentials, access rules and certificates of a fleet.
+"""The credentials, access rules and certificates of a fleet (`jitfleet secrets`: deploy/secrets_cmd.py).
 
 Writes, for the fleet config's namespace and robots (the roles and rules come from shared/access.py, which
 derives them from the one key registry shared/keys.py):
@@ -17,17 +17,15 @@ The CA's private key is not kept: to add a robot, make the fleet's secrets again
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
 import ipaddress
 import json
 import os
 import secrets as pysecrets
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from shared.access import AccessError, acl_config, users
+from shared.access import acl_config, users
 
 PASSWORD_BYTES = 24
 
@@ -174,48 +172,3 @@ def _make_certs(names: tuple[str, ...], router_sans: tuple[str, ...]) -> dict[st
         out[f"{name}.pem"] = cert.public_bytes(serialization.Encoding.PEM)
         out[f"{name}-key.pem"] = pem_key(key)
     return out
-
-
-def parse_args(argv):
-    ap = argparse.ArgumentParser(
-        prog="jitfleet secrets",
-        description="Make the secrets of a fleet config for a deployment where the processes start on different "
-                    "hosts: one credential per role and robot, the router's dictionary and config (access "
-                    "control: each user may use only the keys its role needs), one client auth file per user, "
-                    "and with --tls a CA and a certificate per user (mutual TLS).")
-    ap.add_argument("config", help="fleet TOML (its ns, router endpoint and robots)")
-    ap.add_argument("--out", required=True, type=Path, help="directory to write (created; mode 0700)")
-    ap.add_argument("--tls", action="store_true", help="TLS links with mutual authentication (tls/ endpoint)")
-    ap.add_argument("--host", action="append", default=[], metavar="NAME_OR_IP",
-                    help="another name or address the router's certificate must be valid for (repeatable)")
-    ap.add_argument("--router", default=None, help="override the config's router endpoint")
-    return ap.parse_args(argv)
-
-
-def main(argv=None) -> int:
-    from deploy.launcher import ConfigError, load_config
-
-    a = parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        cfg = load_config(a.config)
-    except ConfigError as e:
-        for err in e.errors:
-            print(f"jitfleet secrets: {a.config}: {err}", file=sys.stderr)
-        return 2
-    try:
-        sec = make_secrets(a.out, cfg.ns, [r.id for r in cfg.robots], a.router or cfg.router, a.tls, tuple(a.host))
-    except AccessError as e:
-        print(f"jitfleet secrets: {a.config}: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"jitfleet secrets: cannot write {a.out}: {e.strerror}", file=sys.stderr)
-        return 1
-    print(f"secrets for ns={cfg.ns} ({len(sec.users)} users{', mutual TLS' if a.tls else ''}) in {sec.dir}/")
-    print(f"  router:  jitfleet router --config {sec.router_config}   (listens on {sec.endpoint})")
-    for u in sec.users:
-        print(f"  {u:<12} --auth {sec.auth(u)}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

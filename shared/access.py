@@ -22,7 +22,8 @@ tests/shared/test_access.py fails when a key is added to `Keys` without an entry
 
 Verbs (each a set of Zenoh messages on the ingress flow, from the client into the router, and on the egress
 flow, from the router to the client):
-- `pub`: put and delete it;  `sub`: subscribe to it (and receive its puts and deletes);
+- `pub`: put and delete it (and learn of its subscribers: a publisher sends only where one is declared);
+  `sub`: subscribe to it (and receive its puts and deletes);
 - `serve`: declare a queryable on it, receive queries, send replies;  `ask`: query it, receive replies;
 - `token`: declare a liveliness token;  `watch`: subscribe to and query liveliness tokens.
 """
@@ -42,10 +43,11 @@ AGENTS = "agents"  # every robot (on a per-robot key: every robot for every robo
 
 # verb -> (ingress messages, egress messages)
 VERBS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "pub": (("put", "delete"), ()),
+    # a publisher's session must learn of the subscribers (and a querier's of the queryables) to send at all
+    "pub": (("put", "delete"), ("declare_subscriber",)),
     "sub": (("declare_subscriber",), ("put", "delete")),
     "serve": (("declare_queryable", "reply"), ("query",)),
-    "ask": (("query",), ("reply",)),
+    "ask": (("query",), ("reply", "declare_queryable")),
     "token": (("liveliness_token",), ()),
     "watch": (("declare_liveliness_subscriber", "liveliness_query"), ("liveliness_token", "reply")),
 }
@@ -156,16 +158,24 @@ def acl_config(ns: str, robots: Iterable[str], tls: bool = False) -> dict[str, A
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for user, by_verb in grants(ns, robots).items():
+    g = grants(ns, robots)
+    # the declarations a publisher (querier) is told of may be wildcards (`agent/*/register`): a rule allows
+    # a declaration only when one of its key expressions includes the declared one, so list those too
+    declared = {"pub": sorted({e for by in g.values() for e in by.get("sub", [])}),
+                "ask": sorted({e for by in g.values() for e in by.get("serve", [])})}
+    for user, by_verb in g.items():
         ids = []
         for verb, key_exprs in by_verb.items():
             ingress, egress = VERBS[verb]
             for flow, messages in (("ingress", ingress), ("egress", egress)):
                 if not messages:
                     continue
+                exprs = list(key_exprs)
+                if flow == "egress" and verb in declared:
+                    exprs += [e for e in declared[verb] if e not in exprs and any(_matches(e, k) for k in key_exprs)]
                 rid = f"{user}.{verb}.{flow}"
                 rules.append({"id": rid, "messages": list(messages), "flows": [flow], "permission": "allow",
-                              "key_exprs": list(key_exprs)})
+                              "key_exprs": exprs})
                 ids.append(rid)
         subject: dict[str, Any] = {"id": f"user.{user}", "usernames": [user]}
         if tls:
