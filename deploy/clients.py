@@ -19,6 +19,7 @@ from typing import Any
 
 import zenoh
 
+from deploy.errors import NoAnswer
 from shared.bus.errors import BusError
 from shared.bus.node import StopFlag
 from shared.bus.options import add_auth_argument, point
@@ -28,10 +29,6 @@ from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply, SubmitReply,
 from shared.wire import ErrorReply, WireError, decode, encode
 
 REJECTED = 3
-
-
-class NoAnswer(RuntimeError):
-    pass
 
 
 def _common(ap: argparse.ArgumentParser) -> None:

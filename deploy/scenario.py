@@ -69,8 +69,8 @@ from typing import Any
 
 import numpy as np
 
+from deploy.errors import ConfigError
 from deploy.launcher import (
-    ConfigError,
     FleetConfig,
     Launcher,
     _num,

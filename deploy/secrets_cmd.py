@@ -11,7 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from deploy.launcher import ConfigError, load_config
+from deploy.errors import ConfigError
+from deploy.launcher import load_config
 from deploy.secrets import make_secrets
 from shared.access import AccessError
 
