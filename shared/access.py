@@ -81,6 +81,7 @@ ACCESS: dict[str, dict[str, tuple[str, ...]]] = {
     "assignment": {COORDINATOR: ("pub",), AGENTS: ("sub",), OPERATOR: ("sub",)},
     "tasks": {COORDINATOR: ("serve",), OPERATOR: ("ask",)},
     "status": {COORDINATOR: ("serve",), OPERATOR: ("ask",), VIEWER: ("ask",)},
+    "control": {COORDINATOR: ("serve",), OPERATOR: ("ask",)},  # cancel, decommission, clear, roads
     "events": {COORDINATOR: ("pub",), OPERATOR: ("sub",), VIEWER: ("sub",)},
 }
 

@@ -73,6 +73,10 @@ def test_roles_and_verbs_in_the_table_are_known():
     ("world", "serve", K.world_control, True),
     ("coordinator", "serve", K.tasks, True),
     ("coordinator", "pub", K.world_cmd("r1"), False),
+    ("operator", "ask", K.control, True),  # cancel, decommission, clear, roads
+    ("viewer", "ask", K.control, False),
+    ("r1", "ask", K.control, False),
+    ("coordinator", "serve", K.control, True),
 ])
 def test_least_privilege(user, verb, key, ok):
     assert allowed("t", ROBOTS, user, verb, key) is ok
