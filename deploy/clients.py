@@ -47,13 +47,15 @@ def _no_answer(args) -> str:
 def _open(args):
 
     try:
-        cfg = client_config(args.connect, connect_timeout_ms=max(1, int(args.timeout * 1000)), auth=args.auth)
+        cfg = client_config(args.connect, connect_timeout_ms=max(1, int(args.timeout * 1000)),
+                            auth=getattr(args, "auth", None))
     except BusError as e:  # a missing or unreadable auth file
         raise NoAnswer(str(e)) from None
     try:
         return zenoh.open(cfg)
     except Exception as e:  # ZError: no router reachable, or the credentials were refused
-        why = (f"no router reachable there, or it refused the credentials of {args.auth}" if args.auth else
+        auth = getattr(args, "auth", None)
+        why = (f"no router reachable there, or it refused the credentials of {auth}" if auth else
                "no router reachable there, or it is secured and refuses clients without --auth FILE")
         raise NoAnswer(f"{_no_answer(args)} ({why}: {str(e).split(' at ')[0]})") from None
 
