@@ -29,22 +29,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Generic, TypeVar, cast
 
+from coordinator import controls
 from coordinator.assembly import assemble
 from coordinator.outbox import Outbox
-from coordinator.records import (
-    COMMITTED,
-    OPEN,
-    TERMINAL,
-    Pending,
-    RobotRec,
-    Round,
-    RoundResult,
-    Settings,
-    TaskRec,
-    TaskState,
-    Trigger,
-    Utilisation,
-)
+from coordinator.records import Pending, RobotRec, Round, RoundResult, Settings, TaskRec, Trigger, Utilisation
 from coordinator.registry import Registry
 from coordinator.rounds import Rounds
 from coordinator.taskbook import TaskBook
@@ -55,6 +43,7 @@ from shared.model import RobotClass
 from shared.msgs_fleet import (
     AgentReport,
     Availability,
+    ControlResult,
     CostRows,
     EventKind,
     FleetEvent,
@@ -66,8 +55,7 @@ from shared.msgs_fleet import (
     UtilisationStatus,
 )
 
-__all__ = ["COMMITTED", "DEFAULT_SPEED_FACTOR", "OPEN", "TERMINAL", "CoordinatorState", "RobotRec", "Round",
-           "RoundResult", "TaskRec", "TaskState", "Trigger"]
+__all__ = ["DEFAULT_SPEED_FACTOR", "CoordinatorState", "RoundResult"]  # the record types: coordinator/records.py
 
 # Plan with this fraction of each robot's top speed. Measured on real local fleets (agent processes
 # driving sim2d bodies; `picked` reports carry each leg to the pick-up, driven at full speed): over 21
@@ -190,6 +178,7 @@ class CoordinatorState:
         r = self.registry.fail(rid, now, why)
         if r is None:
             return
+        self.registry.releases.pop(rid, None)
         self.book.robot_failed(r, now)
         r.forget_work()
         self.rounds.robot_lost(rid)
@@ -277,6 +266,23 @@ class CoordinatorState:
 
     def finish_round(self, now: float, wall: float) -> RoundResult:
         return self.rounds.finish_round(now, wall, self.map)
+
+    # --- an operator's controls (coordinator/controls.py) -------------------------------------------
+    def cancel(self, tid: str, now: float) -> ControlResult:
+        """Cancel a task before its pick-up; refused (with a code) once it is loaded or ended."""
+        return controls.cancel(tid, now, self.book, self.registry, self.out,
+                               self.round.pending if self.round else [])
+
+    def decommission(self, rid: str, now: float) -> ControlResult:
+        """Take a robot out of service: its unloaded tasks are replanned, it takes no work."""
+        return controls.decommission(rid, now, self.book, self.registry, self.out)
+
+    def recommission(self, rid: str, now: float) -> ControlResult:
+        return controls.recommission(rid, now, self.registry, self.out)
+
+    def clear(self, rid: str, now: float) -> ControlResult:
+        """Forget a failed robot whose body a person removed."""
+        return controls.clear(rid, now, self.registry, self.out)
 
     # --- status ------------------------------------------------------------------------------------
     def status(self, now: float) -> StatusReply:

@@ -18,7 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-from deploy.launcher import ConfigError
+from deploy.errors import ConfigError
+from deploy.launcher import add_dashboard_arguments, add_security_arguments
 from deploy.ruf import run_study
 from deploy.scenario import run_scenario
 from shared.bus.node import StopFlag
@@ -34,10 +35,13 @@ def parse_args(argv):
                                              "coordinator, one agent process per robot), then the offline RUF "
                                              "study; write a report with plots per scenario.")
     ap.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
-    ap.add_argument("--speed", default=None, help="world speed for both scenarios (default: each file's, 10x in lockstep; 'max': lockstep as "
+    ap.add_argument("--speed", default=None,
+                    help="world speed for both scenarios (default: each file's, 10x in lockstep; 'max': lockstep as "
                          "fast as the fleet can follow)")
     ap.add_argument("--only", choices=[Path(d).stem for d in DEMO], default=None, help="run one scenario only")
     ap.add_argument("--no-ruf", action="store_true", help="skip the offline RUF study")
+    add_dashboard_arguments(ap)
+    add_security_arguments(ap)
     return ap.parse_args(argv)
 
 
@@ -56,7 +60,10 @@ def main(argv=None) -> int:
             break
         print(f"\n=== jitfleet demo: scenario {SCENARIOS / name} ===", flush=True)
         try:
-            code, run_dir = run_scenario(SCENARIOS / name, out / Path(name).stem, a.speed, stop=stop)
+            sec = a if a.secrets is None else argparse.Namespace(insecure=a.insecure, tls=a.tls,
+                                                                 secrets=a.secrets / Path(name).stem)
+            code, run_dir = run_scenario(SCENARIOS / name, out / Path(name).stem, a.speed, stop=stop,
+                                         dashboard=None if a.no_dashboard else a.dashboard_listen, security=sec)
         except ConfigError as e:
             print(f"jitfleet demo: {name}: " + "; ".join(e.errors), file=sys.stderr)
             return 2
@@ -69,7 +76,8 @@ def main(argv=None) -> int:
         run_study([0.05, 0.1, 0.2], 300.0, 1, out / "ruf")
     print(f"\n=== jitfleet demo finished in {time.monotonic() - wall0:.0f} s wall ===")
     for name, code, run_dir in done:
-        print(f"  {Path(name).stem}: {'report ' + str(run_dir / 'report.json') if code == 0 else 'FAILED, see ' + str(run_dir / 'logs')}"
+        result = "report " + str(run_dir / "report.json") if code == 0 else "FAILED, see " + str(run_dir / "logs")
+        print(f"  {Path(name).stem}: {result}"
               f"; plots {run_dir}/map.png, active.png, ruf.png; animate: jitfleet replay {run_dir}")
     if not a.no_ruf and not a.only:
         print(f"  ruf: {out / 'ruf' / 'ruf.json'}, {out / 'ruf' / 'ruf.png'}")

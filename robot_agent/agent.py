@@ -38,6 +38,7 @@ from robot_agent.executor import Executor, Phase, default_follower_factory
 from robot_agent.journal import JOURNALED, Journal, default_journal_path
 from shared.bus.node import Bad, Node, decoder, is_put, run_node
 from shared.bus.options import add_bus_arguments, point, positive
+from shared.bus.qos import Role, declare_publisher
 from shared.bus.session import BusConfig
 from shared.clock import WallClock, WorldClock
 from shared.costs import KAPPA, first_row, subsequent_rows, task_legs
@@ -153,7 +154,7 @@ def parse_args(argv: list[str]) -> AgentConfig:
         spec = RobotSpec.from_dict(base)
     except ValidationError as e:
         ap.error(str(e))
-    return AgentConfig(spec=spec, bus=BusConfig(a.connect, a.ns, a.lease_ms), map=a.map, world=a.world,
+    return AgentConfig(spec=spec, bus=BusConfig(a.connect, a.ns, a.lease_ms, auth=a.auth), map=a.map, world=a.world,
                        control_dt=a.control_dt, margin=a.margin, journal=a.journal)
 
 
@@ -383,10 +384,10 @@ class Agent:
     def declare(self) -> None:
         s, k, cfg = self.session, self.keys, self.cfg
         self.token = s.liveliness().declare_token(k.alive(self.spec.id))
-        self.pub_report = s.declare_publisher(k.agent_report(self.spec.id))
-        self.pub_rows = s.declare_publisher(k.plan_rows(self.spec.id))
-        self.pub_register = s.declare_publisher(k.agent_register(self.spec.id))
-        self.pub_cmd = s.declare_publisher(k.world_cmd(self.spec.id)) if cfg.world else None
+        self.pub_report = declare_publisher(s, k.agent_report(self.spec.id), Role.REPORT)
+        self.pub_rows = declare_publisher(s, k.plan_rows(self.spec.id), Role.ROWS)
+        self.pub_register = declare_publisher(s, k.agent_register(self.spec.id), Role.REPORT)
+        self.pub_cmd = declare_publisher(s, k.world_cmd(self.spec.id), Role.COMMAND) if cfg.world else None
         self.decl += [
             self.token, self.pub_report, self.pub_rows, self.pub_register,
             s.declare_subscriber(k.plan_request, decoder(self._on_plan_request, PlanRequest, Hello)),
@@ -416,7 +417,7 @@ class Agent:
         last = "no answer from the world's control queryable"
         while time.monotonic() < deadline and not self.stop.is_set():
             reply = None
-            for r in self.session.get(self.keys.world_control, payload=encode(req), timeout=3.0):
+            for r in self.session.get(self.keys.world_body(sp.id), payload=encode(req), timeout=3.0):
                 if r.ok is not None:
                     try:
                         reply = decode(r.ok.payload.to_bytes(), ControlReply)
@@ -433,7 +434,8 @@ class Agent:
                     # where the old one stands (the same robot rebooted)
                     replaced = True
                     old = self.world_body()
-                    list(self.session.get(self.keys.world_control, payload=encode(RemoveRobot(self.spec.id)), timeout=3.0))
+                    list(self.session.get(self.keys.world_body(self.spec.id), payload=encode(RemoveRobot(self.spec.id)),
+                                          timeout=3.0))
                     if old is not None:
                         req.x, req.y = old.x, old.y
                         self.spec = self.spec.with_(pose=(old.x, old.y))
@@ -543,15 +545,16 @@ class Agent:
         version = oracle.map.version if hasattr(oracle, "map") else self.map.version
         rows = cost_rows(self.spec, msg, oracle, version, self.task_cache)
         if rows is not None:
-            self.pub_rows.put(encode(rows))
             self.rows_sent += 1
+            rows.seq = self.rows_sent
+            self.pub_rows.put(encode(rows))
 
     def on_assignment(self, asg) -> None:
         chain, elsewhere = chain_for(self.spec.id, asg)
         for t in chain:
             self.due[t.id] = float(t.delivery_time)
         if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.spec.id in asg.rest,
-                               committed=asg.committed):
+                               committed=asg.committed, release=asg.release):
             if self.spec.id in asg.rest and not chain:
                 self.executor.go_rest()
             self.flush_events()

@@ -8,20 +8,32 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
-if TYPE_CHECKING:
-    from shared.verify import Verdict
-
-__all__ = ["PlanRejected", "ValidationError", "WireError"]
+__all__ = ["PlanRejected", "SpecError", "ValidationError", "WireError"]
 
 
 class ValidationError(ValueError):
     """A task, robot or instance that breaks the model's rules; the message says which field and why."""
 
 
+class SpecError(ValidationError):
+    """A fleet spec with one or more errors; `errors` lists each one, naming its robot and field."""
+
+    def __init__(self, errors: list[str]) -> None:
+        super().__init__("; ".join(errors))
+        self.errors = errors
+
+
 class WireError(ValueError):
     """A payload that is not a valid message of the expected kind."""
+
+
+class _Findings(Protocol):
+    """What a verdict offers an exception (shared.verify.Verdict): the errors it found."""
+
+    @property
+    def errors(self) -> list[str]: ...
 
 
 class PlanRejected(RuntimeError):
@@ -31,6 +43,6 @@ class PlanRejected(RuntimeError):
         verdict: the verifier's `Verdict`, with every error it found.
     """
 
-    def __init__(self, verdict: Verdict) -> None:
+    def __init__(self, verdict: _Findings) -> None:
         super().__init__("plan failed verification: " + "; ".join(verdict.errors[:5]))
         self.verdict = verdict
