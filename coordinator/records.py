@@ -131,6 +131,8 @@ class RobotRec:
     busy_until: float = -float("inf")  # fleet time the unloading of its last delivered task ends
     refused: str | None = None  # the task this robot last claimed that is committed to another robot
     heard: bool = True  # a report came since the coordinator started (or since it was lost): plannable
+    unreachable_since: float | None = None  # fleet time its token vanished (None: reachable, or failed)
+    in_doubt_until: float | None = None  # unreachable: declared failed at this fleet time unless it returns
     decommissioned: bool = False  # an operator took it out of service: no candidate, takes no new work
     distance: float = 0.0  # metres between its reported poses
 
@@ -169,7 +171,8 @@ class RobotRec:
         return RobotStatus(self.mode, self.live, self.pose, self.committed, self.loaded, list(self.chain),
                            self.last_seen, self.last_report, s.speed if s else None, s.radius if s else None,
                            list(s.skills) if s else [], self.failed_reason, self.active_at(now),
-                           self.decommissioned, round(self.distance, 3))
+                           self.decommissioned, round(self.distance, 3), self.unreachable_since,
+                           self.in_doubt_until)
 
 
 @dataclass(slots=True)

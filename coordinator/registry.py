@@ -77,6 +77,10 @@ class Registry:
                 r = self.ensure(rid)
             was = r.candidate
             rejoin = r.mode == Mode.FAILED
+            if r.unreachable_since is not None:
+                self.out.event(now, EventKind.ROBOT_REACHABLE, rid,
+                               detail=f"unreachable since {r.unreachable_since:.2f} s; planned again once it reports")
+                r.unreachable_since = r.in_doubt_until = None
             if rejoin:
                 r.mode, r.failed_reason = Mode.REST, ""  # a restarted agent rejoins as rest
             r.live, r.last_seen = True, now
@@ -139,7 +143,7 @@ class Registry:
     def absent_holding_work(self) -> list[str]:
         """Robots not live (nor failed) that hold a committed or loaded task: after a restart, gone."""
         return [r.id for r in self.robots.values()
-                if not r.live and r.mode != Mode.FAILED and (r.committed or r.loaded)]
+                if not r.live and r.mode != Mode.FAILED and r.unreachable_since is None and (r.committed or r.loaded)]
 
     # --- planning inputs -------------------------------------------------------------------------------
     def candidates(self) -> list[RobotRec]:

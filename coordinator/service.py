@@ -586,6 +586,7 @@ class Service:
         if self.clock.synced() and settled and wall - self._overdue_wall >= 0.2:
             self._overdue_wall = wall
             st.check_overdue(self.now())
+            st.check_unreachable(self.now())
         if st.wants_round() and self.clock.synced() and settled:
             rnd = st.begin_round(self.now(), wall, self.clock.speed)
             if rnd is not None:

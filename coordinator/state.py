@@ -39,7 +39,7 @@ from coordinator.taskbook import TaskBook
 from shared.costs import Problem
 from shared.errors import ValidationError
 from shared.maps import OccupancyMap, Rect
-from shared.model import RobotClass
+from shared.model import Mode, RobotClass
 from shared.msgs_fleet import (
     AgentReport,
     Availability,
@@ -158,13 +158,44 @@ class CoordinatorState:
         """After the start-up grace period: robots holding committed tasks that never came back failed."""
         self.grace_over = True
         for rid in self.registry.absent_holding_work():
-            self.robot_lost(rid, now, "did not come back after the coordinator restarted")
+            self.robot_unreachable(rid, now, "not heard from since the coordinator restarted")
 
     # --- robots ------------------------------------------------------------------------------
     def on_alive(self, rid: str, alive: bool, now: float) -> None:
         """Liveliness: PUT (alive) or DELETE (lost -> failure handling)."""
         if self.registry.on_alive(rid, alive, now):
-            self.robot_lost(rid, now, "its liveliness token vanished")
+            self.robot_unreachable(rid, now, "its liveliness token vanished")
+
+    def robot_unreachable(self, rid: str, now: float, why: str) -> None:
+        """Unreachable is not dead (docs/design.md §4): not planned, its unloaded tasks reassigned now, its
+        on-board task in doubt until its delivery time + grace; declared failed then (`check_unreachable`),
+        unless it comes back, when its own report decides."""
+        r = self.registry.robots.get(rid)
+        if r is None or r.mode == Mode.FAILED:
+            return
+        self.registry.mark_util(now)
+        r.live = False
+        r.heard = not self.registry.require_heard
+        r.unreachable_since = now
+        until = self.book.robot_unreachable(r, now)
+        r.in_doubt_until = until if until is not None else now + self.cfg.overdue_grace
+        self.out.event(now, EventKind.ROBOT_UNREACHABLE, rid, detail=f"{why}; declared failed at "
+                       f"{r.in_doubt_until:.2f} s unless it comes back")
+        self.rounds.robot_lost(rid)
+        self.out.trigger(Trigger.ROBOT_LOST)
+        self.registry.mark_util(now)
+
+    def check_unreachable(self, now: float) -> list[str]:
+        """Unreachable robots whose doubt ran out are failed now (their body an obstacle). Returns them."""
+        out = []
+        for r in list(self.registry.robots.values()):
+            if r.unreachable_since is not None and not r.live and r.in_doubt_until is not None \
+                    and now > r.in_doubt_until:
+                since = r.unreachable_since
+                r.unreachable_since = r.in_doubt_until = None
+                self.robot_lost(r.id, now, f"unreachable since {since:.2f} s and not back in time")
+                out.append(r.id)
+        return out
 
     def needs_register(self, rid: str) -> bool:
         return self.registry.needs_register(rid)

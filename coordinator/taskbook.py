@@ -117,6 +117,27 @@ class TaskBook:
         if any(r.state in OPEN for r in self.tasks.values()):
             self.out.trigger(Trigger.STARTUP)
 
+    def robot_unreachable(self, r: RobotRec, now: float) -> float | None:
+        """`r` is not heard from: its tasks not on board are open again at once (someone else does them; the
+        agent drops them too when it finds its link down); the one on board stays its, in doubt. Returns the
+        fleet time the doubt ends (that task's delivery time + tolerance + grace), None if nothing is on board."""
+        rid, until = r.id, None
+        for rec in self.tasks.values():
+            if rec.robot != rid:
+                continue
+            if rec.state == TaskState.PICKED or rec.task.id == r.loaded:
+                until = rec.task.delivery_time + self.cfg.tolerance + self.cfg.overdue_grace
+                self.out.event(now, EventKind.ROBOT_UNREACHABLE, rid, rec.task.id,
+                               f"{rec.task.id} on board of unreachable {rid}: in doubt until {until:.2f} s")
+            elif rec.state in OPEN or rec.state == TaskState.STARTED:
+                self.change(rec, TaskState.ACCEPTED, robot=None, planned={})
+                self.out.event(now, EventKind.TASK_REOPENED, rid, rec.task.id,
+                               f"robot {rid} unreachable before loading it")
+        if r.committed and r.committed != r.loaded:
+            r.committed = None
+        r.chain = []
+        return until
+
     def robot_failed(self, r: RobotRec, now: float) -> None:
         """`r` just failed: its loaded task fails, its other unfinished tasks are open again."""
         rid = r.id

@@ -310,6 +310,8 @@ class Agent:
         self.coordinator_up: bool | None = None  # the coordinator's liveliness token, as last seen
         self.last_replay_wall = -math.inf
         self.due: dict[str, float] = {}  # delivery time of each task an assignment gave this robot
+        self.last_clock_wall: float | None = None  # when the last world clock sample arrived (wall)
+        self.respawning = False
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -350,6 +352,10 @@ class Agent:
             self.q.put(("bad", f"clock: {e}"))
             return
         self.clock.update(m.t, m.speed)
+        wall = time.monotonic()
+        last, self.last_clock_wall = self.last_clock_wall, wall
+        if last is not None and wall - last > max(2.0, 2.0 * self.cfg.bus.lease_ms / 1000.0):
+            self.q.put(("link", wall - last))  # no clock for longer than a lease: our own link was down
 
     def _on_plan_request(self, item: Any) -> None:
         """A plan request goes to the costing thread (rows do not wait for a control step of the loop);
@@ -523,6 +529,35 @@ class Agent:
         return [e for e in last.values()
                 if e.kind in ("delivered", "failed") or (e.kind in ("started", "picked") and e.task == held)]
 
+    def on_link(self, gap: float) -> None:
+        """Our own link was down for `gap` wall seconds (longer than our lease): the coordinator has taken
+        our tasks not on board away, so drop them; the loaded one we still deliver. Then tell it all."""
+        dropped = self.executor.keep_on_board(f"link down for {gap:.1f} s")
+        log.warning("own link was down for %.1f s: kept only what is on board (%s); dropped %s", gap,
+                    self.executor.loaded or "nothing", dropped or "nothing")
+        self.flush_events()
+        self.register()
+        self.last_replay_wall = -math.inf
+        self.replay("own link back")
+
+    def respawn(self) -> None:
+        """Our body is frozen in the world (we were declared failed while unreachable): take a new one where
+        it stands, so that we are not a zombie; the coordinator plans us only once we report again."""
+        self.respawning = True
+        try:
+            self.executor.keep_on_board("body frozen")
+            self.spawn()
+            log.warning("our body had been frozen (declared failed while unreachable): respawned at (%.2f, %.2f)",
+                        *self.spec.pose)
+            self.flush_events()
+            self.register()
+            self.last_replay_wall = -math.inf
+            self.replay("body respawned")
+        except RuntimeError as e:
+            log.error("our body is frozen and could not be respawned: %s; staying silent (failed)", e)
+        finally:
+            self.respawning = False
+
     def on_coordinator(self, up: bool) -> None:
         """The coordinator's liveliness token came or went. Gone with our link up: keep executing the
         committed chain (the plan stays valid until a newer one). Back: register and replay the journal."""
@@ -615,6 +650,10 @@ class Agent:
                 me = r
         if me is None:
             return
+        if me.failed:
+            if not self.respawning:
+                self.respawn()
+            return  # a frozen body is not ours to drive, and its pose is not news for the coordinator
         for r in msg.robots:
             if r.id != self.spec.id and (r.x - me.x) ** 2 + (r.y - me.y) ** 2 <= SENSE * SENSE:
                 nbrs.append(Neighbour(r.x, r.y, 0.0 if r.failed else r.vx, 0.0 if r.failed else r.vy, r.radius, r.id))
@@ -644,7 +683,7 @@ class Agent:
     def loop(self) -> None:
         self._last_tick_wall = time.monotonic()
         handlers = {"plan": self.on_plan, "assignment": self.on_assignment, "map": self.on_map,
-                    "status": self.on_status, "coordinator": self.on_coordinator}
+                    "status": self.on_status, "coordinator": self.on_coordinator, "link": self.on_link}
         while not self.stop.is_set():
             try:
                 tag, item = self.q.get(timeout=self.wall_timeout())

@@ -214,6 +214,21 @@ class Executor:
                 self._go_rest()
         return True
 
+    def keep_on_board(self, why: str) -> list[str]:
+        """Its own link was down (docs/design.md §4): the coordinator reassigned everything not on board, so
+        drop the queue and a started task not yet loaded (`released`); a loaded one it still delivers.
+        Returns the ids dropped."""
+        dropped = [t.id for t in self.queue]
+        self.queue = []
+        cur = self.current
+        if cur is not None and not self.loaded:
+            dropped.append(cur.id)
+            self._emit("released", cur.id, f"{why}: {cur.id} not loaded yet, left for the coordinator to reassign")
+            self.current = None
+            self.phase = Phase.IDLE
+            self.follower = _StoppedFollower()
+        return dropped
+
     def set_oracle(self, oracle, omap=None, follower_factory: Callable | None = None) -> None:
         """A map change: new distances and paths; the current move is replanned from the current pose."""
         self.oracle = oracle

@@ -73,6 +73,8 @@ class EventKind(StrEnum):
     ROAD_OPENED = "road_opened"
     CONTROL_REFUSED = "control_refused"  # an operator's control request was refused (detail: why)
     RECONCILED = "reconciled"  # a record corrected from an agent's journal (a report the coordinator missed)
+    ROBOT_UNREACHABLE = "robot_unreachable"  # its token vanished: not heard, not (yet) dead (docs/design.md §4)
+    ROBOT_REACHABLE = "robot_reachable"  # an unreachable robot's token is back (planned once it reports)
 
 
 class ReplyCode(StrEnum):
@@ -414,6 +416,8 @@ class RobotStatus:
     working: bool = False  # counted active in the utilisation (RUF) now
     decommissioned: bool = False  # taken out of service by an operator: planned for no task
     distance: float = 0.0  # metres driven, from its reported poses
+    unreachable_since: float | None = None  # fleet time its token vanished; None while reachable (or failed)
+    in_doubt_until: float | None = None  # unreachable: when it is declared failed if it does not come back
 
     def __post_init__(self) -> None:
         self.mode = _enum(Mode, self.mode, "mode")

@@ -150,7 +150,7 @@ def chain_of(res, rid):
     return chain_from_links(rid, res.assignment.first, res.assignment.next)
 
 
-def test_failure_reopens_unloaded_tasks_and_fails_the_loaded_one():
+def test_unreachable_reopens_unloaded_tasks_at_once_and_fails_the_loaded_one_when_the_doubt_ends():
     st = make(A, B)
     st.submit(submit((1, 0), (2, 0), 10.0, tid="t1"), 0.0, 0.0, 1)
     st.submit(submit((2, 0), (3, 0), 20.0, tid="t2"), 0.0, 0.0, 2)
@@ -162,14 +162,38 @@ def test_failure_reopens_unloaded_tasks_and_fails_the_loaded_one():
     st.drain_events()
     st.on_alive("A", False, 2.0)
     t1, t2, t3 = (st.tasks[t] for t in ("t1", "t2", "t3"))
-    assert t1.state == TaskState.FAILED and t1.reason == "robot A failed with the item on board"
+    # Unreachable, not dead: the item on board stays A's, in doubt until 10 + 1 + 10 s; the rest is open.
+    assert t1.state == TaskState.PICKED and t1.robot == "A"
     assert t2.state == t3.state == TaskState.ACCEPTED and t2.robot is None
-    assert st.robots["A"].mode == Mode.FAILED and Trigger.ROBOT_LOST in st.triggers
+    a = st.robots["A"]
+    assert a.mode != Mode.FAILED and not a.candidate and a.unreachable_since == 2.0 and a.in_doubt_until == 21.0
+    assert Trigger.ROBOT_LOST in st.triggers
     kinds = [(e.kind, e.task) for e in st.drain_events()]
-    assert ("robot_failed", None) in kinds and ("task_failed", "t1") in kinds
+    assert ("robot_unreachable", None) in kinds and ("robot_unreachable", "t1") in kinds
+    assert ("robot_failed", None) not in kinds
     _, res = run_round(st, [A, B], now=2.0, wall=1.0)
     assert chain_of(res, "B") == ["t2", "t3"] and "A" not in res.assignment.first
     assert st.tasks["t2"].robot == "B"
+    assert st.check_unreachable(20.0) == []
+    assert st.check_unreachable(21.5) == ["A"]
+    assert t1.state == TaskState.FAILED and t1.reason == "robot A failed with the item on board"
+    assert st.robots["A"].mode == Mode.FAILED
+    kinds = [(e.kind, e.task) for e in st.drain_events()]
+    assert ("robot_failed", None) in kinds and ("task_failed", "t1") in kinds
+
+
+def test_an_unreachable_robot_that_comes_back_delivers_and_its_report_wins():
+    st = make(A, B)
+    st.submit(submit((1, 0), (2, 0), 10.0, tid="t1"), 0.0, 0.0, 1)
+    run_round(st, [A, B])
+    holder = st.tasks["t1"].robot
+    st.on_report(AgentReport(holder, ReportKind.STARTED, 0.5, (0, 0), "t1"), 0.5)
+    st.on_report(AgentReport(holder, ReportKind.PICKED, 1.0, (1, 0), "t1"), 1.0)
+    st.on_alive(holder, False, 2.0)
+    st.on_alive(holder, True, 4.0)
+    assert st.on_report(AgentReport(holder, ReportKind.DELIVERED, 10.0, (2, 0), "t1"), 10.5) is None
+    assert st.tasks["t1"].state == TaskState.DELIVERED and st.robots[holder].candidate
+    assert st.check_unreachable(100.0) == []
 
 
 def test_failure_during_a_round_leaves_the_robot_out():
@@ -186,6 +210,8 @@ def test_failure_during_a_round_leaves_the_robot_out():
 def test_restarted_agent_rejoins_as_rest():
     st = make(A, B)
     st.on_alive("A", False, 1.0)
+    assert not st.robots["A"].candidate
+    st.check_unreachable(1.0 + st.overdue_grace + 0.1)  # nothing on board: failed once the grace is over
     assert st.robots["A"].mode == Mode.FAILED and not st.robots["A"].candidate
     st.on_alive("A", True, 5.0)
     st.on_register(register("A", (0, 0), mode="active"), 5.0)
@@ -380,7 +406,9 @@ def test_restore_reopens_planned_and_reconciles_absent_robots():
     assert st.tasks["p"].state == TaskState.ACCEPTED and Trigger.STARTUP in st.triggers
     st.on_alive("A", True, 1.0)
     st.on_register(register("A"), 1.0)
-    st.reconcile_absent(3.0)  # B never came back
+    st.reconcile_absent(3.0)  # B never came back: unreachable, its item in doubt until 50 + 1 + 10 s
+    assert st.tasks["k"].state == TaskState.PICKED and st.robots["B"].in_doubt_until == 61.0
+    assert st.check_unreachable(62.0) == ["B"]
     assert st.tasks["k"].state == TaskState.FAILED and "item on board" in st.tasks["k"].reason
     assert st.tasks["s"].state == TaskState.STARTED and st.tasks["s"].robot == "A"
 

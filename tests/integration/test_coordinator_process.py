@@ -198,14 +198,18 @@ def test_accept_reject_status_and_kill(fleet):
     events.wait_for(lambda ln: ln.startswith("streaming events"), 10)
     fleet.agents["A"].signal(signal.SIGKILL)
     t0 = time.monotonic()
-    d = fleet.wait_status(lambda d: d["robots"]["A"]["mode"] == "failed", 2.0, "A failed")
+    # Unreachable at once (not dead: a cut link looks the same from afar), its unloaded task reassigned.
+    d = fleet.wait_status(lambda d: d["robots"]["A"]["unreachable_since"] is not None, 2.0, "A unreachable")
     detected = time.monotonic() - t0
-    assert not d["robots"]["A"]["live"] and detected < 2.0
+    assert not d["robots"]["A"]["live"] and detected < 2.0 and d["robots"]["A"]["mode"] != "failed"
     # Its unloaded task goes to B (2 m/s from (16,16): in time).
     d = fleet.wait_status(lambda d: d["tasks"]["near"]["robot"] == "B", 5.0, "near replanned to B")
-    assert d["tasks"]["near"]["state"] == "planned" and d["events"].get("robot_failed") == 1
-    line = events.wait_for(lambda ln: '"robot_failed"' in ln, 5)
+    assert d["tasks"]["near"]["state"] == "planned" and d["events"].get("robot_unreachable") == 1
+    line = events.wait_for(lambda ln: '"robot_unreachable"' in ln, 5)
     assert json.loads(line)["robot"] == "A"
+    # Nothing on board: declared failed once the grace (10 s on this wall clock) is over.
+    d = fleet.wait_status(lambda d: d["robots"]["A"]["mode"] == "failed", 15.0, "A failed")
+    assert "unreachable since" in d["robots"]["A"]["failed_reason"]
 
 
 def test_bad_input_never_crashes_and_duplicates_are_refused(fleet):

@@ -117,3 +117,53 @@ def test_coordinator_kill_9_and_restart_the_record_agrees_with_the_robots_and_th
             assert b0 >= a1 - 1e-6, f"{rid} held two tasks at once: {iv}"
     on_time = [t for t in accepted if done.tasks[t].state == "delivered"]
     assert len(on_time) == len(accepted), {t: (done.tasks[t].state, done.tasks[t].reason) for t in accepted}
+
+
+def test_sigstop_longer_than_the_lease_unreachable_not_dead_and_no_zombie(fleet, tmp_path):
+    """Issue 11: r-holder frozen (SIGSTOP) with an item on board for longer than its lease but less than the
+    doubt: unreachable, its other work reassigned, and when it comes back it delivers and the record says
+    delivered. An idle robot frozen until it is declared failed (its body frozen in the world) comes back
+    for real: it respawns its body, and only then is it planned again; never available and immobile."""
+    _, record = start(fleet, tmp_path)
+    rep = fleet.submit(SubmitTask(PICK["P00"], PACK["K0"], 60.0, True, 2.0, 2.0, [], "far"))
+    assert rep.accepted, rep
+    holder = rep.robot
+    idle = next(r for r in ("r1", "r2", "r3") if r != holder)
+    fleet.wait_for(lambda: fleet.reports_of("picked", holder, "far"), 40, f"{holder} loading the item")
+    h, i = fleet.by_name[f"agent-{holder}"], fleet.by_name[f"agent-{idle}"]
+    h.signal(signal.SIGSTOP)
+    i.signal(signal.SIGSTOP)
+    try:
+        st = fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder].unreachable_since is not None
+                            and s.robots[idle].mode == "failed" and s, 30, "holder unreachable, idle robot failed")
+        assert st.tasks["far"].state == "picked" and st.tasks["far"].robot == holder, st.tasks["far"]
+        assert st.robots[holder].mode != "failed" and st.robots[holder].in_doubt_until > st.t
+        body = {b.id: b for b in fleet.world_status().robots}
+        assert body[idle].failed  # declared dead: an obstacle now
+    finally:
+        h.signal(signal.SIGCONT)
+        i.signal(signal.SIGCONT)
+    # The holder comes back in time and delivers; the record agrees with it and with the world.
+    done = fleet.wait_for(lambda: (s := fleet.status()) and s.tasks["far"].state in TERMINAL and s, 60,
+                          "the in-doubt task decided")
+    rec = done.tasks["far"]
+    assert rec.state == "delivered" and rec.robot == holder, rec
+    # The idle robot is back for real: its body answers (not frozen) and then it is plannable again.
+    def back():
+        s = fleet.status()
+        b = {b.id: b for b in fleet.world_status().robots}.get(idle)
+        r = s.robots[idle]
+        return b is not None and not b.failed and r.live and r.mode != "failed" and s
+    fleet.wait_for(back, 30, f"{idle} respawned and back")
+    # Never available and immobile: whenever the coordinator may plan it, its body is not frozen.
+    s = fleet.status()
+    assert not (s.robots[idle].live and s.robots[idle].mode != "failed"
+                and {b.id: b for b in fleet.world_status().robots}[idle].failed)
+    # And the fleet still delivers, with everyone available.
+    rep = fleet.submit(SubmitTask(PICK["P14"], PACK["K4"], 50.0, True, 2.0, 2.0, [], "after"))
+    assert rep.accepted, rep
+    fleet.wait_for(lambda: (s := fleet.status()) and s.tasks["after"].state in TERMINAL and s, 60, "task after")
+    assert fleet.status().tasks["after"].state == "delivered"
+    fleet.by_name["world"].stop()
+    x, y = poses_at(record, rec.actual)[holder]
+    assert math.hypot(x - rec.delivery[0], y - rec.delivery[1]) < 0.4

@@ -110,12 +110,15 @@ def test_kill_9_mid_chain_others_take_over_and_the_restarted_agent_rejoins_as_re
     t_kill = time.monotonic()
     victim.signal(signal.SIGKILL)
     victim.proc.wait(5)
-    # the coordinator sees the token vanish: robot failed, the loaded task failed with that reason
-    st = fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder].mode == "failed" and s, 5,
-                        f"{holder} marked failed")
+    # the coordinator sees the token vanish: unreachable at once, the loaded task in doubt until its delivery
+    # time + tolerance + grace, then the robot failed and the task failed with that reason
+    st = fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder].unreachable_since is not None and s, 5,
+                        f"{holder} marked unreachable")
     detection = time.monotonic() - t_kill
     assert detection < 2.0, detection
-    fleet.wait_for(lambda: task_states(fleet).get("a") == "failed", 5, "task a failed")
+    assert st.tasks["a"].state == "picked" and st.robots[holder].in_doubt_until >= st.tasks["a"].delivery_time
+    fleet.wait_for(lambda: task_states(fleet).get("a") == "failed", 20, "task a failed")
+    assert fleet.status().robots[holder].mode == "failed"
     st = fleet.status()
     assert "board" in st.tasks["a"].reason or "loaded" in st.tasks["a"].reason or \
         holder in st.tasks["a"].reason, st.tasks["a"]
