@@ -212,6 +212,7 @@ class CoordinatorState:
         self.registry.releases.pop(rid, None)
         self.book.robot_failed(r, now)
         r.forget_work()
+        self.book.fail_blocked(now, self.map)  # its body stands where it failed: tasks there cannot be done
         self.rounds.robot_lost(rid)
         self.out.trigger(Trigger.ROBOT_LOST)
         self.registry.mark_util(now)

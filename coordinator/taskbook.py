@@ -30,7 +30,18 @@ from shared.model import Mode, Task
 from shared.msgs_fleet import AgentReport, Availability, EventKind, ReplyCode, SubmitReply, SubmitTask
 from shared.plan import RejectCode, Rejection
 
-__all__ = ["TaskBook"]
+__all__ = ["TaskBook", "station_name"]
+
+
+def station_name(omap: OccupancyMap | None, p: tuple[float, float]) -> str:
+    """'station K0 (x, y)' for a point on (within 0.3 m of) a named station of `omap`, else '(x, y)'."""
+    where = f"({p[0]:g}, {p[1]:g})"
+    if omap is not None:
+        for kind, named in omap.stations.items():
+            for name, q in named.items():
+                if (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 <= 0.09:
+                    return f"{kind} station {name} {where}"
+    return where
 
 
 class TaskBook:
@@ -138,6 +149,36 @@ class TaskBook:
         r.chain = []
         return until
 
+    # --- failed bodies block points ------------------------------------------------------------------------
+    def blocked(self, task: Task, omap: OccupancyMap | None) -> str:
+        """Why `task`'s pick-up or delivery cannot be reached because a failed robot's body stands on it (its
+        footprint plus the widest registered robot's), naming the station; "" if neither is blocked."""
+        bodies = [r for r in self.registry.robots.values() if r.mode == Mode.FAILED and r.spec is not None]
+        if not bodies:
+            return ""
+        widest = max((r.spec.radius for r in self.registry.robots.values() if r.spec is not None), default=0.3)
+        for p, what in ((task.pickup, "pick-up"), (task.delivery, "delivery")):
+            for r in bodies:
+                assert r.spec is not None
+                d = ((p[0] - r.pose[0]) ** 2 + (p[1] - r.pose[1]) ** 2) ** 0.5
+                if d < r.spec.radius + widest + 0.05:
+                    return (f"{what} {station_name(omap, p)} is blocked by failed robot {r.id}'s body at "
+                            f"({r.pose[0]:.2f}, {r.pose[1]:.2f}), {d:.2f} m from it, until an operator clears it")
+        return ""
+
+    def fail_blocked(self, now: float, omap: OccupancyMap | None) -> list[str]:
+        """Open tasks whose pick-up or delivery a failed body now blocks fail at once, with the reason."""
+        out = []
+        for rec in self.tasks.values():
+            if rec.state not in OPEN:
+                continue
+            why = self.blocked(rec.task, omap)
+            if why:
+                self.change(rec, TaskState.FAILED, robot=None, planned={}, reason=why, code="unreachable")
+                self.out.event(now, EventKind.TASK_FAILED, None, rec.task.id, why)
+                out.append(rec.task.id)
+        return out
+
     def robot_failed(self, r: RobotRec, now: float) -> None:
         """`r` just failed: its loaded task fails, its other unfinished tasks are open again."""
         rid = r.id
@@ -190,6 +231,10 @@ class TaskBook:
                 return self.reply_for(old)  # an identical retry: the same answer again
             state = old.state.value if old is not None else "pending"
             return SubmitReply(False, tid, f"task id {tid!r} already exists (state {state})", ReplyCode.DUPLICATE_ID)
+        why = self.blocked(task, omap)  # first: the map has the body as a closure, this names the station
+        if why:
+            self.reject(task, Rejection(tid, RejectCode.UNREACHABLE, why), now)
+            return self.reply_for(self.tasks[tid])
         if omap is not None:
             for p, what in ((task.pickup, "pick-up"), (task.delivery, "delivery")):
                 try:

@@ -105,6 +105,7 @@ class World:
         self._new_contacts: list[Contact] = []
         self._map_events: list[MapEvent] = []
         self._closures: dict[str, _Closure] = {}
+        self._bodies: dict[str, Rect] = {}  # failed robots' footprints: closures in the planning map
         self._closure_seq = 0
         self.recorders: list[PoseRecorder] = []
         self._build_static(omap)
@@ -141,10 +142,21 @@ class World:
 
     @property
     def closures(self) -> tuple[Rect, ...]:
-        return tuple(c.rect for c in self._closures.values() if c.shape is not None)
+        """Closed roads, then failed bodies' footprints (obstacles in every planning map until removed)."""
+        return tuple(c.rect for c in self._closures.values() if c.shape is not None) + \
+            tuple(self._failed_bodies().values())
 
     def closure_ids(self) -> dict[str, Rect]:
-        return {c.id: c.rect for c in self._closures.values() if c.shape is not None}
+        return {**{c.id: c.rect for c in self._closures.values() if c.shape is not None},
+                **{f"body:{rid}": r for rid, r in self._failed_bodies().items()}}
+
+    def _failed_bodies(self) -> dict[str, Rect]:
+        return self._bodies
+
+    def _body_changed(self) -> None:
+        """A failed body appeared or was removed: a new map version for every planner (a MapEvent)."""
+        self.map_version += 1
+        self._map_events.append(MapEvent(self.time, self.map_version, self.closures, tuple(self.closure_ids())))
 
     # --- robots -----------------------------------------------------------------------------------
     def add_robot(self, spec: RobotSpec, pos: tuple[float, float]) -> None:
@@ -188,6 +200,9 @@ class World:
         if r.failed:
             return
         r.failed = True
+        p, rad = r.body.position, r.spec.radius
+        self._bodies[rid] = Rect(p.x - rad, p.y - rad, p.x + rad, p.y + rad)
+        self._body_changed()
         # Remove the joint first (a joint on a static body gives NaN velocities), then change the body
         # type after the step (changing it inside a callback aborts the process).
         if r.joint is not None:
@@ -213,6 +228,8 @@ class World:
         self.space.remove(*items)
         del self.robots[rid]
         self._by_shape.pop(r.shape, None)
+        if self._failed_bodies().pop(rid, None) is not None:
+            self._body_changed()  # the body is gone: its footprint leaves the planning maps
 
     def _robot(self, rid: str) -> _Robot:
         r = self.robots.get(rid)

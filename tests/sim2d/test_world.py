@@ -159,3 +159,19 @@ def test_pose_recorder_writes_one_line_per_sample(warehouse):
     assert [round(ln["t"], 2) for ln in lines] == [round(0.1 * i, 2) for i in range(21)]
     assert set(lines[-1]["poses"]) == {"a"} and len(lines[-1]["poses"]["a"]) == 4
     assert lines[-1]["poses"]["a"][0] > 2.5 and lines[-1]["failed"] == [] and lines[-1]["v"] == 0
+
+
+def test_a_failed_body_is_in_the_planning_map_until_it_is_removed(warehouse):
+    w = World(warehouse)
+    w.add_robot(RobotSpec("a", 0.3), (2.0, 2.0))
+    v0 = w.map_version
+    w.drain_map_events()
+    w.fail_robot("a")
+    ev = w.drain_map_events()
+    assert w.map_version == v0 + 1 and ev and ev[-1].version == w.map_version and "body:a" in ev[-1].ids
+    (rect,) = [r for cid, r in w.closure_ids().items() if cid == "body:a"]
+    assert rect.x0 == pytest.approx(1.7) and rect.x1 == pytest.approx(2.3)
+    assert rect in w.map.closures
+    w.remove_robot("a")
+    ev = w.drain_map_events()
+    assert w.map_version == v0 + 2 and ev and "body:a" not in ev[-1].ids and w.closures == ()
