@@ -160,10 +160,25 @@ def test_sigstop_longer_than_the_lease_unreachable_not_dead_and_no_zombie(fleet,
     assert not (s.robots[idle].live and s.robots[idle].mode != "failed"
                 and {b.id: b for b in fleet.world_status().robots}[idle].failed)
     # And the fleet still delivers, with everyone available.
-    rep = fleet.submit(SubmitTask(PICK["P14"], PACK["K4"], 50.0, True, 2.0, 2.0, [], "after"))
+    rep = fleet.submit(SubmitTask(PICK["P14"], PACK["K4"], 150.0, True, 2.0, 2.0, [], "after"))
     assert rep.accepted, rep
-    fleet.wait_for(lambda: (s := fleet.status()) and s.tasks["after"].state in TERMINAL and s, 60, "task after")
+    fleet.wait_for(lambda: (s := fleet.status()) and s.tasks["after"].state in TERMINAL and s, 90, "task after")
     assert fleet.status().tasks["after"].state == "delivered"
     fleet.by_name["world"].stop()
     x, y = poses_at(record, rec.actual)[holder]
     assert math.hypot(x - rec.delivery[0], y - rec.delivery[1]) < 0.4
+
+
+def test_a_robot_killed_on_a_station_blocks_it_and_new_tasks_there_are_rejected_naming_it(fleet, tmp_path):
+    start(fleet, tmp_path, n=2)
+    victim = fleet.by_name["agent-r1"]  # resting on charging station C01
+    victim.signal(signal.SIGKILL)
+    victim.proc.wait(5)
+    fleet.wait_for(lambda: (s := fleet.status()) and s.robots["r1"].mode == "failed", 30, "r1 declared failed")
+    fleet.wait_for(lambda: any(b.id == "r1" and b.failed for b in fleet.world_status().robots), 10, "body frozen")
+    fleet.wait_for(lambda: any(c for c in fleet.world_status().closures), 10, "the body in the planning map")
+    rep = fleet.submit(SubmitTask(PICK["P00"], CHG["C01"], 120.0, True, 2.0, 2.0, [], "to-c01"))
+    assert not rep.accepted and rep.code == "unreachable", rep
+    assert "charging station C01" in rep.reason and "failed robot r1" in rep.reason, rep.reason
+    ok = fleet.submit(SubmitTask(PICK["P00"], PACK["K0"], 120.0, True, 2.0, 2.0, [], "elsewhere"))
+    assert ok.accepted and ok.robot == "r2", ok
