@@ -175,8 +175,14 @@ def open_count(st) -> int:
 
 
 def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, out: list, det: list,
-               echo: bool = False, profile: str = "tuned", run: int = 0) -> None:
+               echo: bool = False, profile: str = "tuned", run: int = 0, attach=None) -> None:
+    """One fleet of `n_agents`, measured at each open-task count. `attach(endpoint, ns)`, if given, is a context
+    manager entered once the agents have registered and left before the fleet stops (tests/bench/bench_dashboard.py
+    runs a dashboard with a live page in it, so the same measurement runs with and without one)."""
+    import contextlib
+
     env = {"JF_BUS_PROFILE": profile}
+    extra = contextlib.ExitStack()
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     ns = f"bench{n_agents}"
@@ -207,6 +213,8 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                       sum(1 for r in st.robots.values() if r.live) == n_agents, 30)
         if not ok:
             raise RuntimeError("agents did not all register")
+        if attach is not None:
+            extra.enter_context(attach(ep, ns))
         t0 = time.time()
         seq = 0
         horizon = t0 + 120.0
@@ -298,11 +306,10 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                   f"at the deadline, {seq_lost} rows lost on the bus, coordinator {out[-1]['cpu_round_ms']:.1f} ms "
                   f"CPU/round, tcp {out[-1]['retrans']}", file=sys.stderr, flush=True)
             if worst is not None:
-                print("    slowest: sample %d, total %.0f ms = request %.0f + rows %.0f + ... + publish->held %.0f; "
-                      "missing %s; rounds discarded before it %d; last rows (robot, request->rows ms, its compute ms) %s"
-                      % (worst[5], worst[0], worst[1], worst[2], worst[3], worst[4], worst[6], worst[7]),
-                      file=sys.stderr,
-                      flush=True)
+                print(f"    slowest: sample {worst[5]}, total {worst[0]:.0f} ms = request {worst[1]:.0f} + rows "
+                      f"{worst[2]:.0f} + ... + publish->held {worst[3]:.0f}; missing {worst[4]}; rounds discarded "
+                      f"before it {worst[6]}; last rows (robot, request->rows ms, its compute ms) {worst[7]}",
+                      file=sys.stderr, flush=True)
         # failure detection: kill -9 one agent, SIGSTOP another
         victim = agents[0]
         t_kill = time.monotonic()
@@ -316,6 +323,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
         det.append(("SIGSTOP", n_agents, profile, (got - t_stop) * 1e3 if got else float("nan")))
         os.kill(frozen.pid, signal.SIGCONT)
     finally:
+        extra.close()
         if bus is not None:
             bus.close()
         for p in reversed(procs):
