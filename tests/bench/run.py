@@ -15,13 +15,37 @@ import sys
 import time
 from pathlib import Path
 
-BENCHES = ["tests.bench.bench_solver", "tests.bench.bench_world", "tests.bench.bench_fleet"]
+BENCHES = ["tests.bench.bench_solver", "tests.bench.bench_world", "tests.bench.bench_fleet",
+           "tests.bench.bench_dashboard"]
+
+
+def splice(readme: str, name: str, section: str) -> str:
+    """`readme` with the section of benchmark `name` replaced by `section` (or appended): a section ends with
+    its "(NAME took ...)" line and starts after the previous section's end (or the header)."""
+    marker = f"({name} took "
+    ends = [i for i in range(len(readme)) if readme.startswith("\n(tests.bench.", i)]
+    bounds = []  # (start, end) of each section, end just past its closing line
+    start = readme.find("\n## ")
+    start = 0 if start < 0 else start + 1
+    for i in ends:
+        j = readme.find("\n", i + 1)
+        end = len(readme) if j < 0 else j + 1
+        bounds.append((start, end, readme[i + 1:end]))
+        start = end
+        while readme.startswith("\n", start):  # the blank lines between sections stay
+            start += 1
+    for a, b, line in bounds:
+        if line.startswith(marker):
+            return readme[:a] + section + readme[b:]
+    return readme.rstrip("\n") + "\n\n" + section
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    only = [a for a in argv if not a.startswith("-")]
-    sections, failed = [], []
+    # `run [NAME...] [OPTIONS...]`: the names pick benchmarks, the options (from the first "-") go to each one
+    cut = next((i for i, a in enumerate(argv) if a.startswith("-")), len(argv))
+    only, extra = list(argv[:cut]), list(argv[cut:])
+    sections, failed, ran = [], [], []
     for name in BENCHES:
         if only and not any(o in name for o in only):
             continue
@@ -31,13 +55,14 @@ def main(argv=None) -> int:
         try:
             mod = importlib.import_module(name)
             with contextlib.redirect_stdout(buf):
-                rc = mod.main([])
+                rc = mod.main(extra)
         except ModuleNotFoundError as e:
             print(f"   skipped: {e}", file=sys.stderr)
             continue
         out = buf.getvalue()
         print(out)
         sections.append(out.rstrip() + f"\n\n({name} took {time.perf_counter() - t0:.0f} s; exit {rc})\n")
+        ran.append((name, sections[-1]))
         if rc:
             failed.append(name)
     header = [
@@ -50,8 +75,14 @@ def main(argv=None) -> int:
         "it checks, and says which.",
         "",
     ]
+    readme = Path(__file__).with_name("README.md")
     if not only:
-        Path(__file__).with_name("README.md").write_text("\n".join(header) + "\n".join(sections))
+        readme.write_text("\n".join(header) + "\n".join(sections))
+    elif readme.exists():  # `run NAME`: replace only the sections of the benchmarks that ran
+        text = readme.read_text()
+        for name, section in ran:
+            text = splice(text, name, section)
+        readme.write_text(text)
     return 1 if failed else 0
 
 
