@@ -8,6 +8,7 @@ const S = { map: null, img: null, snap: null, events: [], sort: {}, mode: null, 
 const $ = (q) => document.querySelector(q);
 window.drawn = { robots: [], closures: [], failed: [] };  // what the last frame showed (tests read it)
 window.seen = {};                                            // event key -> Date.now() when it was shown
+window.seenLog = [];  // [kind, task, robot, t, server's receipt wall ms, Date.now() shown] per event (the bench reads it)
 
 function token() { return localStorage.getItem("jitfleet-token") || ""; }
 function withToken(url) { const t = token(); return t ? url + (url.includes("?") ? "&" : "?") + "token=" + encodeURIComponent(t) : url; }
@@ -208,6 +209,8 @@ function addEvent(ev) {
   S.events.push(ev); if (S.events.length > 200) S.events.shift();
   window.seen[`${ev.kind}:${ev.task || ""}:${ev.robot || ""}`] = Date.now();
   window.seen["seq:" + ev.seq] = Date.now();
+  window.seenLog.push([ev.kind, ev.task || "", ev.robot || "", ev.t, (ev.wall || 0) * 1000, Date.now()]);
+  if (window.seenLog.length > 20000) window.seenLog.splice(0, 10000);
   const li = document.createElement("li");
   li.dataset.kind = ev.kind;
   li.textContent = `${ev.t.toFixed(1)} ${ev.kind}${ev.robot ? " " + ev.robot : ""}${ev.task ? " " + ev.task : ""} ${ev.detail || ""}`;
