@@ -218,7 +218,8 @@ def test_jitfleet_up_runs_the_scripted_fleet_and_writes_the_final_status(tmp_pat
     path = _config(tmp_path, src)
     out = tmp_path / "status.json"
     up = Child("up", [sys.executable, "-m", "deploy.cli", "up", path, "--duration", "300", "--until-done",
-                      "--json-status", str(out), "--view-every", "1"])
+                      "--json-status", str(out), "--view-every", "1", "--no-dashboard"])  # not on the
+    # fixed default port 8765 (another run may hold it); tests/integration/test_controls_cli.py tests the dashboard
     try:
         for name in ("router", "world", "coordinator", "agent-r1", "agent-c2"):
             line = up.wait_for(lambda ln, n=name: ln.startswith(f"started {n} "), 60)
