@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from deploy.errors import ConfigError
-from deploy.launcher import add_dashboard_arguments
+from deploy.launcher import add_dashboard_arguments, add_security_arguments
 from deploy.ruf import run_study
 from deploy.scenario import run_scenario
 from shared.bus.node import StopFlag
@@ -41,6 +41,7 @@ def parse_args(argv):
     ap.add_argument("--only", choices=[Path(d).stem for d in DEMO], default=None, help="run one scenario only")
     ap.add_argument("--no-ruf", action="store_true", help="skip the offline RUF study")
     add_dashboard_arguments(ap)
+    add_security_arguments(ap)
     return ap.parse_args(argv)
 
 
@@ -59,8 +60,10 @@ def main(argv=None) -> int:
             break
         print(f"\n=== jitfleet demo: scenario {SCENARIOS / name} ===", flush=True)
         try:
+            sec = a if a.secrets is None else argparse.Namespace(insecure=a.insecure, tls=a.tls,
+                                                                 secrets=a.secrets / Path(name).stem)
             code, run_dir = run_scenario(SCENARIOS / name, out / Path(name).stem, a.speed, stop=stop,
-                                         dashboard=None if a.no_dashboard else a.dashboard_listen)
+                                         dashboard=None if a.no_dashboard else a.dashboard_listen, security=sec)
         except ConfigError as e:
             print(f"jitfleet demo: {name}: " + "; ".join(e.errors), file=sys.stderr)
             return 2

@@ -309,7 +309,8 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                 print(f"    slowest: sample {worst[5]}, total {worst[0]:.0f} ms = request {worst[1]:.0f} + rows "
                       f"{worst[2]:.0f} + ... + publish->held {worst[3]:.0f}; missing {worst[4]}; rounds discarded "
                       f"before it {worst[6]}; last rows (robot, request->rows ms, its compute ms) {worst[7]}",
-                      file=sys.stderr, flush=True)
+                      file=sys.stderr,
+                      flush=True)
         # failure detection: kill -9 one agent, SIGSTOP another
         victim = agents[0]
         t_kill = time.monotonic()
