@@ -1,9 +1,11 @@
 """Drive one robot from A to B through a running world over Zenoh, with the path follower.
 
-    python -m sim2d.drive_demo --connect tcp/127.0.0.1:7447 --ns demo --id r1 --start 10,7 --goal 30,7
+    python -m deploy.drive_demo --connect tcp/127.0.0.1:7447 --ns demo --id r1 --start 10,7 --goal 30,7 \
+        [--auth DIR/r1.json5]
 
-Spawns the robot through the world's control queryable, then for every poses message computes a
-command from its own pose and its neighbours' (Follower: pure pursuit + ORCA) and publishes it on
+Spawns the robot through its own body queryable (Keys.world_body(id): on a secured fleet the robot's
+credentials allow exactly that, its own commands, and reading poses and the map), then for every poses
+message computes a command from its own pose and its neighbours' (Follower: pure pursuit + ORCA) and publishes it on
 Keys.world_cmd(id). Replans when the world announces a map change. Prints `READY drive id=...` once
 spawned and `ARRIVED id=... t=...` when the follower is done, then exits 0 (1 on timeout, 2 on refusal).
 A minimal agent for tests and demos; the real robot agent lives in robot_agent/.
@@ -16,14 +18,14 @@ import queue
 import sys
 import time
 
-import zenoh
-
 from robot_agent.avoidance import Neighbour, WallField
 from robot_agent.follower import Follower
+from shared.bus.errors import BusError
 from shared.bus.node import StopFlag, ready
-from shared.bus.session import client_config
+from shared.bus.options import add_bus_arguments
+from shared.bus.session import BusConfig, open_session
 from shared.errors import WireError
-from shared.keys import DEFAULT_NS, Keys
+from shared.keys import Keys
 from shared.maps import OccupancyMap, Rect, default_map_path
 from shared.msgs_world import ControlReply, MapChange, RemoveRobot, SpawnRobot, VelocityCmd, WorldPoses
 from shared.paths import GridPaths
@@ -39,9 +41,8 @@ def _xy(text: str) -> tuple[float, float]:
 
 
 def parse_args(argv):
-    ap = argparse.ArgumentParser(prog="sim2d.drive_demo", description="Drive one robot A -> B in a sim2d world.")
-    ap.add_argument("--connect", default="tcp/127.0.0.1:7447")
-    ap.add_argument("--ns", default=DEFAULT_NS)
+    ap = argparse.ArgumentParser(prog="deploy.drive_demo", description="Drive one robot A -> B in a sim2d world.")
+    add_bus_arguments(ap)  # --connect, --ns, --auth (a secured fleet: the robot's own DIR/<id>.json5)
     ap.add_argument("--map", dest="map_path", default=str(default_map_path()))
     ap.add_argument("--id", required=True)
     ap.add_argument("--start", type=_xy, required=True)
@@ -74,18 +75,23 @@ def run(cfg) -> int:
         except WireError:
             pass
 
-    session = zenoh.open(client_config(cfg.connect))
+    try:
+        session = open_session(BusConfig(cfg.connect, cfg.ns, auth=cfg.auth))
+    except BusError as e:
+        print(f"drive {cfg.id}: {e}", file=sys.stderr, flush=True)
+        return 2
     try:
         _subs = [session.declare_subscriber(keys.world_poses, on_poses),  # held until the session closes
                  session.declare_subscriber(keys.world_map, on_map)]
         pub = session.declare_publisher(keys.world_cmd(cfg.id))
         spawn = SpawnRobot(cfg.id, cfg.start[0], cfg.start[1], cfg.radius, cfg.max_speed, cfg.max_accel)
         reply = None
-        for r in session.get(keys.world_control, payload=encode(spawn), timeout=5.0):
+        for r in session.get(keys.world_body(cfg.id), payload=encode(spawn), timeout=5.0):
             if r.ok:
                 reply = decode(r.ok.payload.to_bytes(), ControlReply)
         if reply is None or not reply.ok:
-            print(f"drive {cfg.id}: spawn refused: {reply.reason if reply else 'no world answered'}",
+            why = reply.reason if reply else "no world answered (none running, or the credentials are not this robot's)"
+            print(f"drive {cfg.id}: spawn refused: {why}",
                   file=sys.stderr, flush=True)
             return 2
         ready("drive", id=cfg.id)
@@ -138,7 +144,7 @@ def run(cfg) -> int:
     finally:
         try:
             if cfg.remove:
-                list(session.get(keys.world_control, payload=encode(RemoveRobot(cfg.id)), timeout=2.0))
+                list(session.get(keys.world_body(cfg.id), payload=encode(RemoveRobot(cfg.id)), timeout=2.0))
         finally:
             session.close()
 

@@ -130,6 +130,8 @@ class WorldStatus:
     held_by: list[str] = field(default_factory=list)  # holders of a WorldHold in force
     lockstep_wait_s: float = 0.0  # wall seconds spent waiting past the timeout for robots that did not answer
     closure_ids: list[str] = field(default_factory=list)  # the road id of each of `closures`
+    # robot (the key's) -> velocity commands refused because the message named another robot
+    refused_cmds: dict[str, int] = field(default_factory=dict)
 
 
 @message("world.hold")

@@ -168,12 +168,14 @@ class Service:
         self.holds = Holds()
         self.seq = 0
         self.held: list[str] = []
+        self.refused_cmds: dict[str, int] = {}  # key's robot -> commands naming another robot
 
     def status(self) -> WorldStatus:
         w, b = self.world, self.barrier
         st = WorldStatus(w.time, self.speed, robot_states(w), w.counts["robot-robot"], w.counts["robot-wall"],
                          w.counts["robot-failed"], w.map_version, [r.to_list() for r in w.closures],
-                         self.measured, lockstep=b is not None, seq=self.seq, closure_ids=list(w.closure_ids()))
+                         self.measured, lockstep=b is not None, seq=self.seq, closure_ids=list(w.closure_ids()),
+                         refused_cmds=dict(self.refused_cmds))
         if b is not None:
             st.waited, st.stale, st.missed, st.dropped = b.waited(), b.stale(), dict(b.missed), dict(b.dropped)
             st.held_by, st.lockstep_wait_s = list(self.held), round(b.timed_out_s, 3)
@@ -208,6 +210,15 @@ class Service:
         return ControlReply(True, "", w.time, map_version=w.map_version)
 
     def command(self, rid: str, msg: VelocityCmd) -> None:
+        """`msg` arrived on robot `rid`'s command key. A command naming another robot is refused (counted,
+        logged at the first and every 100th): the router's access control lets only `rid` publish on its key,
+        so a mismatch is a bug or a forgery by `rid` itself, never a reason to drive anyone."""
+        if msg.robot != rid:
+            n = self.refused_cmds[rid] = self.refused_cmds.get(rid, 0) + 1
+            if n % 100 == 1:
+                log.warning("refused a velocity command on %s's key naming robot %r (%d refused so far)",
+                            rid, msg.robot, n)
+            return
         r = self.world.robots.get(rid)
         if r is not None:
             if not r.failed:
