@@ -193,6 +193,9 @@ class Service:
         self.reconciled = False
         self._hello_wall = 0.0
         self._overdue_wall = 0.0
+        # this coordinator's id in its Hello, plan requests and assignments (agents follow the one that said
+        # Hello last and ignore the others: README, "Run across hosts (secured)"); the session id makes it unique
+        self.coord_id = f"coordinator-{os.getpid()}" + (f"-{session.zid()}" if session is not None else "")
         self._decl: list[Any] = []
         self.row_seq = SeqGaps()  # rows lost on the bus, per agent (CostRows.seq)
         self._warm_q: queue.SimpleQueue[tuple[OccupancyMap, float] | None] = queue.SimpleQueue()
@@ -277,7 +280,7 @@ class Service:
 
     def hello(self) -> None:
         self._hello_wall = time.monotonic()
-        self.pub_request.put(encode(Hello(f"coordinator-{os.getpid()}", self.now())))
+        self.pub_request.put(encode(Hello(self.coord_id, self.now())))
 
     def loop(self, stop: StopFlag) -> None:
         while not stop.is_set():
@@ -529,6 +532,7 @@ class Service:
             rnd = st.begin_round(self.now(), wall, self.clock.speed)
             if rnd is not None:
                 self.hold_world(True)
+                rnd.request.coordinator = self.coord_id
                 self.pub_request.put(encode(rnd.request))
                 log.info("plan %d requested: %d open task(s), %d candidate robot(s), t_ref %.2f (now %.2f)",
                          rnd.plan_id, len(rnd.tasks), len(rnd.robots), rnd.request.t_ref, self.now())
@@ -536,6 +540,7 @@ class Service:
 
     def publish(self, res: RoundResult, t0: float) -> None:
         if res.assignment is not None:
+            res.assignment.coordinator = self.coord_id
             self.pub_assign.put(encode(res.assignment))
             self.ledger.set_meta("last_plan_id", res.plan_id)
             a = res.assignment

@@ -8,6 +8,9 @@
 - Each `PlanRequest`: its own first-task row on its own inflated map (with the availability the request
   gives it) plus its shard of its class's subsequent rows -> `CostRows` on keys.plan_rows(id).
 - Each `Assignment`: its chain from the links (paper Algorithm 2), handed to the executor.
+- It follows one coordinator: the one whose `Hello` it heard last (before any Hello, the first that sends it a
+  plan request or an assignment); plan requests and assignments carrying another coordinator's id are
+  ignored and counted (AgentStatus.ignored). Not an authentication: README, "Run across hosts (secured)".
 - Drives the body with the path follower every control period (world time), from the world's poses
   (its neighbours' too, for local avoidance) and the world clock; reports on keys.agent_report(id);
   answers status queries on keys.agent_status(id).
@@ -300,6 +303,8 @@ class Agent:
         self.plan_q: queue.Queue = queue.Queue()  # PlanRequests for the costing thread
         self._costing: threading.Thread | None = None
         self.decl = []  # every declared entity, kept alive for the process's life
+        self.coordinator: str | None = None  # the coordinator followed (module docstring)
+        self.ignored = 0  # plan requests and assignments from another coordinator
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -481,9 +486,29 @@ class Agent:
             self.report(ev.kind, ev.task, detail, t=ev.t)
 
     # --- handlers ------------------------------------------------------------------------------
+    def from_coordinator(self, msg, what: str) -> bool:
+        """True for a plan request or assignment of the coordinator this agent follows (before any, the first
+        one heard is adopted); another coordinator's is counted and logged (the first and every 100th)."""
+        sender = getattr(msg, "coordinator", "")
+        if self.coordinator is None:
+            self.coordinator = sender
+            log.info("following coordinator %r (its %s)", sender, what)
+        if sender == self.coordinator:
+            return True
+        self.ignored += 1
+        if self.ignored % 100 == 1:
+            log.warning("ignored a %s from coordinator %r: this agent follows %r (%d ignored so far)", what,
+                        sender, self.coordinator, self.ignored)
+        return False
+
     def on_plan(self, msg) -> None:
         if isinstance(msg, Hello):
+            if msg.coordinator != self.coordinator:
+                log.info("following coordinator %r (its Hello; was %r)", msg.coordinator, self.coordinator)
+                self.coordinator = msg.coordinator
             self.register()
+            return
+        if not self.from_coordinator(msg, "plan request"):
             return
         self.plans_seen += 1
         oracle = self.oracle  # one reference for the whole request: a map change replaces it, not this one
@@ -495,6 +520,8 @@ class Agent:
             self.pub_rows.put(encode(rows))
 
     def on_assignment(self, asg) -> None:
+        if not self.from_coordinator(asg, "assignment"):
+            return
         chain, elsewhere = chain_for(self.spec.id, asg)
         if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.spec.id in asg.rest,
                                committed=asg.committed, release=asg.release):
@@ -522,7 +549,7 @@ class Agent:
         st = AgentStatus(self.spec.id, self.mode(), ex.phase.value, self.clock.now(), tuple(self.pose),
                          ex.committed.id if ex.committed else None, ex.loaded, ex.chain_ids(), ex.plan_id,
                          self.map.version, self.cfg.world, os.getpid(), len(ex.delivered), self.plans_seen,
-                         self.rows_sent)
+                         self.rows_sent, self.coordinator or "", self.ignored)
         try:
             q.reply(self.keys.agent_status(self.spec.id), encode(st))
         finally:

@@ -253,6 +253,7 @@ class PlanRequest:
     tasks: TaskTable  # the open (uncommitted) tasks, column order of every row (a list of TaskMsg is packed)
     robots: dict[str, Availability]  # candidate robots (active and rest)
     shards: dict[str, list[int]]  # robot -> indices k of its class's subsequent rows it computes
+    coordinator: str = ""  # the sending coordinator's id (its Hello's): agents answer only their coordinator
 
     def __post_init__(self) -> None:
         self.tasks = _table(self.tasks)
@@ -325,6 +326,7 @@ class Assignment:
     committed: dict[str, str] = field(default_factory=dict)
     # robot -> a task it has started but must give up before loading (cancelled, or its robot decommissioned)
     release: dict[str, str] = field(default_factory=dict)
+    coordinator: str = ""  # the publishing coordinator's id (its Hello's): agents obey only their coordinator
 
     def __post_init__(self) -> None:
         self.tasks = _table(self.tasks)
@@ -548,6 +550,8 @@ class AgentStatus:
     delivered: int = 0
     plans_seen: int = 0
     rows_sent: int = 0
+    coordinator: str = ""  # the coordinator it follows (the id of the last Hello; "" before any)
+    ignored: int = 0  # plan requests and assignments it ignored because another coordinator sent them
 
     def __post_init__(self) -> None:
         self.mode = _enum(Mode, self.mode, "mode")
