@@ -43,14 +43,14 @@ def pct(xs, p):
 class Bus:
     """The benchmark's own client: records when plan requests, assignments, reports and events arrive."""
 
-    def __init__(self, endpoint: str, ns: str) -> None:
+    def __init__(self, endpoint: str, ns: str, auth: str | None = None) -> None:
         from shared.bus.session import open_client
         from shared.keys import Keys
         from shared.msgs_fleet import AgentReport, Assignment, CostRows, FleetEvent, PlanRequest
         from shared.wire import WireError, decode
 
         self.keys = Keys(ns)
-        self.s = open_client(endpoint)
+        self.s = open_client(endpoint, auth=auth)
         self.lock = threading.Lock()
         self.cv = threading.Condition(self.lock)
         self.requests: dict[int, float] = {}
@@ -175,18 +175,30 @@ def open_count(st) -> int:
 
 
 def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, out: list, det: list,
-               echo: bool = False, profile: str = "tuned", run: int = 0) -> None:
+               echo: bool = False, profile: str = "tuned", run: int = 0, secure=None) -> None:
+    """One fleet of `n_agents`: replan samples per open-task count into `out`, failure detection into `det`.
+
+    `secure`: None for an open bus, else a callable (endpoint, ns, robot ids) -> (endpoint, router argv
+    extra, user -> client argv extra, the bench client's auth file) that writes the fleet's secrets
+    (tests/bench/bench_security.py)."""
     env = {"JF_BUS_PROFILE": profile}
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     ns = f"bench{n_agents}"
+    router_args: list[str] = []
+    auth = (lambda user: [])
+    bus_auth = None
+    if secure is not None:
+        ep, router_args, auth, bus_auth = secure(ep, ns, [f"a{i}" for i in range(n_agents)])
     procs: list[Child] = []
     bus = None
     try:
-        procs.append(Child("router", python_module("deploy.router", "--listen", ep), env=env, echo=echo))
+        procs.append(Child("router", python_module("deploy.router", "--listen", ep, *router_args), env=env,
+                           echo=echo))
         procs[-1].wait_ready(20)
-        bus = Bus(ep, ns)
+        bus = Bus(ep, ns, bus_auth)
         procs.append(Child("coordinator", python_module("coordinator.service", "--connect", ep, "--ns", ns,
+                                                        *auth("coordinator"),
                                                         "--no-world", "--ledger", ":memory:",
                                                         "--log-level", "WARNING", "--submit-timeout", "20"),
                            env=env, echo=echo))
@@ -197,6 +209,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
         for i in range(n_agents):
             c = chargers[i % len(chargers)]
             a = Child(f"agent-a{i}", python_module("robot_agent.agent", "--id", f"a{i}", "--connect", ep, "--ns", ns,
+                                                 *auth(f"a{i}"),
                                                  "--no-world", "--pose", f"{c[0]},{c[1]}",
                                                  "--charger", f"{c[0]},{c[1]}"), env=env, echo=echo)
             agents.append(a)

@@ -11,17 +11,38 @@ import importlib
 import io
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
 
-BENCHES = ["tests.bench.bench_solver", "tests.bench.bench_world", "tests.bench.bench_fleet"]
+BENCHES = ["tests.bench.bench_solver", "tests.bench.bench_world", "tests.bench.bench_fleet",
+           "tests.bench.bench_security"]
+FOOTER = re.compile(r"^\((tests\.bench\.\w+) took [^\n]*\)\n?", re.M)
+
+
+def merge(old: str, new: dict[str, str]) -> str:
+    """README text with the sections of the benchmarks in `new` replaced (or added, in BENCHES order) and
+    every other section kept as it was. A section is the text up to and including its `(NAME took ...)` line."""
+    start = 0
+    head = None
+    kept: dict[str, str] = {}
+    for m in FOOTER.finditer(old):
+        text = old[start:m.end()]
+        if head is None:  # the header ends at the first section's heading
+            i = text.find("\n## ")
+            head, text = (text[:i + 1], text[i + 1:]) if i >= 0 else ("", text)
+        kept[m.group(1)] = text.rstrip("\n") + "\n"
+        start = m.end()
+    kept.update(new)
+    return (head or "") + "\n".join(kept[n] for n in BENCHES if n in kept)
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     only = [a for a in argv if not a.startswith("-")]
     sections, failed = [], []
+    by_name: dict[str, str] = {}
     for name in BENCHES:
         if only and not any(o in name for o in only):
             continue
@@ -38,6 +59,7 @@ def main(argv=None) -> int:
         out = buf.getvalue()
         print(out)
         sections.append(out.rstrip() + f"\n\n({name} took {time.perf_counter() - t0:.0f} s; exit {rc})\n")
+        by_name[name] = sections[-1]
         if rc:
             failed.append(name)
     header = [
@@ -50,8 +72,11 @@ def main(argv=None) -> int:
         "it checks, and says which.",
         "",
     ]
+    readme = Path(__file__).with_name("README.md")
     if not only:
-        Path(__file__).with_name("README.md").write_text("\n".join(header) + "\n".join(sections))
+        readme.write_text("\n".join(header) + "\n".join(sections))
+    elif by_name and readme.exists():  # `run.py bench_security`: only that section is replaced
+        readme.write_text(merge(readme.read_text(), by_name))
     return 1 if failed else 0
 
 
