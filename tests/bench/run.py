@@ -11,33 +11,32 @@ import importlib
 import io
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
 
 BENCHES = ["tests.bench.bench_solver", "tests.bench.bench_world", "tests.bench.bench_fleet",
+           "tests.bench.bench_security",
            "tests.bench.bench_dashboard"]
+FOOTER = re.compile(r"^\((tests\.bench\.\w+) took [^\n]*\)\n?", re.M)
 
 
-def splice(readme: str, name: str, section: str) -> str:
-    """`readme` with the section of benchmark `name` replaced by `section` (or appended): a section ends with
-    its "(NAME took ...)" line and starts after the previous section's end (or the header)."""
-    marker = f"({name} took "
-    ends = [i for i in range(len(readme)) if readme.startswith("\n(tests.bench.", i)]
-    bounds = []  # (start, end) of each section, end just past its closing line
-    start = readme.find("\n## ")
-    start = 0 if start < 0 else start + 1
-    for i in ends:
-        j = readme.find("\n", i + 1)
-        end = len(readme) if j < 0 else j + 1
-        bounds.append((start, end, readme[i + 1:end]))
-        start = end
-        while readme.startswith("\n", start):  # the blank lines between sections stay
-            start += 1
-    for a, b, line in bounds:
-        if line.startswith(marker):
-            return readme[:a] + section + readme[b:]
-    return readme.rstrip("\n") + "\n\n" + section
+def merge(old: str, new: dict[str, str]) -> str:
+    """README text with the sections of the benchmarks in `new` replaced (or added, in BENCHES order) and
+    every other section kept as it was. A section is the text up to and including its `(NAME took ...)` line."""
+    start = 0
+    head = None
+    kept: dict[str, str] = {}
+    for m in FOOTER.finditer(old):
+        text = old[start:m.end()]
+        if head is None:  # the header ends at the first section's heading
+            i = text.find("\n## ")
+            head, text = (text[:i + 1], text[i + 1:]) if i >= 0 else ("", text)
+        kept[m.group(1)] = text.rstrip("\n") + "\n"
+        start = m.end()
+    kept.update(new)
+    return (head or "") + "\n".join(kept[n] for n in BENCHES if n in kept)
 
 
 def main(argv=None) -> int:
@@ -45,7 +44,8 @@ def main(argv=None) -> int:
     # `run [NAME...] [OPTIONS...]`: the names pick benchmarks, the options (from the first "-") go to each one
     cut = next((i for i, a in enumerate(argv) if a.startswith("-")), len(argv))
     only, extra = list(argv[:cut]), list(argv[cut:])
-    sections, failed, ran = [], [], []
+    sections, failed = [], []
+    by_name: dict[str, str] = {}
     for name in BENCHES:
         if only and not any(o in name for o in only):
             continue
@@ -62,7 +62,7 @@ def main(argv=None) -> int:
         out = buf.getvalue()
         print(out)
         sections.append(out.rstrip() + f"\n\n({name} took {time.perf_counter() - t0:.0f} s; exit {rc})\n")
-        ran.append((name, sections[-1]))
+        by_name[name] = sections[-1]
         if rc:
             failed.append(name)
     header = [
@@ -78,11 +78,8 @@ def main(argv=None) -> int:
     readme = Path(__file__).with_name("README.md")
     if not only:
         readme.write_text("\n".join(header) + "\n".join(sections))
-    elif readme.exists():  # `run NAME`: replace only the sections of the benchmarks that ran
-        text = readme.read_text()
-        for name, section in ran:
-            text = splice(text, name, section)
-        readme.write_text(text)
+    elif by_name and readme.exists():  # `run.py bench_security`: only that section is replaced
+        readme.write_text(merge(readme.read_text(), by_name))
     return 1 if failed else 0
 
 

@@ -1,22 +1,31 @@
-"""tests/bench/run.py's README splice: `run NAME` replaces only that benchmark's section, or appends it."""
+"""tests/bench/run.py: `run NAME [OPTIONS]` replaces only that benchmark's README section (or adds it) and
+passes the options on."""
 
 from __future__ import annotations
 
-from tests.bench.run import splice
+from tests.bench import run
 
-README = ("# Benchmarks\n\nheader\n## A\n\nfigures a\n\n(tests.bench.bench_a took 3 s; exit 0)\n\n"
-          "### B\n\nfigures b\n\n(tests.bench.bench_b took 4 s; exit 0. a note)\n")
-
-
-def test_splice_replaces_only_the_named_section():
-    new = "## A again\n\nnew a\n\n(tests.bench.bench_a took 5 s; exit 0)\n"
-    out = splice(README, "tests.bench.bench_a", new)
-    assert out == "# Benchmarks\n\nheader\n" + new + README[README.index("\n### B") :]
-    out = splice(README, "tests.bench.bench_b", "B2\n\n(tests.bench.bench_b took 1 s; exit 1)\n")
-    assert out == README[: README.index("### B")] + "B2\n\n(tests.bench.bench_b took 1 s; exit 1)\n"
-    assert "figures b" not in out and "figures a" in out
+README = ("# Benchmarks\n\nheader\n## A\n\nfigures a\n\n(tests.bench.bench_solver took 3 s; exit 0)\n\n"
+          "### B\n\nfigures b\n\n(tests.bench.bench_fleet took 4 s; exit 0. a note)\n")
 
 
-def test_splice_appends_a_new_section():
-    out = splice(README, "tests.bench.bench_c", "## C\n\n(tests.bench.bench_c took 2 s; exit 0)\n")
-    assert out == README + "\n## C\n\n(tests.bench.bench_c took 2 s; exit 0)\n"
+def test_merge_replaces_only_the_named_section_and_adds_a_new_one():
+    new = "## A again\n\nnew a\n\n(tests.bench.bench_solver took 5 s; exit 0)\n"
+    out = run.merge(README, {"tests.bench.bench_solver": new})
+    assert "figures a" not in out and "new a" in out and "figures b" in out and "a note" in out
+    d = "## D\n\n(tests.bench.bench_dashboard took 2 s; exit 0)\n"
+    out = run.merge(README, {"tests.bench.bench_dashboard": d})
+    assert out.startswith(README.rstrip("\n")) and out.endswith(d)
+
+
+def test_options_after_the_names_go_to_the_benchmark(monkeypatch, tmp_path):
+    import types
+
+    got = []
+    fake = types.SimpleNamespace(main=lambda argv: got.append(argv) or print("## D") or 0)
+    monkeypatch.setattr(run.importlib, "import_module", lambda name: fake)
+    monkeypatch.setattr(run, "__file__", str(tmp_path / "run.py"))
+    (tmp_path / "README.md").write_text(README)
+    assert run.main(["dashboard", "--runs", "1", "--agents", "5"]) == 0
+    assert got == [["--runs", "1", "--agents", "5"]]
+    assert "## D" in (tmp_path / "README.md").read_text() and "figures b" in (tmp_path / "README.md").read_text()
