@@ -33,7 +33,7 @@ def merge(old: str, new: dict[str, str]) -> str:
         if head is None:  # the header ends at the first section's heading
             i = text.find("\n## ")
             head, text = (text[:i + 1], text[i + 1:]) if i >= 0 else ("", text)
-        kept[m.group(1)] = text.rstrip("\n") + "\n"
+        kept[m.group(1)] = text.strip("\n") + "\n"  # the blank line between sections is the join's
         start = m.end()
     kept.update(new)
     return (head or "") + "\n".join(kept[n] for n in BENCHES if n in kept)
