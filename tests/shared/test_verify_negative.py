@@ -64,6 +64,20 @@ def test_the_hand_made_plan_is_valid_and_its_times_are_walked():
     assert v.times["t1"].arrive_pickup == pytest.approx(1.0) and v.times["t2"].distance == pytest.approx(3.0)
 
 
+def test_times_are_walked_at_the_robots_own_speed_with_loading():
+    robot = Robot("A", (0.0, 0.0), 2.0)
+    t = Task("t", (4.0, 0.0), (10.0, 0.0), 20.0, load_time=1.5, unload_time=2.0)
+    v = verify(Plan({"A": ["t"]}, [], [], [], 10.0, 0, 0.0, "hand"), build_problem([robot], [t], 1.0))
+    assert v.ok, v.errors
+    tt = v.times["t"]
+    assert (tt.robot, tt.depart, tt.arrive_pickup, tt.leave_pickup, tt.arrive_delivery, tt.deliver, tt.free,
+            tt.distance) == ("A", 1.0, 3.0, 4.5, 7.5, 20.0, 22.0, 10.0)
+    assert tt.to_dict() == {"robot": "A", "depart": 1.0, "arrive_pickup": 3.0, "leave_pickup": 4.5,
+                            "arrive_delivery": 7.5, "deliver": 20.0, "free": 22.0, "distance": 10.0}
+    third = dataclasses.replace(tt, depart=1.0 / 3.0)
+    assert third.to_dict()["depart"] == 0.333 and third.to_dict()["robot"] == "A"
+
+
 # --- coverage ---------------------------------------------------------------------------------------
 
 def test_a_dropped_task_is_neither_planned_nor_rejected():
@@ -104,6 +118,16 @@ def test_a_task_both_planned_and_rejected():
     assert_rejected(p, "task t2 is both planned (B) and rejected")
 
 
+def test_a_task_rejected_twice():
+    p = base_plan()
+    p.chains = {"A": ["t1", "t3"]}
+    p.rest = ["B", "C", "Z"]
+    p.total_distance = 6.0
+    p.rejected = [Rejection("t2", RejectCode.FLEET_BUSY, "busy"), Rejection("t2", RejectCode.TOO_LATE, "late")]
+    assert assert_rejected(p, "task t2 is both planned (rejected) and rejected") == [
+        "task t2 is both planned (rejected) and rejected"]
+
+
 def test_a_rejection_without_a_reason():
     p = base_plan()
     p.chains = {"A": ["t1", "t3"]}
@@ -121,6 +145,15 @@ def test_a_chain_for_an_unknown_robot():
     p = base_plan()
     p.chains["Q"] = p.chains.pop("B")
     assert_rejected(p, "chain for unknown robot 'Q'")
+
+
+def test_an_unknown_robot_does_not_hide_the_errors_of_the_chains_after_it():
+    p = base_plan()
+    p.chains = {"Q": ["t2"], "A": ["t1", "t3"], "C": []}  # C: empty; and A's t3 made late below
+    tasks = [dataclasses.replace(t, delivery_time=22.0) if t.id == "t3" else t for t in TASKS]
+    errs = errors(p, problem_of(tasks=tasks))
+    assert "chain for unknown robot 'Q'" in errs and "empty chain for C" in errs
+    assert "A reaches t3's delivery 1.000 s late" in errs
 
 
 def test_a_chain_for_a_failed_robot():
@@ -208,6 +241,7 @@ ONE = Plan({"A": ["t"]}, [], [], [], 3.0, 0, 0.0, "hand")
 @pytest.mark.parametrize("slack, ok", [
     (0.0, True),  # arrives exactly at the delivery time
     (-0.5 * EPS_T, True),  # late by less than the tolerance
+    (-EPS_T, True),  # late by exactly the tolerance ((3 - 1e-6) + 1e-6 == 3.0 in floats): still accepted
     (-2 * EPS_T, False),  # late by twice the tolerance
     (-1e-3, False),
     (+1e-3, True),
@@ -266,6 +300,15 @@ def test_the_reported_total_distance(reported, ok):
     assert (not errs) is ok, errs
     if not ok:
         assert errs == [f"reported total distance {reported:.3f} differs from the walked 9.000"]
+
+
+def test_a_total_exactly_at_the_tolerance_is_accepted():
+    # 15.625 m walked; 15.640625 differs by exactly 1e-3 x 15.625 = 0.015625 in floats.
+    pr = build_problem([Robot("A", (0.0, 0.0), 1.0)], [Task("t", (15.625, 0.0), (15.625, 0.0), 100.0)], 0.0)
+    edge = Plan({"A": ["t"]}, [], [], [], 15.640625, 0, 0.0, "hand")
+    assert abs(15.625 - edge.total_distance) == EPS_D * 15.625  # the premise
+    assert verify(edge, pr).ok
+    assert not verify(dataclasses.replace(edge, total_distance=15.640626), pr).ok
 
 
 def test_small_totals_use_an_absolute_tolerance():

@@ -1,0 +1,163 @@
+"""`make mutants`: mutation testing (mutmut, pinned in pyproject's `mutants` extra) of the checks the
+project relies on most, each against only its own fast, non-integration tests.
+
+    python -m tests.bench.bench_mutants [TARGET ...]      # prints the markdown section
+    python -m tests.bench.run mutants                       # the same, written into tests/bench/README.md
+
+Each target runs in a scratch copy of the working tree (runs/mutants/<target>/, where mutmut keeps its
+`mutants/` folder and results), so the tree itself is never mutated. A surviving mutant is either killed
+by a test or listed in EQUIVALENT below with why no test can tell it from the original; the section
+lists any other survivor, and the run exits 1 when a target's score is under GOAL.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRATCH = ROOT / "runs" / "mutants"
+GOAL = 0.90
+COPY = ["shared", "coordinator", "robot_agent", "sim2d", "deploy", "tests", "pyproject.toml"]
+SOURCES = ["shared", "coordinator", "robot_agent", "sim2d", "deploy"]
+
+
+@dataclass(frozen=True)
+class Target:
+    name: str
+    files: tuple[str, ...]  # the first that exists is mutated (the layout before and after the restructure)
+    functions: tuple[str, ...]  # fnmatch patterns over mutmut's mangled names after the module ("*": all)
+    tests: tuple[str, ...]  # pytest arguments: the fast tests of this module
+    what: str
+
+    def file(self) -> str:
+        for f in self.files:
+            if (ROOT / f).exists():
+                return f
+        raise FileNotFoundError(f"{self.name}: none of {self.files}")
+
+    def module(self) -> str:
+        return self.file().removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+
+
+TARGETS = [
+    Target("verifier", ("shared/verify.py",), ("*",),
+           ("tests/shared/test_verify_negative.py",), "the independent plan verifier"),
+    Target("masks", ("shared/costs.py",), ("x_first_row__*", "x_subsequent_rows__*", "x_skills_mask__*"),
+           ("tests/coordinator/solver/test_masks.py",), "first-row and subsequent-row feasibility masks"),
+    Target("ledger", ("coordinator/ledger.py",), ("*",),
+           ("tests/coordinator/test_ledger.py", "tests/coordinator/test_ledger_crash.py", "-k", "not sigkill"),
+           "the SQLite ledger (save, load, history, meta)"),
+    Target("explanations", ("coordinator/solver/explanations.py", "coordinator/solver.py"),
+           ("x_explain__*", "x__busy__*"),
+           ("tests/coordinator/solver/test_explanations.py",), "the solver's rejection explanations"),
+    Target("rounds", ("coordinator/rounds.py", "coordinator/state.py"),
+           ("*on_map__*", "*expire_pending__*", "*begin_round__*", "*add_rows__*", "*round_ready__*",
+            "*assemble__*", "*_solve__*", "*_verified__*", "*shards__*"),
+           ("tests/coordinator/test_rounds.py", "tests/coordinator/test_state.py"),
+           "the coordinator's round handling (request, rows, assembly, solve with its local recompute, map "
+           "changes, expiry)"),
+]
+
+# Survivors no test can kill, keyed by (target, the mutated line as mutmut writes it), with why.
+EQUIVALENT: dict[tuple[str, str], str] = {}
+
+
+def _scratch(t: Target) -> Path:
+    d = SCRATCH / t.name
+    if d.exists():
+        shutil.rmtree(d)
+    d.mkdir(parents=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis", ".pytest_cache")
+    for item in COPY:
+        src = ROOT / item
+        (shutil.copytree if src.is_dir() else shutil.copy2)(src, d / item, **({"ignore": ignore} if src.is_dir() else {}))
+    tests = "\n    ".join(t.tests)
+    (d / "setup.cfg").write_text(
+        "[mutmut]\n"
+        f"source_paths =\n    {chr(10).join('    ' + s for s in SOURCES).strip()}\n"
+        f"only_mutate =\n    {t.file()}\n"
+        f"pytest_add_cli_args_test_selection =\n    {tests}\n"
+        "pytest_add_cli_args =\n    -p\n    no:cacheprovider\n    -p\n    no:randomly\n"
+        "use_git_change_detection = False\n"
+    )
+    return d
+
+
+def _mutmut(d: Path, *args: str, timeout: float) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).with_name("mutmut")
+    env = dict(os.environ, PYTHONHASHSEED="0")
+    return subprocess.run([str(exe), *args], cwd=d, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def run_target(t: Target, timeout: float = 3600.0) -> dict:
+    d = _scratch(t)
+    t0 = time.perf_counter()
+    patterns = [f"{t.module()}.{f}" for f in t.functions]
+    run = _mutmut(d, "run", "--max-children", str(max(1, (os.cpu_count() or 2) - 1)), *patterns, timeout=timeout)
+    res = _mutmut(d, "results", "--all", "true", timeout=600)
+    status: dict[str, str] = {}
+    for line in res.stdout.splitlines():
+        m = re.match(r"\s+(\S+): (.+)$", line)
+        if m and any(fnmatch.fnmatchcase(m.group(1), p) for p in patterns):
+            status[m.group(1)] = m.group(2).strip()
+    if not status:
+        raise RuntimeError(f"{t.name}: no mutants found; mutmut said:\n{run.stdout[-3000:]}\n{run.stderr[-3000:]}")
+    survivors = []
+    for name, s in sorted(status.items()):
+        if s in ("killed", "timeout", "caught by type check"):
+            continue
+        diff = _mutmut(d, "show", name, timeout=120).stdout
+        added = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
+        line = added[0] if added else ""
+        survivors.append((name, s, line, EQUIVALENT.get((t.name, line))))
+    killed = sum(1 for s in status.values() if s in ("killed", "timeout", "caught by type check"))
+    equivalent = sum(1 for *_, why in survivors if why)
+    return {"target": t, "total": len(status), "killed": killed, "equivalent": equivalent,
+            "survivors": survivors, "seconds": time.perf_counter() - t0}
+
+
+def section(results: list[dict]) -> str:
+    out = ["## Mutation testing (`make mutants`: `python -m tests.bench.run mutants`)", "",
+           "mutmut 3.8.1 on each module against only its own fast tests (scratch copies under runs/mutants/). "
+           "Score = killed / (mutants - listed equivalent ones); goal >= 90 %.", "",
+           "| target | module (functions) | tests | mutants | killed | equivalent | score | time |",
+           "|---|---|---|---:|---:|---:|---:|---:|"]
+    for r in results:
+        t = r["target"]
+        funcs = "all" if t.functions == ("*",) else ", ".join(f.strip("*").removeprefix("x_").rstrip("_")
+                                                               for f in t.functions)
+        denom = r["total"] - r["equivalent"]
+        score = r["killed"] / denom if denom else 1.0
+        r["score"] = score
+        out.append(f"| {t.name} | `{t.file()}` ({funcs}) | {' '.join(t.tests)} | {r['total']} | {r['killed']} | "
+                   f"{r['equivalent']} | {score:.1%} | {r['seconds']:.0f} s |")
+    for r in results:
+        if not r["survivors"]:
+            continue
+        out += ["", f"Survivors in {r['target'].name}:", ""]
+        for name, s, line, why in r["survivors"]:
+            out.append(f"- `{name}` ({s}): `{line}`: " + (f"equivalent: {why}" if why else "**not killed**"))
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    chosen = [t for t in TARGETS if not argv or t.name in argv]
+    results = []
+    for t in chosen:
+        print(f"   mutants: {t.name} ({t.file()})", file=sys.stderr, flush=True)
+        results.append(run_target(t))
+    print(section(results))
+    return 0 if all(r["score"] >= GOAL for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
