@@ -67,7 +67,35 @@ TARGETS = [
 ]
 
 # Survivors no test can kill, keyed by (target, the mutated line as mutmut writes it), with why.
-EQUIVALENT: dict[tuple[str, str], str] = {}
+EQUIVALENT: dict[tuple[str, str], str] = {
+    ("masks", "legs = task_legs(tasks, oracle) if (legs is None) or True else legs"):
+        "`legs` is only ever task_legs(tasks, oracle) passed in to share it between rows: recomputing gives the same",
+    ("masks", "with np.errstate(invalid=None):"): "errstate only silences a floating-point warning",
+    ("masks", "return np.array([t.skills <= s for t in tasks], dtype=None)"): "an array of bools is bool anyway",
+    ("masks", "return np.array([t.skills <= s for t in tasks], )"): "an array of bools is bool anyway",
+    ("masks", "rows = np.asarray(list(rows), dtype=None)"):
+        "row indices are ints (int64 anyway); an empty list returns before they index anything",
+    ("masks", "rows = np.asarray(list(rows), )"):
+        "row indices are ints (int64 anyway); an empty list returns before they index anything",
+    ("masks", "if M == 0 and rows.size == 0:"):
+        "rows index tasks, so M == 0 means no rows; no rows with M > 0 gives the same empty (0, M) result below",
+    ("masks", 'if hasattr(None, "matrix"):'):
+        "both branches compute the same distances (test_an_oracle_without_a_matrix_gives_the_same_rows)",
+    ("masks", 'if hasattr(oracle, "XXmatrixXX"):'):
+        "both branches compute the same distances (test_an_oracle_without_a_matrix_gives_the_same_rows)",
+    ("masks", 'if hasattr(oracle, "MATRIX"):'):
+        "both branches compute the same distances (test_an_oracle_without_a_matrix_gives_the_same_rows)",
+    ("ledger", 'if self.path != "XX:memory:XX":'): "making the parent of ':memory:' (the current folder) is a no-op",
+    ("ledger", 'if self.path != ":MEMORY:":'): "making the parent of ':memory:' (the current folder) is a no-op",
+}
+
+
+def _equivalent_by_rule(target: str, old: str, new: str) -> str | None:
+    """Whole families of equivalent mutants, recognised from the original and the mutated line."""
+    if new != old and new.lower() == old.lower() and re.search(r"(?i)\b(select|insert|update|begin|commit|rollback|"
+                                                               r"order by|excluded)\b", old):
+        return "SQL keywords and SQLite identifiers are case-insensitive"
+    return None
 
 
 def _scratch(t: Target) -> Path:
@@ -116,8 +144,10 @@ def run_target(t: Target, timeout: float = 3600.0) -> dict:
             continue
         diff = _mutmut(d, "show", name, timeout=120).stdout
         added = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
+        removed = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("-") and not ln.startswith("---")]
         line = added[0] if added else ""
-        survivors.append((name, s, line, EQUIVALENT.get((t.name, line))))
+        why = EQUIVALENT.get((t.name, line)) or _equivalent_by_rule(t.name, removed[0] if removed else "", line)
+        survivors.append((name, s, line, why))
     killed = sum(1 for s in status.values() if s in ("killed", "timeout", "caught by type check"))
     equivalent = sum(1 for *_, why in survivors if why)
     return {"target": t, "total": len(status), "killed": killed, "equivalent": equivalent,

@@ -123,6 +123,35 @@ def test_history_records_a_change_of_robot_and_only_changes():
     assert led.load_tasks()[0].planned == {}
 
 
+def test_every_field_survives_a_reopen_and_the_ledger_works_across_threads(tmp_path):
+    import threading
+
+    path = tmp_path / "a" / "b" / "ledger.sqlite"  # its folders are made
+    led = Ledger(path)
+    r = TaskRec(Task("x", (1.0, 2.0), (3.0, 4.0), 60.0, 1.0, 2.0), TaskState.FAILED, "R", {"deliver": 60.0},
+                61.5, "gone", "robot_lost", 7.25, 3)
+    done = []
+    th = threading.Thread(target=lambda: (led.save([r]), done.append(True)))  # the service saves off its loop
+    th.start()
+    th.join(timeout=30)
+    assert done == [True]
+    led.set_meta("k", 1)
+    led.set_meta("k", 2)
+    led.close()
+    again = Ledger(path)
+    (back,) = again.load_tasks()
+    assert (back.task, back.state, back.robot, back.planned, back.actual, back.reason, back.code, back.accepted_at,
+            back.plan_id) == (r.task, r.state, "R", {"deliver": 60.0}, 61.5, "gone", "robot_lost", 7.25, 3)
+    assert again.history("x") == [("failed", "R", "gone")] and again.get_meta("k") == "2"
+
+
+def test_records_load_in_acceptance_order():
+    led = Ledger(":memory:")
+    led.save([TaskRec(Task(t, (0, 0), (1, 1), 50.0), TaskState.ACCEPTED, accepted_at=a)
+              for t, a in (("b", 2.0), ("c", 1.0), ("a", 2.0))])
+    assert [r.task.id for r in led.load_tasks()] == ["c", "a", "b"]
+
+
 def test_an_unopenable_ledger_is_a_ledger_error(tmp_path):
     from coordinator.ledger import LedgerError
 

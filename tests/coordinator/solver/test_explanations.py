@@ -103,6 +103,14 @@ def test_too_late_counts_when_the_best_placed_robot_is_free_and_says_it_is_busy(
     assert r.robot == "mid2" and r.short_by == pytest.approx(16.0) and "busy" not in r.reason
 
 
+@pytest.mark.parametrize("available_at, busy", [(None, False), (0.0, False), (1e-6, False), (0.5, True)])
+def test_too_late_says_busy_only_when_the_robot_is_busy_after_now(available_at, busy):
+    robot = Robot("R", (-10.0, 0.0), 1.0, available_at=available_at)
+    r = rejections(build_problem([robot, Robot("S", (-50.0, 0.0), 1.0)], [Task("t", (0.0, 0.0), (1.0, 0.0), 5.0)],
+                                 0.0))[1]["t"]
+    assert r.robot == "R" and ("(it is busy until t = 0.5 s)" in r.reason) is busy, r.reason
+
+
 def test_too_late_ignores_robots_that_cannot_reach_it():
     omap = corridor_map()
     heavy = frozenset({"heavy"})
@@ -113,6 +121,24 @@ def test_too_late_ignores_robots_that_cannot_reach_it():
     assert np.isinf(pr.first_distance[0, 0]) and np.isfinite(pr.first_distance[1, 0])
     r = rejections(pr)[1]["t"]
     assert r.code is RejectCode.TOO_LATE and r.robot == "H2" and r.short_by > 0
+
+
+def test_fleet_busy_reason_lists_the_robots_that_could_reach_it():
+    # Six robots, seven tasks all due at 20 s: each robot can do any one, none two; one is left over.
+    robots = [Robot(f"R{i}", (float(i), 0.0), 1.0) for i in range(6)] + [Robot("slow", (0.0, 0.0), 0.01)]
+    tasks = [Task(f"T{k}", (3.0, float(k)), (3.0, float(k) + 0.5), 20.0) for k in range(7)]
+    plan, rej = rejections(build_problem(robots, tasks, 0.0))
+    assert plan.robots_used == 6 and len(rej) == 1
+    (r,) = rej.values()
+    assert r.code is RejectCode.FLEET_BUSY and r.short_by is None
+    assert r.reason == ("only 6 robot(s) could reach it in time (R0, R1, R2, R3 ...) and each is needed for other "
+                        "tasks at that time")
+    assert r.robot in {f"R{i}" for i in range(6)}  # never the robot that cannot make it
+    # Exactly four: listed in full, no ellipsis.
+    plan, rej = rejections(build_problem(robots[2:], tasks[:5], 0.0))
+    (r,) = rej.values()
+    assert r.reason == ("only 4 robot(s) could reach it in time (R2, R3, R4, R5) and each is needed for other "
+                        "tasks at that time")
 
 
 @pytest.mark.xfail(strict=True, reason="bug: _busy names the first able robot in fleet order, not the best placed")

@@ -129,6 +129,32 @@ def test_first_row_lateness_boundary(delivery_time, feasible):
     assert row.cost[0] == (3.0 if feasible else KAPPA)
 
 
+def test_the_masks_tolerances_are_inclusive():
+    # Lateness of exactly 1e-9 s (available at 1e-9, a task at its pose due at 0): still feasible.
+    r = Robot("A", (0.0, 0.0), 1.0, available_at=1e-9)
+    row = first_row(r, [Task("t", (0.0, 0.0), (0.0, 0.0), 0.0)], Euclidean(), 0.0)
+    assert row.late[0] == 1e-9 and row.cost[0] == 0.0
+    # A subsequent leg of exactly slack + 1e-9 s: 1.000000001 m at 1 m/s with 1 s of slack.
+    k = Task("k", (0.0, 0.0), (0.0, 0.0), 10.0)
+    j = Task("j", (1.000000001, 0.0), (1.000000001, 0.0), 11.0)
+    rows = subsequent_rows(Robot("A", (0, 0), 1.0).robot_class, [k, j], [0], Euclidean())
+    assert 1.0 + 1e-9 == 1.000000001 and rows[0, 1] == 1.000000001
+
+
+def test_an_oracle_without_a_matrix_gives_the_same_rows():
+    class Plain:  # distances one source at a time only, as a minimal DistanceOracle
+        def distances(self, source, targets):
+            return Euclidean().distances(source, targets)
+
+        def distance(self, a, b):
+            return Euclidean().distance(a, b)
+
+    tasks = make_tasks([((j, 0), (j + 1, 1), 10.0 * (j + 1), 0.5, 0.5, frozenset()) for j in range(4)])
+    cls = Robot("R", (0.0, 0.0), 1.0).robot_class
+    assert np.array_equal(subsequent_rows(cls, tasks, [2, 0, 1], Plain()),
+                          subsequent_rows(cls, tasks, [2, 0, 1], Euclidean()))
+
+
 def test_first_row_counts_load_time_availability_and_speed_factor():
     t = Task("t", (1.0, 0.0), (3.0, 0.0), 10.0, load_time=2.0)
     r = Robot("A", (0.0, 0.0), 1.0)
@@ -152,7 +178,8 @@ def test_first_row_skills_and_unreachable():
 
     row = first_row(Robot("A", (0.0, 0.0), 1.0, skills=frozenset({"cold"})), [t], Walled(), 0.0)
     assert row.cost[0] == KAPPA and math.isinf(row.distance[0])
-    assert first_row(Robot("A", (0, 0), 1.0), [], Euclidean(), 0.0).cost.shape == (0,)
+    empty = first_row(Robot("A", (0, 0), 1.0), [], Euclidean(), 0.0)
+    assert empty.cost.shape == empty.distance.shape == empty.late.shape == (0,)
 
 
 def pair(t_j, load_j=0.0, unload_k=0.0, skills_j=frozenset(), skills_k=frozenset()):
