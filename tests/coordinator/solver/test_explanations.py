@@ -108,7 +108,9 @@ def test_too_late_says_busy_only_when_the_robot_is_busy_after_now(available_at, 
     robot = Robot("R", (-10.0, 0.0), 1.0, available_at=available_at)
     r = rejections(build_problem([robot, Robot("S", (-50.0, 0.0), 1.0)], [Task("t", (0.0, 0.0), (1.0, 0.0), 5.0)],
                                  0.0))[1]["t"]
-    assert r.robot == "R" and ("(it is busy until t = 0.5 s)" in r.reason) is busy, r.reason
+    assert r.robot == "R" and ("busy" in r.reason) is busy, r.reason
+    if busy:
+        assert "(it is busy until t = 0.5 s)" in r.reason
 
 
 def test_too_late_ignores_robots_that_cannot_reach_it():
@@ -134,7 +136,10 @@ def test_fleet_busy_reason_lists_the_robots_that_could_reach_it():
     assert r.reason == ("only 6 robot(s) could reach it in time (R0, R1, R2, R3 ...) and each is needed for other "
                         "tasks at that time")
     assert r.robot in {f"R{i}" for i in range(6)}  # never the robot that cannot make it
-    # Exactly four: listed in full, no ellipsis.
+    # Five: the first four and an ellipsis; exactly four: listed in full.
+    plan, rej = rejections(build_problem(robots[1:], tasks[:6], 0.0))
+    (r,) = rej.values()
+    assert "(R1, R2, R3, R4 ...)" in r.reason and r.reason.startswith("only 5 robot(s)")
     plan, rej = rejections(build_problem(robots[2:], tasks[:5], 0.0))
     (r,) = rej.values()
     assert r.reason == ("only 4 robot(s) could reach it in time (R2, R3, R4, R5) and each is needed for other "
