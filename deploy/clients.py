@@ -15,9 +15,11 @@ import math
 import queue
 import sys
 import time
+from typing import Any
 
 import zenoh
 
+from deploy.errors import NoAnswer
 from shared.bus.node import StopFlag
 from shared.bus.options import point
 from shared.bus.session import DEFAULT_ENDPOINT, client_config
@@ -26,10 +28,6 @@ from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply, SubmitReply,
 from shared.wire import ErrorReply, WireError, decode, encode
 
 REJECTED = 3
-
-
-class NoAnswer(RuntimeError):
-    pass
 
 
 def _common(ap: argparse.ArgumentParser) -> None:
@@ -160,9 +158,9 @@ def fetch_status(args) -> StatusReply | ErrorReply:
         s.close()
 
 
-def status_dict(rep: StatusReply) -> dict:
-    return {"t": rep.t, "robots": rep.robots, "tasks": rep.tasks, "last_plan": rep.last_plan,
-            "events": rep.events, "utilisation": rep.utilisation}
+def status_dict(rep: StatusReply) -> dict[str, Any]:
+    """The status as plain data (what `--json` prints and the renderer reads)."""
+    return rep.to_dict()
 
 
 def _table(rows: list[list[str]]) -> list[str]:
