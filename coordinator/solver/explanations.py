@@ -46,8 +46,13 @@ def _busy(problem: Problem, j: int, robot_ok: BoolArray) -> Rejection:
     """Task j is feasible alone but lost to the fleet's other work (FLEET_BUSY)."""
     task = problem.tasks[j]
     fv = _valid(problem.first[:, j], problem.kappa) & robot_ok
-    names = [problem.robots[i].id for i in np.nonzero(fv)[0]]
+    able = np.nonzero(fv)[0]
+    names = [problem.robots[i].id for i in able]
     shown = ", ".join(names[:4]) + (" ..." if len(names) > 4 else "")
+    # The robot named is the best placed of them, as for TOO_LATE: the earliest arrival (the cheapest
+    # entry when only cost matrices were given).
+    score = problem.first[able, j] if problem.first_late is None else problem.first_late[able, j]
+    best = problem.robots[int(able[int(np.argmin(score))])].id if len(able) else None
     return Rejection(task.id, RejectCode.FLEET_BUSY,
                      f"only {len(names)} robot(s) could reach it in time ({shown}) and each is needed for "
-                     f"other tasks at that time", robot=names[0] if names else None)
+                     f"other tasks at that time", robot=best)

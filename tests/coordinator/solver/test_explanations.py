@@ -146,7 +146,6 @@ def test_fleet_busy_reason_lists_the_robots_that_could_reach_it():
                         "tasks at that time")
 
 
-@pytest.mark.xfail(strict=True, reason="bug: _busy names the first able robot in fleet order, not the best placed")
 def test_fleet_busy_names_the_best_placed_robot_that_could_do_it():
     # Three tasks all due at 10 s next to B; A (listed first) and B could each do any one alone, not two.
     robots = [Robot("A", (-5.0, 0.0), 1.0), Robot("B", (1.0, 0.0), 1.0)]
@@ -169,3 +168,14 @@ def test_infeasible_when_the_given_matrices_allow_no_robot():
     assert plan.chains == {"R1": ["T2"]}
     assert rej["T1"].code is RejectCode.INFEASIBLE and rej["T1"].robot is None
     assert rej["T1"].reason == "every robot's entry in the given first-task cost matrix is infeasible (kappa)"
+
+
+def test_fleet_busy_with_given_matrices_names_the_cheapest_entry():
+    robots = [Robot("R1", (0, 0), 1.0), Robot("R2", (0, 0), 1.0)]
+    tasks = [Task(f"T{k}", (0, 0), (0, 0), 100.0) for k in range(3)]
+    first = np.array([[5.0, 5.0, 5.0], [1.0, 1.0, 1.0]])
+    sub = [np.full((3, 3), np.inf)]  # no task can follow another
+    plan, rej = rejections(Problem(robots, tasks, first, sub))
+    assert plan.robots_used == 2 and len(rej) == 1
+    (r,) = rej.values()
+    assert r.code is RejectCode.FLEET_BUSY and r.robot == "R2"
