@@ -14,7 +14,7 @@ import random
 import sys
 
 from coordinator.ledger import Ledger
-from coordinator.state import TaskRec, TaskState
+from coordinator.records import TaskRec, TaskState
 from shared.model import Task
 
 # The only order in which a task's record changes here; the test reads an index into it from ACK lines.

@@ -16,7 +16,7 @@ import time
 import pytest
 
 from coordinator.ledger import Ledger
-from coordinator.state import TaskRec, TaskState
+from coordinator.records import TaskRec, TaskState
 from deploy.process import Child
 from shared.model import Task
 from tests.coordinator.ledger_writer import STEPS
@@ -153,7 +153,7 @@ def test_records_load_in_acceptance_order():
 
 
 def test_an_unopenable_ledger_is_a_ledger_error(tmp_path):
-    from coordinator.ledger import LedgerError
+    from coordinator.errors import LedgerError
 
     (tmp_path / "dir.sqlite").mkdir()
     with pytest.raises(LedgerError, match="cannot open the ledger"):

@@ -8,7 +8,8 @@ import logging
 
 import pytest
 
-from coordinator.state import CoordinatorState, TaskState, Trigger
+from coordinator.records import TaskState, Trigger
+from coordinator.state import CoordinatorState
 from shared.costs import build_problem
 from shared.maps import OccupancyMap
 from shared.plan import RejectCode
@@ -143,7 +144,7 @@ def test_a_map_change_is_used_for_submissions_replanning_and_local_rows(caplog):
     errs = answer_all(st, rnd, [A, B], wall=1.0, omap=st.map,
                       edit=lambda rid, rows: dataclasses.replace(rows, rows={}))
     assert set(errs.values()) == {None}
-    with caplog.at_level(logging.WARNING, logger="coordinator.state"):
+    with caplog.at_level(logging.WARNING, logger="jitfleet.coordinator"):
         res = finish(st, rnd, now=1.0)
     assert not any("failed verification" in m for m in caplog.messages)  # the local rows were right at once
     assert res.local_rows == 2
@@ -204,7 +205,7 @@ def test_rows_that_give_an_invalid_plan_are_recomputed_locally(caplog):
         return dataclasses.replace(rows, first=[1.0], first_distance=[1.0], first_late=[-7.0]) if rid == "A" else rows
 
     assert set(answer_all(st, rnd, [A, B], edit=lie).values()) == {None}
-    with caplog.at_level(logging.WARNING, logger="coordinator.state"):
+    with caplog.at_level(logging.WARNING, logger="jitfleet.coordinator"):
         res = finish(st, rnd)
     assert res.error == "" and not res.discarded
     assert any("failed verification" in m and "recomputing every row locally" in m for m in caplog.messages)
@@ -221,7 +222,7 @@ def test_honest_rows_are_not_recomputed(caplog):
     st.submit(submit((15, 1), (16, 1), 8.0, tid="t1"), 0.0, 0.0, "k")
     rnd = st.begin_round(0.0, 0.0)
     answer_all(st, rnd, [A, B])
-    with caplog.at_level(logging.WARNING, logger="coordinator.state"):
+    with caplog.at_level(logging.WARNING, logger="jitfleet.coordinator"):
         res = finish(st, rnd)
     assert not any("failed verification" in m for m in caplog.messages)
     assert replies(res)["t1"].robot == "B"
