@@ -82,19 +82,84 @@ class Child:
             os.kill(self.proc.pid, sig)
 
     def stop(self, grace: float = 5.0) -> int:
-        """SIGTERM, wait up to `grace` seconds, then SIGKILL the whole process group."""
-        if self.alive():
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(grace)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.proc.wait(5)
+        """SIGTERM to its process group and to the group of every descendant (a launcher's children run in
+        their own sessions), wait up to `grace` seconds for all of them, then SIGKILL every group left.
+
+        The descendants are found (from /proc) before anything is signalled: once the child exits, its
+        children are re-parented and could no longer be told from any other process."""
+        # Its own group (start_new_session: pgid = pid) even when it has exited: children may remain in it.
+        groups = {self.proc.pid} | (_groups_of_tree(self.proc.pid) if self.alive() else set())
+        for g in groups:
+            _killpg(g, signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        try:
+            self.proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+        while groups and time.monotonic() < deadline and any(_group_alive(g) for g in groups):
+            time.sleep(0.05)  # polling the other groups' exit: no handle to wait on
+        for g in groups:
+            if _group_alive(g):
+                _killpg(g, signal.SIGKILL)
+        if self.proc.poll() is None:
+            self.proc.wait(5)
         self._reader.join(2)
         return self.proc.returncode
+
+
+def _killpg(group: int, sig: int) -> None:
+    try:
+        os.killpg(group, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _proc_stat(pid: int) -> tuple[str, int, int] | None:
+    """(state, parent pid, process group) of a live process from /proc, None if there is none."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            data = fh.read()
+    except OSError:
+        return None
+    fields = data[data.rindex(")") + 2:].split()  # after "pid (comm) "
+    return fields[0], int(fields[1]), int(fields[2])
+
+
+def _all_pids() -> list[int]:
+    try:
+        return [int(p) for p in os.listdir("/proc") if p.isdigit()]
+    except OSError:
+        return []
+
+
+def _groups_of_tree(root: int) -> set[int]:
+    """The process groups of `root` and of all its descendants (Linux /proc; elsewhere root's group)."""
+    try:
+        groups = {os.getpgid(root)}
+    except ProcessLookupError:
+        return set()
+    children: dict[int, list[int]] = {}
+    stats = {}
+    for pid in _all_pids():
+        st = _proc_stat(pid)
+        if st is not None:
+            stats[pid] = st
+            children.setdefault(st[1], []).append(pid)
+    todo = [root]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            groups.add(stats[c][2])
+            todo.append(c)
+    return groups
+
+
+def _group_alive(group: int) -> bool:
+    """Some non-zombie process is still in `group`."""
+    try:
+        os.killpg(group, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    return any((st := _proc_stat(pid)) is not None and st[2] == group and st[0] != "Z" for pid in _all_pids())
 
 
 def python_module(module: str, *args: str) -> list[str]:
