@@ -88,10 +88,14 @@ class Fleet:
         self.map = small_map(tmp)
         self.ledger = tmp / "runs" / "ledger.sqlite"
         self.children: list[Child] = []
+        self.n_agents = agents
+        self.agents: dict[str, Child] = {}
+
+    def launch(self) -> None:
+        """Router, coordinator, agents; called inside the fixture's try, so a failed start is torn down."""
         self.router = self.start(Child("router", python_module("deploy.router", "--listen", self.endpoint), cwd=ROOT))
         self.coordinator = self.start_coordinator()
-        self.agents = {}
-        for rid, pose in (("A", (2.0, 2.0)), ("B", (16.0, 16.0)))[:agents]:
+        for rid, pose in (("A", (2.0, 2.0)), ("B", (16.0, 16.0)))[:self.n_agents]:
             self.agents[rid] = self.start_agent(rid, pose)
 
     def start(self, child: Child) -> Child:
@@ -147,8 +151,9 @@ class Fleet:
 
 @pytest.fixture
 def fleet(tmp_path):
-    f = Fleet(tmp_path)
+    f = Fleet(tmp_path)  # starts nothing
     try:
+        f.launch()
         yield f
     finally:
         f.stop()
