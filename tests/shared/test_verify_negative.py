@@ -22,6 +22,7 @@ from shared.maps import OccupancyMap
 from shared.model import Mode, Robot, Task
 from shared.plan import Plan, RejectCode, Rejection
 from shared.verify import EPS_D, EPS_T, verify
+from tests.props import examples
 
 # A (cold) at x=0, B at x=10, C at x=30 (active, idle), Z at x=20 at rest; all 1 m/s on the open plane.
 ROBOTS = [
@@ -407,7 +408,7 @@ def _corrupt(kind, plan: Plan, problem: Problem, data):
     return plan, problem, f"{r}: unknown task 'nosuch'"
 
 
-@settings(derandomize=True, max_examples=60, deadline=None,
+@settings(max_examples=examples(60), deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(st.integers(0, 5), st.sampled_from(CORRUPTIONS), st.data())
 def test_every_random_corruption_of_a_valid_plan_is_rejected_with_its_message(seed, kind, data):

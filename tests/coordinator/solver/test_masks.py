@@ -19,10 +19,11 @@ from coordinator.solver import solve
 from shared.costs import KAPPA, build_problem, first_row, subsequent_rows
 from shared.model import Robot, Task
 from shared.paths import Euclidean
+from tests.props import examples
 
 SKILLS = ("cold", "heavy")
 MARGIN = 1e-6  # entries this close to a boundary are checked by the explicit boundary tests instead
-PROPS = settings(derandomize=True, max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+PROPS = settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def dist(a, b):

@@ -15,9 +15,10 @@ from shared.instance import load_instance
 from shared.model import Mode, Robot, Task
 from shared.plan import RejectCode
 from shared.verify import verify
+from tests.props import examples
 
 EXAMPLES = Path(__file__).resolve().parents[3] / "deploy" / "examples"
-SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def test_paper_hardware_experiment_chains():
