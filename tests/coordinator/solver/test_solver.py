@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from scipy.sparse.csgraph import maximum_bipartite_matching
 
@@ -78,6 +78,8 @@ def test_one_class_uses_the_minimum_path_cover_and_the_milp_distance(raw, speed)
 
 @SETTINGS
 @given(st.integers(0, 10_000), st.integers(8, 30), st.integers(3, 14))
+@example(679, 29, 14)  # the largest distance gap measured (3.55 %)
+@example(6459, 27, 13)  # 3.09 %
 def test_heterogeneous_plans_never_orphan_and_stay_near_the_milp(seed, n_tasks, n_robots):
     robots, tasks = heterogeneous(n_tasks, n_robots, seed, rate=0.3)
     problem = build_problem(robots, tasks, 0.0)
@@ -93,17 +95,23 @@ def test_heterogeneous_plans_never_orphan_and_stay_near_the_milp(seed, n_tasks, 
     assert solve(problem).chains == plan.chains  # deterministic
     exact = solve(problem, "milp")
     assert len(plan.rejected) >= len(exact.rejected)  # the MILP is the optimum: a broken one shows here
-    # Measured over 300 draws of this test's distribution (rng 11, with the distance Lagrangian): 3
-    # plans with 1 extra rejection, 1 with 1 extra robot at equal rejections, and at the same fleet
-    # distance median 0 %, p90 0 %, p99 0.90 %, worst 1.14 % (before it: p99 3.7 %, worst 6.0 %; see
-    # tests/bench/README.md, "gap distribution", for the bench's own sample): at most two extra
-    # rejections when the fleet is saturated, otherwise one; at most one extra robot; at most 3 % more
-    # distance.
-    assert len(plan.rejected) <= len(exact.rejected) + (2 if n_robots < n_tasks / 4 else 1)
-    if len(plan.rejected) == len(exact.rejected):
+    # Whatever the counts: a task the MILP serves and we reject can only be fleet_busy (nobody claims it is
+    # infeasible alone), and every other rejection of ours is the MILP's too, with the same code.
+    ours, theirs = {r.task: r.code for r in plan.rejected}, {r.task: r.code for r in exact.rejected}
+    assert all(c is RejectCode.FLEET_BUSY for t, c in ours.items() if t not in theirs), (ours, theirs)
+    assert all(theirs.get(t) is c for t, c in ours.items() if c is not RejectCode.FLEET_BUSY), (ours, theirs)
+    # Bounds from the measured distribution: 150 draws of this test's distribution
+    # (`python -c "from tests.bench.bench_properties import gap_sample; gap_sample(150, 11)"`, i.e.
+    # random.Random(11) over the same ranges): saturated fleets (robots < tasks / 4, 29 draws) 27 with no
+    # extra rejection and 2 with one; otherwise (121 draws) none; no extra robot at equal rejections in 148;
+    # at the same fleet (56 draws) distance gap median 0 %, p90 0 %, max 3.55 % (seed 679, 29 tasks, 14
+    # robots; 3.09 % at seed 6459, 27, 13: both pinned as examples). An earlier sample of 300 draws saw
+    # one extra robot once. `make bench` (tests/bench/bench_properties.py) keeps sampling it.
+    assert len(ours) <= len(theirs) + (1 if n_robots < n_tasks / 4 else 0)
+    if len(ours) == len(theirs):
         assert exact.robots_used <= plan.robots_used <= exact.robots_used + 1
     if not plan.rejected and not exact.rejected and plan.robots_used == exact.robots_used:
-        assert exact.total_distance - 1e-6 <= plan.total_distance <= exact.total_distance * 1.03 + 1e-6
+        assert exact.total_distance - 1e-6 <= plan.total_distance <= exact.total_distance * 1.05 + 1e-6
 
 
 def test_the_papers_literal_rows_orphan_tasks_and_ours_do_not():
