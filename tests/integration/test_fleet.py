@@ -138,16 +138,18 @@ def test_kill_9_mid_chain_others_take_over_and_the_restarted_agent_rejoins_as_re
 def test_rejections_name_the_specific_reason(fleet):
     start_fleet(fleet, n=2)
     rep = submit(fleet, "P00", "K0", 60.0, "cold1", skills=["cold"])
-    assert not rep.accepted and "cold" in rep.reason, rep
+    assert not rep.accepted and rep.code == "missing_skill" and "needs skills ['cold']" in rep.reason, rep
     rep = submit(fleet, "P55", "K0", 3.0, "soon")  # 30 m away, 3 s
-    assert not rep.accepted and rep.code and rep.reason, rep
-    assert any(w in rep.reason for w in ("late", "short", "s ")), rep
+    assert not rep.accepted and rep.code == "too_late", rep
+    assert "the best placed robot with the skills" in rep.reason and "after the delivery time" in rep.reason, rep
     rep = submit(fleet, "P00", "K0", 60.0, "ok1")
     assert rep.accepted, rep
     rep = submit(fleet, "P00", "K0", 80.0, "ok1")
     assert not rep.accepted and "ok1" in rep.reason, rep  # duplicate id
     st = fleet.status()
-    assert st.tasks["cold1"].state == "rejected" if "cold1" in st.tasks else True
+    assert st.tasks["cold1"].state == "rejected" and st.tasks["cold1"].code == "missing_skill", st.tasks.get("cold1")
+    assert st.tasks["soon"].state == "rejected" and st.tasks["ok1"].state in ("planned", "started", "picked",
+                                                                             "delivered")
 
 
 # --- the launcher -------------------------------------------------------------------------------

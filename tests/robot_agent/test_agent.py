@@ -187,6 +187,10 @@ def test_warm_up_computes_every_station_field_before_the_first_round():
     pts = [cfg.spec.pose] + [p for k in ("pickup", "packing", "charging") for p in omap.station_points(k).values()]
     key = (omap.name, omap.version, round(cfg.spec.radius, 6))
     assert not any(agent.oracle.cache.get(key + (agent.oracle.node_of(p),)) is not None for p in pts)
+    import time
+
+    t0 = time.perf_counter()
     n, secs = agent.warm_up()
-    assert n == len(pts) and secs >= 0.0
+    elapsed = time.perf_counter() - t0
+    assert n == len(pts) and 0.0 < secs <= elapsed  # its own wall time of the work, in seconds
     assert all(agent.oracle.cache.get(key + (agent.oracle.node_of(p),)) is not None for p in pts)

@@ -66,7 +66,7 @@ def drive(world, robots, t_end):
     return events
 
 
-@pytest.mark.parametrize("hold_early", [True])  # False (the old behaviour): "due" is blocked, never delivers
+@pytest.mark.parametrize("hold_early", [True, False])  # False: the old behaviour, the control that shows the bug
 def test_robot_early_at_a_station_does_not_block_one_due_there_earlier(warehouse, hold_early):
     k1 = warehouse.station_points("packing")["K1"]  # (15, 1.2)
     world = World(warehouse, dt=0.05)
@@ -84,6 +84,9 @@ def test_robot_early_at_a_station_does_not_block_one_due_there_earlier(warehouse
     holding = [rid for rid, e in events if e.kind == "picked"]
     assert sorted(holding) == ["due", "early"]
     got = {e.task: e.data["actual"] for _, e in events if e.kind == "delivered"}
+    if not hold_early:  # "early" waits on the station itself: "due" cannot reach it in time
+        assert "due_one" not in got or abs(got["due_one"] - 40.0) > 0.5, got
+        return
     assert got == {"due_one": pytest.approx(40.0, abs=0.5), "late_one": pytest.approx(50.0, abs=0.5)}
     assert not [e for _, e in events if e.kind == "failed"]
     assert world.counts["robot-robot"] == 0

@@ -51,4 +51,7 @@ def test_bench_world_main_prints_a_section_with_a_total_row():
     assert "| 1 |" in out and "| 2 |" in out and "| **all 2** |" in out
     total = next(line for line in out.splitlines() if line.startswith("| **all 2** |")).split("|")
     assert int(total[6]) == 0, out  # robot-robot contacts over both seeds
-    assert rc in (0, 1)  # 1 only if a target is missed (the speed target depends on the machine's load)
+    # Whether the targets are met depends on the machine's load (the speed target): not checked here, but
+    # the exit code must say what the section says.
+    verdict = next(line for line in out.splitlines() if line.startswith("Targets ("))
+    assert ("): met;" in verdict) == (rc == 0) and rc in (0, 1), (rc, verdict)
