@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test lint bench mutants venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -26,6 +26,15 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m tests.bench.run
+
+# Mutation testing of the verifier, the cost masks, the ledger, the explanations and the round handling
+# (tests/bench/bench_mutants.py); writes its section of tests/bench/README.md.
+$(VENV)/.mutants: $(STAMP)
+	$(BIN)/pip install --quiet -e '.[test,mutants]'
+	touch $(VENV)/.mutants
+
+mutants: $(VENV)/.mutants
+	$(BIN)/python -m tests.bench.run mutants
 
 clean:
 	rm -rf $(VENV) build *.egg-info runs

@@ -58,12 +58,18 @@ TARGETS = [
     Target("explanations", ("coordinator/solver/explanations.py", "coordinator/solver.py"),
            ("x_explain__*", "x__busy__*"),
            ("tests/coordinator/solver/test_explanations.py",), "the solver's rejection explanations"),
-    Target("rounds", ("coordinator/rounds.py", "coordinator/state.py"),
-           ("*on_map__*", "*expire_pending__*", "*begin_round__*", "*add_rows__*", "*round_ready__*",
-            "*assemble__*", "*_solve__*", "*_verified__*", "*shards__*"),
+    Target("rounds", ("coordinator/rounds.py",),
+           ("*ǁbegin_round__*", "*ǁadd_rows__*", "*ǁround_ready__*", "*ǁ_solve__*", "*ǁ_verified__*",
+            "*ǁfinish_round__*", "*ǁshards__*"),
            ("tests/coordinator/test_rounds.py", "tests/coordinator/test_state.py"),
-           "the coordinator's round handling (request, rows, assembly, solve with its local recompute, map "
-           "changes, expiry)"),
+           "the coordinator's round handling (request, shards, rows, readiness, solve with its local recompute)"),
+    Target("assembly", ("coordinator/assembly.py",), ("x_assemble__*",),
+           ("tests/coordinator/test_rounds.py", "tests/coordinator/test_state.py"),
+           "the problem assembled from the agents' rows, missing shard rows computed locally"),
+    Target("map", ("coordinator/state.py",), ("*ǁon_map__*",),
+           ("tests/coordinator/test_rounds.py", "tests/coordinator/test_state.py"), "map changes"),
+    Target("expiry", ("coordinator/taskbook.py",), ("*ǁexpire_pending__*",),
+           ("tests/coordinator/test_rounds.py", "tests/coordinator/test_state.py"), "expiry of pending submissions"),
 ]
 
 # Survivors no test can kill, keyed by (target, the mutated line as mutmut writes it), with why.
