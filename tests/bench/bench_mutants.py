@@ -112,7 +112,10 @@ def _scratch(t: Target) -> Path:
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis", ".pytest_cache")
     for item in COPY:
         src = ROOT / item
-        (shutil.copytree if src.is_dir() else shutil.copy2)(src, d / item, **({"ignore": ignore} if src.is_dir() else {}))
+        if src.is_dir():
+            shutil.copytree(src, d / item, ignore=ignore)
+        else:
+            shutil.copy2(src, d / item)
     tests = "\n    ".join(t.tests)
     (d / "setup.cfg").write_text(
         "[mutmut]\n"

@@ -68,7 +68,7 @@ robot_raw = st.tuples(point, st.floats(0.3, 2.0), skillset, st.one_of(st.none(),
 
 
 def make_tasks(raw):
-    return [Task(f"T{j}", p, d, t, l, u, s) for j, (p, d, t, l, u, s) in enumerate(raw)]
+    return [Task(f"T{j}", p, d, t, load, unload, s) for j, (p, d, t, load, unload, s) in enumerate(raw)]
 
 
 def make_robots(raw):
