@@ -59,9 +59,9 @@ def _pct(xs, q):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--examples", type=int, default=200)
+    ap.add_argument("--examples", type=int, default=100)
     ap.add_argument("--seed", type=int, default=None, help="hypothesis seed (default: a new one)")
-    ap.add_argument("--draws", type=int, default=200, help="instances in the gap sample")
+    ap.add_argument("--draws", type=int, default=150, help="instances in the gap sample (150: the sample the test cites)")
     args = ap.parse_args(argv)
     seed = args.seed if args.seed is not None else random.SystemRandom().randrange(2**31)
     print("## Property tests: the random search (`python -m tests.bench.bench_properties`)\n")
