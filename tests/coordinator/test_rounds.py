@@ -11,7 +11,8 @@ import pytest
 from coordinator.records import TaskState, Trigger
 from coordinator.state import CoordinatorState
 from shared.costs import build_problem
-from shared.maps import OccupancyMap
+from shared.msgs_fleet import AgentReport, EventKind, ReplyCode
+from shared.maps import OccupancyMap, Rect
 from shared.plan import RejectCode
 from shared.verify import verify
 from tests.coordinator.helpers import agent_rows, register, submit
@@ -25,12 +26,13 @@ def open_map():
     return OccupancyMap.from_ascii("\n".join(["." * 40] * 20), resolution=0.5, name="rounds-open")
 
 
-WALL = [9.5, 0.0, 10.5, 9.0]  # a closure from the floor to 1 m below the top: the way round is long
+WALL = [9.5, 0.0, 10.5, 9.0]  # a closure up to 1 m below the top, whose gap a 0.3 m robot cannot pass
 
 
 def make(omap=None, *regs, **kw):
     kw.setdefault("initial_delay", 0.0)
-    st = CoordinatorState(omap, speed_factor=1.0, row_deadline=0.5, **kw)
+    kw.setdefault("speed_factor", 1.0)
+    st = CoordinatorState(omap, row_deadline=0.5, **kw)
     for r in regs:
         st.on_alive(r.robot, True, 0.0)
         assert st.on_register(r, 0.0) is None
@@ -60,7 +62,7 @@ def replies(res):
 
 
 def two_tasks(st):
-    # t1 near A; t2 10 s after t1 behind x = 10: 4 + 2 m straight from t1's delivery, ~19 m round the wall.
+    # t1 near A; t2 10 s after t1 behind x = 10: 4 + 2 m straight from t1's delivery; no way past the wall.
     st.submit(submit((5, 1), (8, 1), 20.0, tid="t1"), 0.0, 0.0, "k1")
     st.submit(submit((12, 1), (14, 1), 30.0, tid="t2"), 0.0, 0.0, "k2")
 
@@ -244,3 +246,152 @@ def test_pending_submissions_expire_after_the_submit_timeout_and_not_before():
     assert [p.task.id for p in st.pending] == ["new"] and "old" not in st.tasks
     assert [tok for tok, _ in st.expire_pending(16.5)] == ["k-new"] and st.pending == []
     assert not st.wants_round() or st.triggers  # nothing pending any more
+
+
+# --- the round's own bookkeeping ---------------------------------------------------------------------------
+
+def test_plan_ids_grow_by_one_and_the_request_carries_the_rounds_settings():
+    st = make(None, A, B, first_plan_id=7)
+    st.submit(submit((5, 1), (6, 1), 50.0, tid="t1"), 0.0, 0.0, "k")
+    rnd = st.begin_round(0.0, 0.0)
+    assert rnd.plan_id == rnd.request.plan_id == 7
+    assert rnd.request.deadline_s == 0.5 and rnd.request.speed_factor == 1.0 and rnd.deadline_wall == 0.5
+    answer_all(st, rnd, [A, B])
+    res = finish(st, rnd)
+    assert res.plan_id == 7
+    st.submit(submit((5, 1), (6, 1), 60.0, tid="t2"), 0.0, 0.0, "k2")
+    assert st.begin_round(0.0, 0.0).plan_id == 8
+
+
+def test_a_busy_robots_availability_is_its_planned_start_time():
+    st = make(None, A, B)
+    st.submit(submit((5, 1), (6, 1), 50.0, tid="t1"), 0.0, 0.0, "k")
+    answer_all(st, rnd := st.begin_round(0.0, 0.0), [A, B])
+    finish(st, rnd)
+    assert st.on_report(AgentReport("A", "started", 1.0, (4.5, 1.0), "t1"), 1.0) is None
+    st.submit(submit((5, 1), (6, 1), 90.0, tid="t2"), 1.0, 1.0, "k2")
+    rnd = st.begin_round(1.0, 1.0)
+    assert rnd.robots["A"].available_at == 50.0 and rnd.robots["A"].pose == (6.0, 1.0)  # after t1
+    assert rnd.robots["B"].available_at == rnd.request.t_ref
+
+
+def test_rows_with_a_wrong_length_of_distances_or_lateness_are_refused():
+    st = make(None, A, B)
+    for i in range(2):
+        st.submit(submit((i, 1), (i + 1, 1), 50.0 + 10 * i, tid=f"t{i}"), 0.0, 0.0, i)
+    rnd = st.begin_round(0.0, 0.0)
+    for field in ("first_distance", "first_late"):
+        rows = agent_rows(rnd.request, A)
+        setattr(rows, field, getattr(rows, field)[:1])  # set after construction, past CostRows' own check
+        # (the message counts the first row, which is whole: it is the other one that is short)
+        assert st.add_rows(rows, 0.0) == f"rows from A for plan {rnd.plan_id}: first row has 2 entries, need 2"
+    assert rnd.rows == {}
+
+
+@pytest.mark.parametrize("method, robots_used", [("lexicographic", 1), ("dream", 2)])
+def test_the_configured_method_plans_both_with_agents_rows_and_in_the_recompute(method, robots_used, caplog):
+    # From test_solver: one robot can do both; dream keeps both active robots busy, lexicographic uses one.
+    regs = [register("A", (0.0, 0.0)), register("B", (5.0, 0.0))]
+    for lie in (False, True):
+        st = make(None, *regs, method=method)
+        st.submit(submit((1, 0), (2, 0), 10.0, tid="T1"), 0.0, 0.0, 1)
+        st.submit(submit((6, 0), (7, 0), 30.0, tid="T2"), 0.0, 0.0, 2)
+        rnd = st.begin_round(0.0, 0.0)
+        # The lie: A says T2 costs nothing as its first task and is on time; it is 6 m away, due at 30 s (fine),
+        # so the lie is in the cost only: A first to T2 then T1 is what the lying costs favour, and it is late.
+        edit = (lambda rid, rows: dataclasses.replace(rows, first=[0.0, 0.0], first_distance=[0.0, 0.0],
+                                                      first_late=[-1.0, -1.0]) if rid == "A" else rows) if lie else None
+        answer_all(st, rnd, regs, edit=edit)
+        with caplog.at_level(logging.WARNING, logger="jitfleet.coordinator"):
+            res = finish(st, rnd)
+        assert res.plan.robots_used == robots_used and res.plan.method == method, (lie, res.plan)
+        assert all(rep.accepted for rep in replies(res).values())
+
+
+@pytest.mark.parametrize("due", [200.0, 15.0])
+def test_the_recompute_uses_the_map_and_the_speed_factor(caplog, due):
+    omap = open_map().with_closures([Rect(*WALL)], 1)
+    B2 = register("B2", (16.0, 8.0))
+    st = make(omap, A, B2, speed_factor=0.5)
+    # t1 is behind the wall for A: 8 + 2 m straight, unreachable on the map; B2 is 8.1 + 2 m away (straight)
+    # on its side. So only on the map is B2 the one to send.
+    st.submit(submit((12, 1), (14, 1), due, tid="t1"), 0.0, 0.0, "k")
+    rnd = st.begin_round(0.0, 0.0)
+
+    def lie(rid, rows):  # A claims 1 m; B2 claims it cannot do it: both are recomputed from the map
+        return dataclasses.replace(rows, first=[1.0], first_distance=[1.0], first_late=[-100.0]) if rid == "A" else \
+            dataclasses.replace(rows, first=[rows.kappa], first_late=[1.0])
+
+    answer_all(st, rnd, [A, B2], omap=st.map, edit=lie)
+    with caplog.at_level(logging.WARNING, logger="jitfleet.coordinator"):
+        res = finish(st, rnd)
+    warn = [m for m in caplog.messages if "failed verification" in m]
+    assert len(warn) == 1 and warn[0].startswith(f"plan {rnd.plan_id} from agents' rows failed verification (")
+    assert "A: t1 is unreachable" in warn[0] and warn[0].endswith("); recomputing every row locally")
+    rep = replies(res)["t1"]
+    if due == 15.0:  # B2 needs 21.3 s at the planning speed (10.7 s at full speed): too late
+        assert not rep.accepted and rep.code == RejectCode.TOO_LATE.value, rep
+        return
+    assert rep.accepted and rep.robot == "B2"
+    # B2 drives 8.66 m on the grid to the pick-up (8.06 straight) and 2 m on, at half its 1 m/s.
+    assert rep.planned["arrive_pickup"] == pytest.approx(17.3, abs=0.1)
+    assert rep.planned["arrive_delivery"] == pytest.approx(21.3, abs=0.1)
+
+
+def test_round_timings_and_the_expected_planning_delay(monkeypatch):
+    st = make(None, A, B, ewma_alpha=0.3)
+    st.submit(submit((5, 1), (6, 1), 50.0, tid="t1"), 0.0, 10.0, "k")
+    rnd = st.begin_round(0.0, 10.0)
+    answer_all(st, rnd, [A, B], wall=10.0)
+    res = st.finish_round(0.0, 10.0001234)
+    assert res.rows_ms == pytest.approx(0.1234) and res.solve_ms == res.plan.solve_ms > 0
+    expected = 0.3 * (0.0001234 + res.plan.solve_ms / 1e3)  # from an initial delay of 0
+    assert st.delay_wall == pytest.approx(expected, rel=1e-9)
+    lp = st.last_plan
+    assert lp["rows_ms"] == round(res.rows_ms, 3) and lp["solve_ms"] == round(res.plan.solve_ms, 3)
+    assert lp["expected_delay_s"] == round(expected, 4) and lp["id"] == rnd.plan_id
+
+
+def test_a_planning_failure_answers_every_submission_and_frees_the_round(monkeypatch, caplog):
+    import coordinator.rounds as rounds_mod
+
+    st = make(None, A, B)
+    st.submit(submit((5, 1), (6, 1), 50.0, tid="t1"), 0.0, 0.0, "k1")
+    st.submit(submit((5, 2), (6, 2), 60.0, tid="t2"), 0.0, 0.0, "k2")
+    rnd = st.begin_round(0.0, 0.0)
+    answer_all(st, rnd, [A, B])
+
+    def boom(*a, **k):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(rounds_mod, "solve", boom)
+    st.drain_events()
+    with caplog.at_level(logging.ERROR, logger="jitfleet.coordinator"):
+        res = finish(st, rnd, now=3.0)
+    assert res.error == "planning failed: boom" and res.plan is None and st.round is None
+    assert f"plan {rnd.plan_id} failed" in caplog.messages
+    got = [(tok, rep.accepted, rep.task, rep.reason, rep.code) for tok, rep in res.replies]
+    assert got == [("k1", False, "t1", "internal error: boom", ReplyCode.INTERNAL),
+                   ("k2", False, "t2", "internal error: boom", ReplyCode.INTERNAL)]
+    (ev,) = [e for e in st.drain_events() if e.kind == EventKind.PLAN]
+    assert (ev.t, ev.detail, ev.data) == (3.0, "planning failed: boom", {"plan_id": rnd.plan_id, "error": True})
+
+
+def test_each_discarded_round_is_counted_and_logged(caplog):
+    st = make(None, A, B)
+    st.submit(submit((1, 0), (2, 0), 30.0, tid="t1"), 0.0, 0.0, 1)
+    answer_all(st, rnd := st.begin_round(0.0, 0.0), [A, B])
+    finish(st, rnd)
+    for k in range(2):
+        st.submit(submit((9, 1), (9, 2), 40.0 + k, tid=f"x{k}"), 0.0, 0.0, k)
+        rnd = st.begin_round(0.0, 0.0)
+        answer_all(st, rnd, [A, B])
+        who = "B" if k == 0 else "A"  # t1 changes hands: the plan made before no longer fits
+        st.on_report(AgentReport(who, "started" if k == 0 else "state", 0.1, (10, 0), "t1"), 0.1)
+        with caplog.at_level(logging.INFO, logger="jitfleet.coordinator"):
+            res = st.finish_round(0.1, 0.1)
+        if not res.discarded:
+            break
+        assert st.discarded_rounds == k + 1
+        assert res.error in caplog.messages and res.error.startswith(f"plan {rnd.plan_id} discarded: t1 became")
+    assert st.discarded_rounds >= 1
