@@ -72,6 +72,10 @@ TARGETS = [
            ("tests/coordinator/test_rounds.py", "tests/coordinator/test_state.py"), "expiry of pending submissions"),
 ]
 
+_VERIFIED_CACHE = ("_verified only reuses the verdict _solve kept for (plan, problem); when the cache test fails it "
+                   "computes the same verify(plan, problem), and (plan, other problem) is never kept")
+_CONVERSION = "CostRows fields are already float64 arrays of length m (checked on decode and by add_rows)"
+
 # Survivors no test can kill, keyed by (target, the mutated line as mutmut writes it), with why.
 EQUIVALENT: dict[tuple[str, str], str] = {
     ("masks", "legs = task_legs(tasks, oracle) if (legs is None) or True else legs"):
@@ -91,6 +95,22 @@ EQUIVALENT: dict[tuple[str, str], str] = {
         "both branches compute the same distances (test_an_oracle_without_a_matrix_gives_the_same_rows)",
     ("masks", 'if hasattr(oracle, "MATRIX"):'):
         "both branches compute the same distances (test_an_oracle_without_a_matrix_gives_the_same_rows)",
+    ("rounds", "want = set(rnd.request.shards.get(rows.robot, None))"):
+        "every candidate has an entry in the shards (begin_round deals one to each, possibly empty)",
+    ("rounds", "want = set(rnd.request.shards.get(rows.robot, ))"):
+        "every candidate has an entry in the shards (begin_round deals one to each, possibly empty)",
+    ("rounds", "plan = solve(problem, self.cfg.method, check=None)"): "None is as false as False",
+    ("rounds", "plan = solve(problem, self.cfg.method, check=True)"):
+        "solve's own check raises the same PlanRejected, caught by the same fallback",
+    ("rounds", "plan = solve(problem, self.cfg.method, )"):
+        "solve's own check (default True) raises the same PlanRejected, caught by the same fallback",
+    ("rounds", "self._verdict = None"): "_verified then recomputes the same verify(plan, problem): a cache only",
+    ("rounds", "if kept is not None and kept[1] is plan and kept[1] is problem:"): _VERIFIED_CACHE,
+    ("rounds", "if kept is not None and kept[0] is not plan and kept[1] is problem:"): _VERIFIED_CACHE,
+    ("rounds", "if kept is not None and kept[0] is plan and kept[2] is problem:"): _VERIFIED_CACHE,
+    ("rounds", "if kept is not None and kept[0] is plan and kept[1] is not problem:"): _VERIFIED_CACHE,
+    ("assembly", "todo = [k for k in range(m) if np.isnan(sub[k, 0])] if (m) or True else []"):
+        "with m == 0 the range is empty either way",
     ("ledger", 'if self.path != "XX:memory:XX":'): "making the parent of ':memory:' (the current folder) is a no-op",
     ("ledger", 'if self.path != ":MEMORY:":'): "making the parent of ':memory:' (the current folder) is a no-op",
 }
@@ -98,6 +118,10 @@ EQUIVALENT: dict[tuple[str, str], str] = {
 
 def _equivalent_by_rule(target: str, old: str, new: str) -> str | None:
     """Whole families of equivalent mutants, recognised from the original and the mutated line."""
+    conversion = r"np\.asarray\(cr\.\w+, dtype=float\)\.reshape\(m\)|np\.asarray\(row, dtype=float\)"
+    dropped = "dtype=None" in new or ".reshape(None)" in new or re.search(r"np\.asarray\((cr\.\w+|row), \)", new)
+    if target == "assembly" and re.search(conversion, old) and dropped:
+        return _CONVERSION
     if new != old and new.lower() == old.lower() and re.search(r"(?i)\b(select|insert|update|begin|commit|rollback|"
                                                                r"order by|excluded)\b", old):
         return "SQL keywords and SQLite identifiers are case-insensitive"

@@ -6,13 +6,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 
+import numpy as np
 import pytest
 
 from coordinator.records import TaskState, Trigger
 from coordinator.state import CoordinatorState
 from shared.costs import build_problem
-from shared.msgs_fleet import AgentReport, EventKind, ReplyCode
 from shared.maps import OccupancyMap, Rect
+from shared.msgs_fleet import AgentReport, EventKind, ReplyCode
 from shared.plan import RejectCode
 from shared.verify import verify
 from tests.coordinator.helpers import agent_rows, register, submit
@@ -395,3 +396,65 @@ def test_each_discarded_round_is_counted_and_logged(caplog):
         assert st.discarded_rounds == k + 1
         assert res.error in caplog.messages and res.error.startswith(f"plan {rnd.plan_id} discarded: t1 became")
     assert st.discarded_rounds >= 1
+
+
+def _no_recompute(caplog):
+    return not any("failed verification" in m for m in caplog.messages)
+
+
+def test_local_rows_of_two_classes_at_the_planning_speed_factor(caplog):
+    # A (1 m/s) and C (2 m/s, another class); t1 then t2 2 m further and 3 s later: fine for C even at the
+    # planning factor 0.5 (1 m/s: 2 m in 2 s); A at 0.5 m/s needs 4 s: only C can chain them.
+    C = register("C", (0.0, 1.0), speed=2.0)
+    st = make(None, A, C, speed_factor=0.5)
+    st.submit(submit((5, 1), (6, 1), 20.0, tid="t1"), 0.0, 0.0, 1)
+    st.submit(submit((7, 1), (8, 1), 23.0, tid="t2"), 0.0, 0.0, 2)
+    st.submit(submit((0, 5), (0, 6), 60.0, tid="t3"), 0.0, 0.0, 3)
+    rnd = st.begin_round(0.0, 0.0)
+    answer_all(st, rnd, [A, C], edit=lambda rid, rows: dataclasses.replace(rows, rows={}))
+    with caplog.at_level(logging.WARNING, logger="jitfleet.coordinator"):
+        res = finish(st, rnd)
+    assert _no_recompute(caplog)  # the locally computed rows were right, no second solve needed
+    assert res.local_rows == 2 * 3  # every row of both classes
+    assert res.assignment.next.get("t1") == "t2" and res.plan.robot_of()["t1"] == "C"
+
+
+def test_rows_in_the_agents_own_kappa_are_infeasible(caplog):
+    st = make(None, A, B)
+    st.submit(submit((5, 1), (6, 1), 1.5, tid="x"), 0.0, 0.0, 1)  # A needs 2 s, B 11 s: nobody
+    st.submit(submit((15, 1), (16, 1), 40.0, tid="ok"), 0.0, 0.0, 2)
+    rnd = st.begin_round(0.0, 0.0)
+
+    def own_kappa(rid, rows):  # an agent whose infeasible marker is 5e5, not the coordinator's KAPPA
+        mark = lambda c: 5e5 if np.isfinite(c) and c >= rows.kappa else c
+        return dataclasses.replace(rows, first=[mark(c) for c in rows.first], kappa=5e5,
+                                   rows={k: [mark(c) for c in v] for k, v in rows.rows.items()})
+
+    answer_all(st, rnd, [A, B], edit=own_kappa)
+    with caplog.at_level(logging.WARNING, logger="jitfleet.coordinator"):
+        res = finish(st, rnd)
+    assert _no_recompute(caplog)  # 5e5 was read as infeasible, not as a 500 km detour
+    got = replies(res)
+    assert got["ok"].accepted and got["ok"].robot == "B"
+    assert not got["x"].accepted and got["x"].code == RejectCode.TOO_LATE.value
+
+
+def test_a_rejection_reads_the_agents_lateness():
+    st = make(None, A, B)
+    st.submit(submit((30, 1), (31, 1), 5.0, tid="late"), 0.0, 0.0, 1)  # B: 14 + 1 m for 5 s: 10 s late
+    rnd = st.begin_round(0.0, 0.0)
+    answer_all(st, rnd, [A, B])
+    rep = replies(finish(st, rnd))["late"]
+    assert rep.code == RejectCode.TOO_LATE.value and "would arrive 10.0 s after the delivery time 5 s" in rep.reason
+    assert rep.reason.startswith("B, the best placed robot")
+
+
+def test_a_map_change_event_and_a_jump_of_versions():
+    omap = open_map()
+    st = make(omap, A)
+    st.drain_events()
+    assert st.on_map(omap.version + 3, [WALL], 2.5) is None
+    assert st.map.version == st.map_version == omap.version + 3
+    (ev,) = [e for e in st.drain_events() if e.kind == EventKind.MAP_CHANGED]
+    assert (ev.t, ev.detail, ev.data) == (2.5, f"version {omap.version + 3}, 1 closure(s)",
+                                          {"version": omap.version + 3})
