@@ -109,6 +109,12 @@ EQUIVALENT: dict[tuple[str, str], str] = {
     ("rounds", "if kept is not None and kept[0] is not plan and kept[1] is problem:"): _VERIFIED_CACHE,
     ("rounds", "if kept is not None and kept[0] is plan and kept[2] is problem:"): _VERIFIED_CACHE,
     ("rounds", "if kept is not None and kept[0] is plan and kept[1] is not problem:"): _VERIFIED_CACHE,
+    ("assembly", "sub[todo] = subsequent_rows(c, tasks, todo, oracles[ci], speed_factor, )"):
+        "KAPPA is subsequent_rows' default kappa",
+    ("explanations", "best = problem.robots[int(able[int(np.argmin(score))])].id if (len(able)) or True else None"):
+        "a fleet_busy task is feasible alone, so some robot is always able",
+    ("explanations", "first_late = cast(None, problem.first_late)  # set whenever first_distance is"):
+        "typing.cast does nothing at run time",
     ("assembly", "todo = [k for k in range(m) if np.isnan(sub[k, 0])] if (m) or True else []"):
         "with m == 0 the range is empty either way",
     ("ledger", 'if self.path != "XX:memory:XX":'): "making the parent of ':memory:' (the current folder) is a no-op",
