@@ -2,6 +2,10 @@
 
 Each benchmark module has `main(argv) -> int` printing a markdown section. Figures are measured in
 this run on this machine; compare ratios measured side by side, not absolute times across machines.
+
+`python -m tests.bench.run NAME ... [OPTIONS]` runs only the benchmarks whose module name contains a NAME,
+passes the options on, and replaces just their sections in the README. EXTRA benchmarks (mutation testing:
+`make mutants`) run only when named; a full `make bench` keeps their last section.
 """
 
 from __future__ import annotations
@@ -17,8 +21,8 @@ import time
 from pathlib import Path
 
 BENCHES = ["tests.bench.bench_solver", "tests.bench.bench_world", "tests.bench.bench_fleet",
-           "tests.bench.bench_security",
-           "tests.bench.bench_dashboard"]
+           "tests.bench.bench_security", "tests.bench.bench_dashboard", "tests.bench.bench_properties"]
+EXTRA = ["tests.bench.bench_mutants"]  # long: only when named (`make mutants`)
 FOOTER = re.compile(r"^\((tests\.bench\.\w+) took [^\n]*\)\n?", re.M)
 
 
@@ -36,7 +40,18 @@ def merge(old: str, new: dict[str, str]) -> str:
         kept[m.group(1)] = text.strip("\n") + "\n"  # the blank line between sections is the join's
         start = m.end()
     kept.update(new)
-    return (head or "") + "\n".join(kept[n] for n in BENCHES if n in kept)
+    return (head or "") + "\n".join(kept[n] for n in BENCHES + EXTRA if n in kept)
+
+
+def _sections(text: str) -> dict[str, str]:
+    """The README's sections by the benchmark that wrote them (the name in their `(NAME took ...)` line)."""
+    out, start = {}, 0
+    for m in FOOTER.finditer(text):
+        chunk = text[start:m.end()]
+        i = chunk.find("## ")
+        out[m.group(1)] = (chunk[i:] if i >= 0 else chunk).strip("\n") + "\n"
+        start = m.end()
+    return out
 
 
 def main(argv=None) -> int:
@@ -46,8 +61,8 @@ def main(argv=None) -> int:
     only, extra = list(argv[:cut]), list(argv[cut:])
     sections, failed = [], []
     by_name: dict[str, str] = {}
-    for name in BENCHES:
-        if only and not any(o in name for o in only):
+    for name in BENCHES + EXTRA:
+        if (not only and name in EXTRA) or (only and not any(o in name for o in only)):
             continue
         print(f"== {name}", file=sys.stderr, flush=True)
         buf = io.StringIO()
@@ -76,10 +91,12 @@ def main(argv=None) -> int:
         "",
     ]
     readme = Path(__file__).with_name("README.md")
-    if not only:
-        readme.write_text("\n".join(header) + "\n".join(sections))
-    elif by_name and readme.exists():  # `run.py bench_security`: only that section is replaced
-        readme.write_text(merge(readme.read_text(), by_name))
+    old = readme.read_text() if readme.exists() else ""
+    if not only:  # a full run: every section anew, but the last EXTRA ones (not run) are kept
+        kept = {n: s for n, s in _sections(old).items() if n in EXTRA}
+        readme.write_text("\n".join(header) + "\n".join([*sections, *(kept[n] for n in EXTRA if n in kept)]))
+    elif by_name:  # `run.py bench_security`: only that section is replaced
+        readme.write_text(merge(old, by_name) if old else "\n".join(header) + "\n".join(sections))
     return 1 if failed else 0
 
 
