@@ -53,7 +53,7 @@ from shared.errors import SpecError, ValidationError
 from shared.keys import Keys
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Mode
-from shared.msgs_fleet import RobotStatus, StatusQuery, StatusReply, SubmitReply, SubmitTask
+from shared.msgs_fleet import ReplyCode, RobotStatus, StatusQuery, StatusReply, SubmitReply, SubmitTask
 from shared.msgs_world import WorldClock as ClockMsg
 from shared.msgs_world import WorldHold
 from shared.spec import FleetSpec, RobotSpec
@@ -385,6 +385,8 @@ class Launcher:
         self._decl = []
         self._drawn = 0
         self.submitted: list[tuple[float, object]] = []  # (world time, SubmitReply)
+        self.restarts: dict[str, int] = {}  # supervised process -> restarts so far
+        self._restart_at: dict[str, float] = {}  # supervised process -> when (monotonic) it is restarted
 
     def say(self, line: str) -> None:
         print(line, file=self.out, flush=True)
@@ -480,8 +482,9 @@ class Launcher:
                 try:
                     return decode(r.ok.payload.to_bytes(), SubmitReply)
                 except WireError as e:
-                    return SubmitReply(False, t.id or "?", f"bad reply: {e}", "bad_reply")
-        return SubmitReply(False, t.id or "?", "no reply from the coordinator", "no_coordinator")
+                    return SubmitReply(False, t.id or "?", f"bad reply: {e}", ReplyCode.INTERNAL)
+        # (the codes were "bad_reply" / "no_coordinator", which are no ReplyCode: the launcher died on them)
+        return SubmitReply(False, t.id or "?", "no reply from the coordinator", ReplyCode.BUSY)
 
     def view(self, st) -> None:
         if st is None:
@@ -494,6 +497,10 @@ class Launcher:
             head = (f"t={st.t:8.2f}  tasks: " + (", ".join(f"{k} {v}" for k, v in sorted(by_state.items())) or "none")
                     + f"  plan {plan}")
             lines = [head] + [robot_line(rid, r) for rid, r in sorted(st.robots.items())]
+        if self.restarts or self._restart_at:
+            lines[0] += "  supervisor: " + ", ".join(
+                [f"{n} restarted {k}x" for n, k in sorted(self.restarts.items())]
+                + [f"{n} restarting" for n in sorted(self._restart_at)])
         if self.tty:
             if self._drawn:
                 self.out.write(f"\x1b[{self._drawn}F\x1b[J")
@@ -504,12 +511,42 @@ class Launcher:
             for ln in lines:
                 self.say(ln)
 
+    SUPERVISED = ("coordinator",)  # restarted when they crash: same command line, same ledger
+    BACKOFF = (1.0, 2.0, 4.0, 8.0, 16.0, 30.0)  # wall seconds before the 1st, 2nd, ... restart (then 30 s)
+
     def check_children(self, reported: set) -> None:
         for c in self.children:
             if not c.alive() and c.name not in reported:
                 reported.add(c.name)
                 self._drawn = 0
                 self.say(f"{c.name} (pid {c.pid}) exited with {c.proc.returncode}")
+                if c.name in self.SUPERVISED:
+                    n = self.restarts.get(c.name, 0)
+                    delay = self.BACKOFF[min(n, len(self.BACKOFF) - 1)]
+                    self._restart_at[c.name] = time.monotonic() + delay
+                    self.say(f"supervisor: restarting {c.name} in {delay:g} s (restart {n + 1}), same command "
+                             "line and ledger")
+        for name, at in list(self._restart_at.items()):
+            if time.monotonic() >= at:
+                del self._restart_at[name]
+                self.restart(name, reported)
+
+    def restart(self, name: str, reported: set) -> None:
+        """Start the supervised process `name` again with its own command line (its ledger with it)."""
+        args = dict(commands(self.cfg))[name]
+        old = next(c for c in self.children if c.name == name)
+        c = Child(name, args, echo=self.echo)
+        self.children[self.children.index(old)] = c
+        self.restarts[name] = self.restarts.get(name, 0) + 1
+        try:
+            c.wait_ready(60.0)
+        except (TimeoutError, RuntimeError) as e:
+            self.say(f"supervisor: {name} did not come back ({str(e)[-200:]})")
+            return  # seen dead by the next check: another restart, later
+        finally:
+            reported.discard(name)
+        self._drawn = 0
+        self.say(f"supervisor: restarted {name} pid {c.pid} (restart {self.restarts[name]})")
 
     def run(self, stop, duration: float | None, json_status: Path | None, until_done: bool = False) -> int:
         rc = 0

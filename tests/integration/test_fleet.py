@@ -7,6 +7,7 @@ Each test gets a free port and its own namespace; every process is torn down by 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import time
@@ -242,3 +243,35 @@ def test_jitfleet_up_runs_the_scripted_fleet_and_writes_the_final_status(tmp_pat
     assert st["tasks"]["t3"]["robot"] in ("c1", "c2")  # the cold task went to the cold class
     assert any(ln.startswith("r1 ") for ln in up.lines)  # the one-line-per-robot view
     assert sum(ln.startswith("stopped ") for ln in up.lines) == 7
+
+
+@integration
+def test_jitfleet_up_restarts_a_crashed_coordinator_on_its_ledger_and_says_so(tmp_path):
+    """Issue 11, supervision: `kill -9` of the coordinator under `jitfleet up`: restarted with back-off, with
+    its own command line and ledger file; the live view says so, and the accepted tasks are all delivered."""
+    src = open("deploy/configs/fleet.toml").read()
+    src = src.replace('router = "tcp/127.0.0.1:7447"', f'router = "tcp/127.0.0.1:{free_port()}"')
+    src = src.replace('ns = "demo"', f'ns = "sup{free_port()}"').replace('map = "warehouse.yaml"', "")
+    ledger = tmp_path / "ledger.sqlite"
+    src = src.replace('args = ["--ledger", ":memory:"]', f'args = ["--ledger", "{ledger}"]')
+    path = _config(tmp_path, src)
+    out = tmp_path / "status.json"
+    up = Child("up", [sys.executable, "-m", "deploy.cli", "up", path, "--duration", "300", "--until-done",
+                      "--json-status", str(out), "--view-every", "1"])
+    try:
+        line = up.wait_for(lambda ln: ln.startswith("started coordinator "), 60)
+        pid = int(line.split("pid")[1].split()[0])
+        up.wait_for(lambda ln: " submitted " in ln and "accepted" in ln, 90)
+        os.kill(pid, signal.SIGKILL)
+        up.wait_for(lambda ln: ln.startswith("supervisor: restarting coordinator in 1 s"), 20)
+        back = up.wait_for(lambda ln: ln.startswith("supervisor: restarted coordinator pid"), 60)
+        assert int(back.split("pid")[1].split()[0]) != pid
+        up.wait_for(lambda ln: "supervisor: coordinator restarted 1x" in ln, 30)  # in the live view
+        up.wait_for(lambda ln: "every scripted task has ended" in ln, 180)
+        assert up.proc.wait(60) == 0, up.lines[-20:]
+    finally:
+        up.stop()
+    st = json.loads(out.read_text())
+    for rep in st["submitted"]:
+        if rep["accepted"]:
+            assert st["tasks"][rep["task"]]["state"] == "delivered", (rep, st["tasks"][rep["task"]])
