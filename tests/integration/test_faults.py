@@ -182,3 +182,15 @@ def test_a_robot_killed_on_a_station_blocks_it_and_new_tasks_there_are_rejected_
     assert "charging station C01" in rep.reason and "failed robot r1" in rep.reason, rep.reason
     ok = fleet.submit(SubmitTask(PICK["P00"], PACK["K0"], 120.0, True, 2.0, 2.0, [], "elsewhere"))
     assert ok.accepted and ok.robot == "r2", ok
+    # An operator removes the body and clears it: the station takes tasks again, the map has no closure.
+    import subprocess
+
+    from deploy.process import python_module
+    p = subprocess.run(python_module("deploy.cli", "clear", "r1", "--connect", fleet.endpoint, "--ns", fleet.ns),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stdout + p.stderr
+    fleet.wait_for(lambda: not fleet.world_status().closures, 20, "the body's footprint out of the map")
+    again = fleet.wait_for(lambda: (r := fleet.submit(SubmitTask(PICK["P00"], CHG["C01"], 150.0, True, 2.0, 2.0, [],
+                                                                 f"c01-{time.monotonic():.3f}"))).accepted and r,
+                           30, "a task to C01 accepted again")
+    assert again.robot == "r2", again
