@@ -231,7 +231,9 @@ def build_report(run_dir: str | Path) -> dict:
         after = [e for e in events if e["t"] >= p["t"] - CLOCK_SLACK]
         if p["kind"] == "kill":
             rid = p.get("robot")
-            det = next((e for e in after if e["kind"] == "robot_failed" and e["robot"] == rid), None)
+            # detected when it became unreachable (issue 11: not yet failed), or failed if that came first
+            det = next((e for e in after if e["kind"] in ("robot_unreachable", "robot_failed") and e["robot"] == rid
+                        and not e.get("task")), None)
             h["detected_at"] = None if det is None else round(det["t"], 3)
             h["detection_world_s"] = None if det is None else round(det["t"] - p["t"], 3)
             h["detection_detail"] = det["detail"] if det else "no robot_failed event"

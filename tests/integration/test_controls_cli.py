@@ -68,7 +68,8 @@ def test_cli_controls_exit_codes_and_one_line_outputs(fleet):
     rc, out, _ = jf(fleet, "clear", "r2")
     assert rc == 3 and one_line(out).startswith("refused (not_failed): robot r2 is ")
     fleet.by_name["agent-r2"].signal(signal.SIGKILL)
-    fleet.wait_for(lambda: fleet.status().robots["r2"].mode == "failed", 10, "r2 failed")
+    # unreachable at once, declared failed once the grace (10 fleet s) is over (nothing on board)
+    fleet.wait_for(lambda: fleet.status().robots["r2"].mode == "failed", 30, "r2 failed")
     rc, out, _ = jf(fleet, "clear", "r2")
     assert rc == 0 and one_line(out) == "robot r2's body is cleared from the world and the fleet"
     fleet.wait_for(lambda: "r2" not in fleet.status().robots, 5, "r2 forgotten")

@@ -122,11 +122,13 @@ def test_world_answers_control_and_stops_on_sigterm(fleet):
         wall = ask(SpawnRobot("b", 0.1, 0.1))
         assert not wall.ok and "overlaps" in wall.reason
         assert ask(FailRobot("a")).ok
+        body = maps.get(timeout=5.0)  # a failed body is in the planning map from now on (issue 11)
+        assert body.version == 1 and body.ids == ["body:a"] and body.closures == [[1.7, 1.7, 2.3, 2.3]]
         assert not ask(FailRobot("nobody")).ok
         closed = ask(CloseRoad(19.5, 6.0, 21.5, 8.0))
-        assert closed.ok and closed.closure and closed.map_version == 1
+        assert closed.ok and closed.closure and closed.map_version == 2
         ev = maps.get(timeout=5.0)
-        assert ev.version == 1 and ev.closures == [[19.5, 6.0, 21.5, 8.0]]
+        assert ev.version == 2 and ev.closures == [[19.5, 6.0, 21.5, 8.0], [1.7, 1.7, 2.3, 2.3]]
         bad = None
         for r in s.get(k.world_control, payload=b"\x01garbage", timeout=5.0):
             assert r.ok is not None, "the world answers a bad request with an error reply, not an error"
