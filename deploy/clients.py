@@ -24,9 +24,10 @@ from shared.bus.errors import BusError
 from shared.bus.node import StopFlag
 from shared.bus.options import add_auth_argument, point
 from shared.bus.session import DEFAULT_ENDPOINT, client_config
+from shared.errors import WireError
 from shared.keys import DEFAULT_NS, Keys
 from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply, SubmitReply, SubmitTask
-from shared.wire import ErrorReply, WireError, decode, encode
+from shared.wire import ErrorReply, decode, encode
 
 REJECTED = 3
 

@@ -45,6 +45,7 @@ class Child:
         return self.proc.pid
 
     def _read(self) -> None:
+        assert self.proc.stdout is not None  # opened with stdout=PIPE
         for line in self.proc.stdout:
             line = line.rstrip("\n")
             self.lines.append(line)

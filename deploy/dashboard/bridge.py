@@ -25,10 +25,11 @@ import zenoh
 
 from shared.bus.errors import BusError
 from shared.bus.session import BusConfig, open_session
+from shared.errors import WireError
 from shared.keys import Keys
 from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply
 from shared.msgs_world import MapChange, WorldPoses
-from shared.wire import ErrorReply, WireError, decode, encode, plain
+from shared.wire import ErrorReply, decode, encode, plain
 
 log = logging.getLogger("jitfleet.dashboard")
 
@@ -203,6 +204,7 @@ class Bridge:
                         return decode(r.ok.payload.to_bytes(), *types, ErrorReply)
                     except WireError as e:
                         return ErrorReply(f"unreadable reply: {e}")
+                assert r.err is not None  # a reply is either ok or err
                 data = r.err.payload.to_bytes()
                 try:
                     return decode(data, ErrorReply)
