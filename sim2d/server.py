@@ -114,11 +114,13 @@ def _closure(text: str) -> ClosureSpec:
 
 
 def parse_args(argv) -> Config:
-    ap = argparse.ArgumentParser(prog="jitfleet world", description="The jitfleet 2-D warehouse world (Pymunk) over Zenoh.")
+    ap = argparse.ArgumentParser(prog="jitfleet world",
+                                 description="The jitfleet 2-D warehouse world (Pymunk) over Zenoh.")
     ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     ap.add_argument("--ns", default=DEFAULT_NS, help="fleet namespace: keys live under jitfleet/<ns>/")
     add_auth_argument(ap)
-    ap.add_argument("--map", dest="map_path", type=Path, default=default_map_path(), help="map.yaml (ROS map_server format)")
+    ap.add_argument("--map", dest="map_path", type=Path, default=default_map_path(),
+                    help="map.yaml (ROS map_server format)")
     ap.add_argument("--speed", type=_speed, default=1.0, help="simulated seconds per wall second, or 'max'")
     ap.add_argument("--rate", type=positive("--rate"), default=20.0, help="poses/clock per simulated second")
     ap.add_argument("--record", type=Path, default=None, help="write poses as JSON lines to this file")
@@ -344,6 +346,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                     payload = q.payload
                     try:
                         msg = decode(payload.to_bytes() if payload is not None else b"", SpawnRobot, RemoveRobot)
+                        assert isinstance(msg, SpawnRobot | RemoveRobot)  # decode gives one of the types asked for
                         reply = (service.control(msg) if msg.id == rid else
                                  ControlReply(False, f"{keys.world_body(rid)} is for {rid}'s body, not {msg.id}'s",
                                               world.time))

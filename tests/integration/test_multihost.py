@@ -121,7 +121,8 @@ def test_fleet_across_three_hosts_delivers_every_task_and_refuses_every_forbidde
     try:
         children = start_fleet(cfg, lambda name: hosts.prefix(HOST_OF.get(name, "c")))
         probe = Child("probe", [*hosts.prefix("c"), sys.executable, "-m", "tests.integration.fleet_probe",
-                                "--connect", cfg.endpoint, "--ns", cfg.ns, "--secrets", str(cfg.secrets)], cwd=str(ROOT))
+                                "--connect", cfg.endpoint, "--ns", cfg.ns, "--secrets", str(cfg.secrets)],
+                      cwd=str(ROOT))
         children.append(probe)
         line = probe.wait_for(lambda ln: ln.startswith("{"), 300.0)
         res = json.loads(line)
