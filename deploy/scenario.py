@@ -68,6 +68,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from deploy.errors import ConfigError
 from deploy.launcher import (
@@ -83,12 +84,14 @@ from deploy.launcher import (
 from deploy.process import free_port
 from deploy.report import write_report
 from shared.bus.node import StopFlag
+from shared.clock import WorldClock
+from shared.errors import WireError
 from shared.generate import poisson_times
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Mode
 from shared.msgs_fleet import FleetEvent, StatusReply, SubmitReply, SubmitTask
 from shared.msgs_world import CloseRoad, ControlReply, OpenRoad, StatusRequest, WorldStatus
-from shared.wire import WireError, decode, encode
+from shared.wire import decode, encode
 
 SCENARIO_FIELDS = {"name", "description", "time_limit", "transform", "tasks", "generator", "events"}
 TASK_FIELDS = {"id", "submit_at", "pickup", "delivery", "delivery_time", "load_time", "unload_time", "skills"}
@@ -302,9 +305,9 @@ def load_scenario(path: str | Path) -> Scenario:
     for t in tasks:
         if t.delivery_time < t.submit_at:
             errors.append(f"task {t.id}: delivery_time {t.delivery_time:g} is before submit_at {t.submit_at:g}")
-        for k, p in (("pickup", t.pickup), ("delivery", t.delivery)):
+        for k, pt in (("pickup", t.pickup), ("delivery", t.delivery)):
             try:  # every point free for the largest robot of the fleet
-                omap.check_point(p, f"task {t.id} {k}", rmax)
+                omap.check_point(pt, f"task {t.id} {k}", rmax)
             except Exception as e:
                 errors.append(str(e))
     if tf is not None:
@@ -313,35 +316,35 @@ def load_scenario(path: str | Path) -> Scenario:
 
     events: list[SEvent] = []
     robots = {r.id for r in fleet.robots}
-    for i, e in enumerate(scen.get("events", []) or []):
+    for i, ev in enumerate(scen.get("events", []) or []):
         what = f"events[{i}]"
-        kind = e.get("kind") if isinstance(e, dict) else None
+        kind = ev.get("kind") if isinstance(ev, dict) else None
         if kind not in EVENT_FIELDS:
             errors.append(f"{what}: kind must be one of {sorted(EVENT_FIELDS)}, got {kind!r}")
             continue
-        _unknown(e, EVENT_FIELDS[kind], what, errors)
-        at = _num(e.get("at"), f"{what}: at", errors, 0.0)
+        _unknown(ev, EVENT_FIELDS[kind], what, errors)
+        at = _num(ev.get("at"), f"{what}: at", errors, 0.0)
         if at is None:
             continue
         if kind == "kill":
-            if e.get("robot") not in robots:
-                errors.append(f"{what}: robot must be one of {sorted(robots)}, got {e.get('robot')!r}")
+            if ev.get("robot") not in robots:
+                errors.append(f"{what}: robot must be one of {sorted(robots)}, got {ev.get('robot')!r}")
                 continue
-            wd = e.get("while_driving", False)
+            wd = ev.get("while_driving", False)
             if not isinstance(wd, bool):
                 errors.append(f"{what}: while_driving must be true or false")
                 wd = False
-            events.append(SEvent("kill", at, robot=e["robot"], while_driving=wd))
+            events.append(SEvent("kill", at, robot=ev["robot"], while_driving=wd))
         else:
-            rect = e.get("rect")
+            rect = ev.get("rect")
             if not (isinstance(rect, list) and len(rect) == 4 and rect[2] > rect[0] and rect[3] > rect[1]):
                 errors.append(f"{what}: rect must be [x0, y0, x1, y1] with x1 > x0, y1 > y0, got {rect!r}")
                 continue
-            until = e.get("until")
+            until = ev.get("until")
             if until is not None and (_num(until, f"{what}: until", errors) or 0) <= at:
                 errors.append(f"{what}: until must be after at")
                 continue
-            cid = str(e.get("id", f"closure{i}"))
+            cid = str(ev.get("id", f"closure{i}"))
             events.append(SEvent("close_road", at, rect=[float(x) for x in rect], id=cid, until=until))
             if until is not None:
                 events.append(SEvent("open_road", float(until), rect=[float(x) for x in rect], id=cid))
@@ -418,7 +421,7 @@ def _generate(gen: dict, omap: OccupancyMap, errors: list[str], start_index: int
             i = free[rng.integers(len(free))] if free else min(
                 range(len(deli)), key=lambda i: max([b for _, b in busy.get(deli[i][0], [])] + [-1.0]))
         else:
-            i = rng.integers(len(deli))
+            i = int(rng.integers(len(deli)))
         dn, dp = deli[i]
         busy.setdefault(dn, []).append((float(ta), due + unload[1]))
         u = rng.random()
@@ -428,8 +431,9 @@ def _generate(gen: dict, omap: OccupancyMap, errors: list[str], start_index: int
             if u < acc:
                 sk = [n]
                 break
-        out.append(STask(f"Q{start_index + k:03d}", round(float(ta), 3), tuple(pp), tuple(dp), round(due, 3), round(float(rng.uniform(*load)), 2),
-                         round(float(rng.uniform(*unload)), 2), sk, {"pickup": pn, "delivery": dn}))
+        out.append(STask(f"Q{start_index + k:03d}", round(float(ta), 3), tuple(pp), tuple(dp), round(due, 3),
+                         round(float(rng.uniform(*load)), 2), round(float(rng.uniform(*unload)), 2), sk,
+                         {"pickup": pn, "delivery": dn}))
     return out
 
 
@@ -498,9 +502,24 @@ class Runner:
         self.samples: list[dict] = []  # status polls: t, modes
         self.performed: list[dict] = []  # scripted events as performed
         self.t0 = 0.0
+        self._sub: zenoh.Subscriber | None = None  # the events listener, while run() runs
 
     def say(self, line: str) -> None:
         self.progress.say(line)
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The launcher's session: run() opens it before any listener or request."""
+        s = self.launcher.session
+        assert s is not None, "the launcher's session is not open"
+        return s
+
+    @property
+    def clock(self) -> WorldClock:
+        """The launcher's world clock, made with its session."""
+        c = self.launcher.clock
+        assert c is not None, "the launcher's session is not open"
+        return c
 
     # the run's own listeners
     def _listen(self) -> None:
@@ -514,15 +533,15 @@ class Runner:
                 self.events.append({"t": ev.t, "kind": ev.kind, "robot": ev.robot, "task": ev.task,
                                     "detail": ev.detail, "data": ev.data})
 
-        self._sub = self.launcher.session.declare_subscriber(self.launcher.keys.events, on_event)
+        self._sub = self.session.declare_subscriber(self.launcher.keys.events, on_event)
 
     def submit_async(self, t: STask) -> None:
         """Send the submission and return: the reply (after the plan that decides it) lands in self.replies."""
 
-        msg = SubmitTask(tuple(t.pickup), tuple(t.delivery), self.t0 + t.delivery_time, False, t.load_time,
+        msg = SubmitTask(t.pickup, t.delivery, self.t0 + t.delivery_time, False, t.load_time,
                          t.unload_time, list(t.skills), t.id)
-        self.submitted[t.id] = self.launcher.clock.now()
-        got = []
+        self.submitted[t.id] = self.clock.now()
+        got: list[dict] = []
 
         def on_reply(r):
             if got:
@@ -537,15 +556,15 @@ class Runner:
                 d = {"accepted": False, "task": t.id, "code": "error_reply",
                      "reason": r.err.payload.to_bytes().decode("utf-8", "replace")}
             got.append(d)
-            d["t"] = self.launcher.clock.now()
+            d["t"] = self.clock.now()
             with self.lock:
                 self.replies[t.id] = d
 
-        self.launcher.session.get(self.launcher.keys.tasks, handler=on_reply, payload=encode(msg), timeout=15.0)
+        self.session.get(self.launcher.keys.tasks, handler=on_reply, payload=encode(msg), timeout=15.0)
 
     def world_control(self, msg) -> dict:
 
-        for r in self.launcher.session.get(self.launcher.keys.world_control, payload=encode(msg), timeout=5.0):
+        for r in self.session.get(self.launcher.keys.world_control, payload=encode(msg), timeout=5.0):
             if r.ok is not None:
                 try:
                     return asdict(decode(r.ok.payload.to_bytes(), ControlReply))
@@ -559,8 +578,8 @@ class Runner:
         if not hasattr(self, "_stations"):
             omap = OccupancyMap.load(self.scen.fleet.map)
             self._stations = [p for named in omap.stations.values() for p in named.values()]
-        for r in self.launcher.session.get(self.launcher.keys.world_status, payload=encode(StatusRequest()),
-                                           timeout=2.0):
+        for r in self.session.get(self.launcher.keys.world_status, payload=encode(StatusRequest()),
+                                  timeout=2.0):
             if r.ok is None:
                 continue
             try:
@@ -576,7 +595,7 @@ class Runner:
 
     def perform(self, ev: SEvent, closures: dict) -> None:
 
-        now = self.launcher.clock.now()
+        now = self.clock.now()
         rec = {"kind": ev.kind, "scheduled": ev.at, "t": now - self.t0, "t_world": now}
         if ev.kind == "kill":
             child = next((c for c in self.launcher.children if c.name == f"agent-{ev.robot}"), None)
@@ -587,6 +606,7 @@ class Runner:
                 os.kill(child.pid, signal.SIGKILL)
                 rec.update(ok=True, pid=child.pid, detail=f"kill -9 {child.pid} (agent {ev.robot})")
         elif ev.kind == "close_road":
+            assert ev.rect is not None  # load_scenario gives every close_road its rect
             x0, y0, x1, y1 = ev.rect
             rep = self.world_control(CloseRoad(x0, y0, x1, y1, ev.id))
             closures[ev.id] = rep.get("closure") or ev.id
@@ -619,7 +639,7 @@ class Runner:
         act = sum(1 for r in robots.values() if r.mode == Mode.ACTIVE)
         rest = sum(1 for r in robots.values() if r.mode == Mode.REST)
         fail = sum(1 for r in robots.values() if r.mode == Mode.FAILED)
-        t = (st.t if st is not None else self.launcher.clock.now()) - self.t0
+        t = (st.t if st is not None else self.clock.now()) - self.t0
         return (f"[{self.scen.name}] t={t:7.1f}s  tasks {len(self.submitted)}/{len(self.scen.tasks)} sent: "
                 f"delivered {n['delivered']} late {n['late']} failed {n['failed']} rejected {n['rejected']}"
                 f"  robots active {act} resting {rest}" + (f" failed {fail}" if fail else ""))
@@ -628,7 +648,7 @@ class Runner:
         cfg = self.scen.fleet
         self.dir.mkdir(parents=True, exist_ok=True)
         wall0 = time.monotonic()
-        result = {"ok": False}
+        result: dict[str, Any] = {"ok": False}
         try:
             self.say(f"scenario {self.scen.name}: {len(cfg.robots)} robot(s), {len(self.scen.tasks)} task(s), "
                      f"{len(self.scen.events)} scripted event(s), world speed {cfg.world_speed}, "
@@ -640,7 +660,7 @@ class Runner:
                 return result
             self.launcher.open_session()
             self._listen()
-            if not self.launcher.clock.wait_until_synced(10.0):
+            if not self.clock.wait_until_synced(10.0):
                 result["error"] = "no world clock"
                 return result
             # robots must be registered and idle before the clock of the scenario starts
@@ -655,7 +675,7 @@ class Runner:
                 if not stop.is_set():
                     result["error"] = "not every agent registered with the coordinator within 30 s"
                     return result
-            self.t0 = self.launcher.clock.now()
+            self.t0 = self.clock.now()
             lock = lockstep(cfg)
             if lock:  # hold at the first submission or event, then let the world run
                 first = min([t.submit_at for t in self.scen.tasks] + [e.at for e in self.scen.events], default=0.0)
@@ -671,12 +691,15 @@ class Runner:
             st = None
             ended_why = "time limit"
             while not stop.is_set():
-                now = self.launcher.clock.now() - self.t0 + EPS
+                now = self.clock.now() - self.t0 + EPS
                 while pending and now >= pending[0].submit_at:
                     self.submit_async(pending.pop(0))
                 while todo and now >= todo[0].at:
-                    if todo[0].while_driving and now < todo[0].at + 30.0 and not self.driving_clear(todo[0].robot):
-                        break  # check again on the next turn of the loop
+                    ev = todo[0]
+                    if ev.while_driving and now < ev.at + 30.0:
+                        assert ev.robot is not None  # while_driving is a kill's, and a kill names its robot
+                        if not self.driving_clear(ev.robot):
+                            break  # check again on the next turn of the loop
                     self.perform(todo.pop(0), closures)
                 if time.monotonic() - last_poll >= 0.2:
                     last_poll = time.monotonic()
@@ -701,7 +724,7 @@ class Runner:
                 if now >= self.scen.time_limit:
                     break
                 wait = 0.1
-                spd = self.launcher.clock.speed if self.launcher.clock.speed > 0 else 1.0
+                spd = self.clock.speed if self.clock.speed > 0 else 1.0
                 nxt = pending[0].submit_at if pending else math.inf
                 if todo:
                     # a kill waiting for its robot to drive: let the world run on in small steps meanwhile
@@ -718,15 +741,15 @@ class Runner:
             states = self.task_states(st)
             self.progress.show(self.line(st, states), force=True)
             self.progress.close()
-            self.say(f"scenario {self.scen.name} stopped: {ended_why} (world t={self.launcher.clock.now() - self.t0:.1f}"
-                     f" s, wall {time.monotonic() - wall0:.1f} s)")
+            self.say(f"scenario {self.scen.name} stopped: {ended_why} "
+                     f"(world t={self.clock.now() - self.t0:.1f} s, wall {time.monotonic() - wall0:.1f} s)")
             result = {"ok": st is not None, "ended": ended_why, "status": _status_dict(st),
                       "wall_s": round(time.monotonic() - wall0, 2), "startup_wall_s": round(t_up, 2),
-                      "t_end": (self.launcher.clock.now() - self.t0)}
+                      "t_end": (self.clock.now() - self.t0)}
             return result
         finally:
             try:
-                if getattr(self, "_sub", None) is not None:
+                if self._sub is not None:
                     self._sub.undeclare()
             except Exception:
                 pass
@@ -751,7 +774,8 @@ class Runner:
                              "world_speed": cfg.world_speed, "speed_factor": cfg.speed_factor,
                              "map": str(cfg.map)},
                 "robots": [{"id": r.id, "class": r.cls, "pose": list(r.pose), "speed": r.speed, "radius": r.radius,
-                            "skills": list(r.skills), "mode": r.mode.value, "charger": list(r.charger) if r.charger else None}
+                            "skills": list(r.skills), "mode": r.mode.value,
+                            "charger": list(r.charger) if r.charger else None}
                            for r in cfg.robots],
                 "tasks": [asdict(t) for t in self.scen.tasks],
                 "scripted": [asdict(e) for e in self.scen.events],
