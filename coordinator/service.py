@@ -505,7 +505,7 @@ class Service:
             try:
                 if rep.ok is not None:
                     self.inbox.put(RoadAnswer(q, req, decode(rep.ok.payload.to_bytes(), ControlReply)))
-                else:
+                elif rep.err is not None:
                     self.inbox.put(RoadAnswer(q, req, None, rep.err.payload.to_bytes().decode("utf-8", "replace")))
             except WireError as e:
                 self.inbox.put(RoadAnswer(q, req, None, f"bad reply from the world: {e}"))

@@ -39,6 +39,9 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import zenoh
 
 from coordinator.state import DEFAULT_SPEED_FACTOR
 from deploy.errors import ConfigError
@@ -49,7 +52,7 @@ from shared.bus.node import StopFlag
 from shared.bus.qos import Role, declare_publisher
 from shared.bus.session import open_client
 from shared.clock import WorldClock
-from shared.errors import SpecError, ValidationError
+from shared.errors import SpecError, ValidationError, WireError
 from shared.keys import Keys
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Mode
@@ -57,7 +60,7 @@ from shared.msgs_fleet import ReplyCode, RobotStatus, StatusQuery, StatusReply, 
 from shared.msgs_world import WorldClock as ClockMsg
 from shared.msgs_world import WorldHold
 from shared.spec import FleetSpec, RobotSpec
-from shared.wire import WireError, decode, encode, plain
+from shared.wire import decode, encode, plain
 
 TOP = {"map", "router", "ns", "world_speed", "speed_factor", "world", "coordinator", "agents", "classes",
        "robots", "tasks", "duration"}
@@ -379,12 +382,12 @@ class Launcher:
         self.tty = hasattr(out, "isatty") and out.isatty()
         self.view_every = 0.5 if self.tty else view_every
         self.echo = echo
-        self.children = []
-        self.session = None
-        self.clock = None
-        self._decl = []
+        self.children: list[Child] = []
+        self.session: zenoh.Session | None = None  # the launcher's own client (operator), once the fleet is up
+        self.clock: WorldClock | None = None
+        self._decl: list[Any] = []
         self._drawn = 0
-        self.submitted: list[tuple[float, object]] = []  # (world time, SubmitReply)
+        self.submitted: list[tuple[float, SubmitReply]] = []  # (world time, SubmitReply)
         self.restarts: dict[str, int] = {}  # supervised process -> restarts so far
         self._restart_at: dict[str, float] = {}  # supervised process -> when (monotonic) it is restarted
 
@@ -440,18 +443,18 @@ class Launcher:
 
         self.keys = Keys(self.cfg.ns)
         auth = str(self.cfg.secrets / f"{OPERATOR}.json5") if self.cfg.secure else None
-        self.session = open_client(self.cfg.endpoint, auth=auth)
-        self.clock = WorldClock()
+        self.session = session = open_client(self.cfg.endpoint, auth=auth)
+        self.clock = clock = WorldClock()
 
-        def on_clock(s):
+        def on_clock(s: zenoh.Sample) -> None:
             try:
                 m = decode(s.payload.to_bytes(), ClockMsg)
             except WireError:
                 return
-            self.clock.update(m.t, m.speed)
+            clock.update(m.t, m.speed)
 
-        self._decl.append(self.session.declare_subscriber(self.keys.world_clock, on_clock))
-        self.pub_hold = declare_publisher(self.session, self.keys.world_hold, Role.PLAN)
+        self._decl.append(session.declare_subscriber(self.keys.world_clock, on_clock))
+        self.pub_hold = declare_publisher(session, self.keys.world_hold, Role.PLAN)
 
     def hold(self, holder: str, until: float, lease: float = 3.0) -> None:
         """Lockstep: hold the world at world time `until` (inf releases); a free-running world ignores it."""
@@ -463,8 +466,9 @@ class Launcher:
         if lockstep(self.cfg):
             self.hold("start", math.inf)
 
-    def status(self, timeout: float = 2.0):
-
+    def status(self, timeout: float = 2.0) -> StatusReply | None:
+        """The coordinator's status, or None when it does not answer within `timeout` wall seconds."""
+        assert self.session is not None, "open_session first"
         for r in self.session.get(self.keys.status, payload=encode(StatusQuery()), timeout=timeout):
             if r.ok is not None:
                 try:
@@ -473,8 +477,9 @@ class Launcher:
                     return None
         return None
 
-    def submit(self, t: TaskCfg):
-
+    def submit(self, t: TaskCfg) -> SubmitReply:
+        """Submit one scripted task; its reply (a refusal when the coordinator does not answer)."""
+        assert self.session is not None, "open_session first"
         msg = SubmitTask(t.pickup, t.delivery, t.delivery_time, t.relative, t.load_time, t.unload_time,
                          list(t.skills), t.id)
         for r in self.session.get(self.keys.tasks, payload=encode(msg), timeout=10.0):
@@ -554,10 +559,12 @@ class Launcher:
             if not self.start_all(stop):
                 return 0 if stop.is_set() else 1
             self.open_session()
-            if not self.clock.wait_until_synced(10.0):
+            clock = self.clock
+            assert clock is not None
+            if not clock.wait_until_synced(10.0):
                 self.say("jitfleet up: no world clock")
                 return 1
-            t_start = self.clock.now()
+            t_start = clock.now()
             lock = lockstep(self.cfg)
             if lock and self.cfg.tasks:  # a lockstep world waits at each scripted submission until it is sent
                 self.hold("launcher", t_start + self.cfg.tasks[0].submit_at)
@@ -568,11 +575,11 @@ class Launcher:
             reported: set = set()
             last_view = 0.0
             while not stop.is_set():
-                now = self.clock.now()
+                now = clock.now()
                 while pending and now - t_start + 1e-6 >= pending[0].submit_at:
                     t = pending.pop(0)
                     rep = self.submit(t)
-                    self.submitted.append((self.clock.now(), rep))
+                    self.submitted.append((clock.now(), rep))
                     self._drawn = 0
                     if rep.accepted:
                         self.say(f"t={now:8.2f} submitted {rep.task}: accepted, robot {rep.robot}")
@@ -586,14 +593,14 @@ class Launcher:
                     st = self.status()
                     self.view(st)
                     if until_done and not pending and st is not None and self._all_ended(st):
-                        self.say(f"t={self.clock.now():8.2f} every scripted task has ended")
+                        self.say(f"t={clock.now():8.2f} every scripted task has ended")
                         break
                 wait = 0.5 if self.tty else 0.25
                 if lock:
                     self.hold("launcher", t_start + pending[0].submit_at if pending else math.inf)
                     wait = min(wait, 0.02) if pending else wait
                 elif pending:
-                    speed = self.clock.speed if self.clock.speed > 0 else 1.0
+                    speed = clock.speed if clock.speed > 0 else 1.0
                     wait = min(wait, max(0.0, (t_start + pending[0].submit_at - now) / speed))
                 stop.wait(wait)
             if json_status is not None:
@@ -611,7 +618,7 @@ class Launcher:
             self.stop_all()
         return rc
 
-    def _all_ended(self, st) -> bool:
+    def _all_ended(self, st: StatusReply) -> bool:
         """Every submitted task is delivered, late, failed or rejected (rejected at submission counts)."""
         ended = {"delivered", "late", "failed", "rejected"}
         for _, rep in self.submitted:
@@ -701,9 +708,9 @@ def run(a) -> int:
     if a.world_speed:
         cfg.world_speed = a.world_speed
     cfg.dashboard = None if a.no_dashboard else a.dashboard_listen
-    err = apply_security(cfg, a)
-    if err:
-        print(f"jitfleet up: {err}", file=sys.stderr)
+    sec_err = apply_security(cfg, a)
+    if sec_err:
+        print(f"jitfleet up: {sec_err}", file=sys.stderr)
         return 2
     if a.check:
         write_spec(cfg)

@@ -48,7 +48,7 @@ from shared.costs import KAPPA, first_row, subsequent_rows, task_legs
 from shared.errors import ValidationError, WireError
 from shared.keys import Keys
 from shared.maps import OccupancyMap, Rect, default_map_path
-from shared.model import Mode, Robot, RobotClass, Task
+from shared.model import Mode, Point, Robot, RobotClass, Task
 from shared.msgs_fleet import (
     AgentReport,
     AgentStatus,
@@ -58,6 +58,7 @@ from shared.msgs_fleet import (
     Hello,
     PlanRequest,
     Register,
+    ReportKind,
     chain_from_links,
 )
 from shared.msgs_world import (
@@ -216,7 +217,7 @@ def cost_rows(spec: RobotSpec, req: PlanRequest, oracle: Any, map_version: int,
     if av is None:
         return None
     tasks, legs = (cache or TaskCache()).tasks(req.tasks, oracle, map_version)
-    robot = Robot(spec.id, tuple(av.pose), spec.speed, spec.radius, frozenset(spec.skills),
+    robot = Robot(spec.id, (av.pose[0], av.pose[1]), spec.speed, spec.radius, frozenset(spec.skills),
                   Mode(av.mode) if av.mode in (Mode.ACTIVE, Mode.REST) else Mode.ACTIVE, av.time)
     fr = first_row(robot, tasks, oracle, req.t_ref, req.speed_factor, KAPPA, legs)
     shard = [k for k in req.shards.get(spec.id, []) if 0 <= k < len(tasks)]
@@ -292,9 +293,9 @@ class Agent:
         self.clock = WorldClock() if cfg.world else WallClock(start=time.time())  # Unix seconds, as the coordinator
         self.q: queue.Queue[tuple] = queue.Queue()
         self._poses_lock = threading.Lock()
-        self._poses = None  # latest WorldPoses
+        self._poses: WorldPoses | None = None  # latest WorldPoses
         self._poses_pending = False
-        self.pose = tuple(self.spec.pose)
+        self.pose: Point = self.spec.pose
         self.velocity = (0.0, 0.0)
         self.neighbours: list = []
         self.body = None if cfg.world else KinematicBody(self.spec.pose, self.spec.speed, self.spec.accel)
@@ -307,7 +308,7 @@ class Agent:
         self.task_cache = TaskCache()  # tasks and legs costed in earlier rounds (costing thread only)
         self.plan_q: queue.Queue = queue.Queue()  # PlanRequests for the costing thread
         self._costing: threading.Thread | None = None
-        self.decl = []  # every declared entity, kept alive for the process's life
+        self.decl: list[Any] = []  # every declared entity, kept alive for the process's life
         jpath = cfg.journal if cfg.journal is not None else default_journal_path(cfg.bus.ns, self.spec.id)
         self.journal = Journal(None if str(jpath).lower() == "none" else jpath)
         self.coordinator_up: bool | None = None  # the coordinator's liveliness token, as last seen
@@ -356,10 +357,12 @@ class Agent:
         except WireError as e:
             self.q.put(("bad", f"clock: {e}"))
             return
-        self.clock.update(m.t, m.speed)
+        if isinstance(self.clock, WorldClock):  # subscribed only with a world
+            self.clock.update(m.t, m.speed)
         wall = time.monotonic()
         last, self.last_clock_wall = self.last_clock_wall, wall
-        if last is not None and wall - last > max(2.0, 2.0 * self.cfg.bus.lease_ms / 1000.0):
+        lease_s = (self.cfg.bus.lease_ms or DEFAULT_LEASE_MS) / 1000.0
+        if last is not None and wall - last > max(2.0, 2.0 * lease_s):
             self.q.put(("link", wall - last))  # no clock for longer than a lease: our own link was down
 
     def _on_plan_request(self, item: Any) -> None:
@@ -477,21 +480,25 @@ class Agent:
         self.pub_register.put(encode(Register(self.spec, os.getpid())))
 
     # --- reports -------------------------------------------------------------------------------
-    def mode(self) -> str:
+    def mode(self) -> Mode:
+        """REST at (or on the way to) its charger with nothing to do, else ACTIVE."""
         ex = self.executor
         if ex.committed is None and not ex.queue and ex.phase in (Phase.TO_REST, Phase.RESTING):
-            return "rest"
+            return Mode.REST
         if ex.committed is None and not ex.queue and ex.phase == Phase.IDLE and self.spec.mode == Mode.REST \
                 and ex.plan_id == 0:
-            return "rest"
-        return "active"
+            return Mode.REST
+        return Mode.ACTIVE
 
-    def availability(self):
+    def availability(self) -> Availability:
+        """Where and from when (world time) this robot is free, as the coordinator plans it."""
         pose, t, committed = self.executor.availability(self.clock.now())
-        return Availability(tuple(pose), float(t), self.mode(), committed)
+        return Availability((pose[0], pose[1]), float(t), self.mode(), committed)
 
-    def report(self, kind: str, task=None, detail: str = "", t: float | None = None) -> None:
-        rep = AgentReport(self.spec.id, kind, self.clock.now() if t is None else t, tuple(self.pose), task,
+    def report(self, kind: ReportKind | str, task: str | None = None, detail: str = "",
+               t: float | None = None) -> None:
+        """Publish an AgentReport of `kind` at world time `t` (now by default), with the availability."""
+        rep = AgentReport(self.spec.id, ReportKind(kind), self.clock.now() if t is None else t, self.pose, task,
                           self.executor.plan_id, self.availability(), detail)
         self.pub_report.put(encode(rep))
         if kind not in ("state",):
@@ -516,7 +523,7 @@ class Agent:
         av = self.availability()
         entries = self.replay_entries()
         for e in entries:
-            self.pub_report.put(encode(AgentReport(self.spec.id, e.kind, e.t, tuple(self.pose), e.task, e.plan_id,
+            self.pub_report.put(encode(AgentReport(self.spec.id, ReportKind(e.kind), e.t, self.pose, e.task, e.plan_id,
                                                    av, e.detail, replay=True, due=e.due)))
         self.report("state", None, f"replayed {len(entries)} journal entr{'y' if len(entries) == 1 else 'ies'}")
         log.info("replayed %d journal entries (%s)", len(entries), why)
@@ -638,7 +645,7 @@ class Agent:
 
     def on_status(self, q) -> None:
         ex = self.executor
-        st = AgentStatus(self.spec.id, self.mode(), ex.phase.value, self.clock.now(), tuple(self.pose),
+        st = AgentStatus(self.spec.id, self.mode(), ex.phase.value, self.clock.now(), self.pose,
                          ex.committed.id if ex.committed else None, ex.loaded, ex.chain_ids(), ex.plan_id,
                          self.map.version, self.cfg.world, os.getpid(), len(ex.delivered), self.plans_seen,
                          self.rows_sent, self.coordinator or "", self.ignored)
@@ -661,6 +668,7 @@ class Agent:
         if self.pub_cmd is not None:
             self.pub_cmd.put(encode(VelocityCmd(self.spec.id, *self.last_cmd, t, self.poses_seq)))
         else:
+            assert self.body is not None  # a world-less agent integrates its own body
             self.body.apply(cmd, self.cfg.control_dt)
             self.pose = (self.body.x, self.body.y)
             self.velocity = (self.body.vx, self.body.vy)
@@ -741,7 +749,8 @@ class Agent:
     def halt(self) -> None:
         if self.pub_cmd is not None:
             try:
-                self.pub_cmd.put(encode(VelocityCmd(self.spec.id, 0.0, 0.0, self.clock.now())))  # step -1: not an answer
+                # step -1: not an answer to a poses message
+                self.pub_cmd.put(encode(VelocityCmd(self.spec.id, 0.0, 0.0, self.clock.now())))
             except Exception:
                 pass
 
@@ -775,7 +784,7 @@ def _serve(cfg: AgentConfig, node: Node) -> int:
             except RuntimeError as e:
                 print(f"jitfleet agent {rid}: {e}", file=sys.stderr)
                 return 1
-            if not agent.clock.wait_until_synced(cfg.spawn_timeout):
+            if isinstance(agent.clock, WorldClock) and not agent.clock.wait_until_synced(cfg.spawn_timeout):
                 print(f"jitfleet agent {rid}: no world clock on {agent.keys.world_clock}", file=sys.stderr)
                 return 1
         n, dt = agent.warm_up()
