@@ -70,6 +70,7 @@ class Keys:
 
     @property
     def world_body_all(self) -> str:
+        """Every robot's body queryable (the world serves them)."""
         return f"{self.root}/world/body/*"
 
     # --- fleet (agents and coordinator) ---------------------------------------------------------

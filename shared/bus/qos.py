@@ -57,6 +57,8 @@ class Role(StrEnum):
 
 @dataclass(frozen=True, slots=True)
 class QoS:
+    """How a publisher of one role sends: its Zenoh priority, congestion control and express flag."""
+
     priority: zenoh.Priority
     congestion: zenoh.CongestionControl
     express: bool = False

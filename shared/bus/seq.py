@@ -22,6 +22,7 @@ class SeqGaps:
         self.lost_by: dict[str, int] = {}
 
     def see(self, source: str, seq: int) -> int:
+        """Count message `seq` from `source`; returns how many of its numbers were skipped (0: none lost)."""
         if seq <= 0:
             return 0
         self.received += 1
