@@ -96,14 +96,24 @@ def _class_solution(pred: IntArray, robot_rows: IntArray, task_cols: IntArray, d
 
 
 class _Classes:
-    """Per-class sub-problems of one Problem, solved on demand and memoised by task set."""
+    """Per-class sub-problems of one Problem, solved on demand and memoised by task set.
 
-    def __init__(self, problem: Problem, robot_ok: BoolArray, weights: FloatArray, candidates: int | None) -> None:
+    `free` marks robot rows that cost nothing to use: in a window of the rolling horizon
+    (`windows.py`), a robot whose chain already holds earlier tasks is a row at the end of that chain
+    (weight 0), so extending it is neither a new robot nor a woken one. The score counts only the
+    other robots, and class covers count the chains that no free row can start."""
+
+    def __init__(self, problem: Problem, robot_ok: BoolArray, weights: FloatArray, candidates: int | None,
+                 free: BoolArray | None = None) -> None:
         self.p = problem
         self.cls = problem.robot_class_index()
         self.robot_ok = robot_ok  # robots that may be used
         self.weights = weights  # per robot: activation weight in units of the distance bound
         self.candidates = candidates
+        self.free = free if free is not None and free.any() else None
+        # per robot: 1 if using it counts as a robot in the score (0 for free rows)
+        self.paid: IntArray = np.ones(len(problem.robots), dtype=np.int64) if self.free is None else (
+            (~self.free).astype(np.int64))
         self.memo: dict[tuple[int, frozenset[int]], ClassSolution] = {}
         self.solves = 0  # LSA solves done
         self.evals = 0  # class solutions asked for (solves + memo hits)
@@ -111,6 +121,7 @@ class _Classes:
         self._dense_arcs: dict[int, BoolArray] = {}
         self.cover_memo: dict[tuple[int, frozenset[int]], int] = {}
         self.cover_solves = 0  # maximum matchings done
+        self._free_arcs: dict[int, BoolArray] = {}
 
     @cached_property
     def due(self) -> FloatArray:
@@ -142,6 +153,8 @@ class _Classes:
         if v is None:
             if not tasks:
                 v = 0
+            elif self.free is not None and (self.free & self.robot_ok & (self.cls == c)).any():
+                v = self._cover_from_free(c, tasks)
             else:
                 # Latest tasks first: scipy's Hopcroft-Karp was up to 1000x slower on time-ascending
                 # order for these interval-like graphs (measured: 0.2 ms vs 240 ms at 300 tasks).
@@ -157,6 +170,29 @@ class _Classes:
             self.cover_solves += 1
             self.cover_memo[key] = v
         return v
+
+    def _cover_from_free(self, c: int, tasks: frozenset[int]) -> int:
+        """`cover` when class c has free rows: the chains left after a maximum matching of the arcs
+        among `tasks` and from the free rows into them (a free row starts a chain at no cost)."""
+        idx = np.fromiter(sorted(tasks, reverse=True), dtype=np.int64, count=len(tasks))
+        G = self._free_arcs.get(c)
+        if G is None:  # [tasks + free rows, tasks]: arcs among the tasks, then from the free rows
+            free = np.nonzero(self.free & self.robot_ok & (self.cls == c))[0]  # type: ignore[operator]
+            starts = _valid(self.p.first[free], self.p.kappa)
+            sub = self.p.subsequent[c]
+            arcs = self.arcs(c).toarray().astype(bool) if sp.issparse(sub) else self._dense_arc(c)
+            G = self._free_arcs[c] = np.vstack([arcs, starts])
+        M = len(self.p.tasks)
+        rows = np.concatenate([idx, np.arange(M, G.shape[0])])
+        m = maximum_bipartite_matching(sp.csr_array(G[np.ix_(rows, idx)]), perm_type="column")
+        return len(idx) - int((m >= 0).sum())
+
+    def _dense_arc(self, c: int) -> BoolArray:
+        """Class c's feasible arcs as a dense boolean matrix (a dense class matrix's)."""
+        dense = self._dense_arcs.get(c)
+        if dense is None:
+            dense = self._dense_arcs[c] = self.arcs(c).toarray().astype(bool)
+        return dense
 
     def solve(self, c: int, tasks: frozenset[int]) -> ClassSolution:
         """Class c's exact solve on `tasks` (problem indices), memoised."""
@@ -190,9 +226,14 @@ class _Classes:
     def score(self, sols: list[ClassSolution]) -> Score:
         """The lexicographic score of class solutions: (rejections, robots, woken robots, distance)."""
         rest = self.p.is_rest()
-        woken = sum(1 for s in sols for i in s.first_of if rest[i])
-        return (sum(len(s.rejected) for s in sols), sum(s.robots for s in sols), woken,
-                round(sum(s.distance for s in sols), 9))
+        if self.free is None:
+            woken = sum(1 for s in sols for i in s.first_of if rest[i])
+            robots = sum(s.robots for s in sols)
+        else:
+            paid = self.paid
+            woken = sum(1 for s in sols for i in s.first_of if rest[i] and paid[i])
+            robots = sum(int(paid[i]) for s in sols for i in s.first_of)
+        return (sum(len(s.rejected) for s in sols), robots, woken, round(sum(s.distance for s in sols), 9))
 
 
 def _rejected_set(sols: Iterable[ClassSolution]) -> set[int]:

@@ -12,6 +12,7 @@ from coordinator.solver.classsolve import _Classes
 from coordinator.solver.labelsearch import _LabelSearch
 from coordinator.solver.lagrangians import _coverage_lagrangian, _distance_lagrangian, _lagrangian_sets
 from coordinator.solver.params import CANDIDATES, SEARCH_BUDGET
+from coordinator.solver.windows import WINDOWS_ABOVE, _solve_windows
 from shared.costs import Problem
 from shared.model import Mode
 
@@ -58,7 +59,7 @@ def _packings(problem: Problem, elig: BoolArray, tasks: IntArray, robot_ok: Bool
 
 
 def _solve_consistent(problem: Problem, robot_ok: BoolArray, weights: FloatArray, tasks: IntArray,
-                      candidates: int | None, budget: int) -> tuple[list[ClassSolution], int]:
+                      candidates: int | None, budget: int, windows: bool = True) -> tuple[list[ClassSolution], int]:
     """Class-consistent chains for `tasks` (problem indices) with the robots in `robot_ok`.
 
     Labels (which class does each task) start from the best of a few packings and the Lagrangian
@@ -67,12 +68,17 @@ def _solve_consistent(problem: Problem, robot_ok: BoolArray, weights: FloatArray
     iterated local search spends the rest of the budget: perturb a few flexible tasks (seeded, so the
     plan is reproducible), descend again, keep the result if it is better. After the distance
     Lagrangian the search gets DESCEND_AFTER_DISTANCE more solves (more on small instances).
+
+    Above WINDOWS_ABOVE tasks (and with `windows`) the search runs window by window instead
+    (windows.py): the same moves on small problems chained in delivery-time order.
     """
     L = len(problem.classes)
     K = _Classes(problem, robot_ok, weights, candidates)
     if L == 1 or len(tasks) == 0:
         return [K.solve(0, frozenset(np.asarray(tasks, dtype=np.int64).tolist()))] + [
             ClassSolution({}, {}, [], 0.0) for _ in range(L - 1)], K.solves
+    if windows and len(tasks) > WINDOWS_ABOVE:
+        return _solve_windows(problem, robot_ok, weights, tasks)
     elig = _eligible(problem, robot_ok)
     starts = _packings(problem, elig, tasks, robot_ok)
     if len(tasks) <= FLOW_LAGRANGE_MAX:

@@ -22,7 +22,8 @@ FLEET_WINDOW = 8  # ejection partners tried per task in the fleet phase, each si
 
 # labels per class, class of each task, class solutions, score: what a move may have to put back
 Snapshot: TypeAlias = tuple[list[set[int]], dict[int, int], list[ClassSolution], Score]
-Where: TypeAlias = tuple[str, int, int]  # an insertion: ("mid", k, next) | ("head", robot, head) | ("tail", k, -1)
+# an insertion: ("mid", k, next) | ("head", robot, head) | ("tail", k, -1) | ("new", free robot, -1)
+Where: TypeAlias = tuple[str, int, int]
 
 
 class _ArcCosts:
@@ -68,6 +69,19 @@ class _LabelSearch:
         self.flexible = [int(j) for j in tasks if elig[:, j].sum() > 1]
         self.S = [_ArcCosts(x) for x in problem.subsequent]
         self.by_time = sorted(self.flexible, key=lambda j: problem.tasks[j].delivery_time)
+        self._able: dict[int, list[int]] = {}  # classes able to do each task, filled on first use
+        self.paid = K.paid  # per robot: 1 if it counts in the score (0: a free row, see _Classes)
+        # per class: its free rows (None without any), which start a chain at no robot's cost
+        self.free_rows: list[IntArray] | None = None if K.free is None else [
+            np.nonzero(K.free & robot_ok & (K.cls == c))[0] for c in range(self.L)]
+
+    def spare(self, d: int, robot_of: dict[int, int]) -> IntArray | None:
+        """Class d's free rows that start no chain in `robot_of` (chain head -> robot), or None."""
+        if self.free_rows is None or not len(self.free_rows[d]):
+            return None
+        busy = np.fromiter(robot_of.values(), dtype=np.int64, count=len(robot_of))
+        rows = self.free_rows[d]
+        return rows[~np.isin(rows, busy)]
 
     def snapshot(self) -> Snapshot:
         """A copy of the labels and solutions, for `restore`."""
@@ -90,7 +104,10 @@ class _LabelSearch:
 
     def others(self, j: int, c: int) -> list[int]:
         """The classes other than c that can do task j."""
-        return [int(d) for d in np.nonzero(self.elig[:, j])[0] if d != c]
+        able = self._able.get(j)
+        if able is None:
+            able = self._able[j] = np.nonzero(self.elig[:, j])[0].tolist()
+        return [d for d in able if d != c]
 
     def assign(self, changes: dict[int, int], keep_if_better: bool = True) -> bool:
         """Give each task in `changes` its new class; keep the change if the score improves (always,
@@ -192,6 +209,7 @@ class _LabelSearch:
         prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
         robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]  # chain head -> robot
         in_chain = [set(x.first_of.values()) | set(x.next_of.values()) for x in self.sols]
+        slots: list[_Slots | None] = [None] * self.L  # per class, rebuilt after a move changes it
         changed = set()
         for _ in range(rounds):
             moved = False
@@ -204,7 +222,7 @@ class _LabelSearch:
                 i = robot_of[c].get(j)
                 enter = float(Sc[a, j]) if a is not None else float(first[i, j])
                 if a is None and b is None:
-                    gain = (-1, -int(rest[i]), -enter)
+                    gain = (-int(self.paid[i]), -int(rest[i] and self.paid[i]), -enter)
                 else:
                     if b is None:
                         link = 0.0
@@ -215,7 +233,10 @@ class _LabelSearch:
                     gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
                 best = None
                 for d in self.others(j, c):
-                    cost, where = _cheapest_insertion(p, self.S[d], j, nxt[d], robot_of[d], in_chain[d])
+                    sd = slots[d]
+                    if sd is None:
+                        sd = slots[d] = _Slots(nxt[d], robot_of[d], in_chain[d], self.spare(d, robot_of[d]))
+                    cost, where = _cheapest_insertion(p, self.S[d], j, sd)
                     if np.isfinite(cost) and (best is None or cost < best[0]):
                         best = (cost, d, where)
                 if best is None:
@@ -245,10 +266,13 @@ class _LabelSearch:
                     del robot_of[d][v]
                     robot_of[d][j] = u
                     nxt[d][j], prv[d][v] = v, j
+                elif kind == "new":
+                    robot_of[d][j] = u
                 else:
                     nxt[d][u], prv[d][j] = j, u
                 in_chain[d].add(j)
                 self.relabel({j: d})
+                slots[c] = slots[d] = None
                 changed |= {c, d}
                 moved = True
             if not moved:
@@ -261,93 +285,128 @@ class _LabelSearch:
         B[:q] + A[p:], every cut pair (p, q) at once; the moved tails take the other class, which must be
         able to do them, with its own costs and feasibility. A chain left empty frees its robot, so this
         also merges two chains into one. Best exchange per pair of chains if it lowers (robots, woken,
-        distance); then exact solves of the changed classes, kept if the score improves."""
+        distance), pairs in turn (`_exchange_prices` prices all of a class pair's at once); then exact
+        solves of the changed classes, kept if the score improves."""
         p, L = self.p, self.L
         if any(sp.issparse(x) for x in p.subsequent) or L < 2:
             return False
-        kappa, first, rest, elig = p.kappa, p.first, p.is_rest(), self.elig
-
-        def ok(v: FloatArray | float) -> BoolArray | np.bool_:
-            return np.isfinite(v) & (v < kappa)
         saved = self.snapshot()
         chains = [[(i, _chain(x, h)) for i, h in x.first_of.items()] for x in self.sols]
-
-        def parts(i: int, X: npt.ArrayLike, own: int, other: int) -> tuple[IntArray, FloatArray, FloatArray, BoolArray]:
-            """Prefix costs in `own` (with robot i's first task) and suffix costs/feasibility in `other`."""
-            X = np.asarray(X, dtype=np.int64)
-            n = len(X)
-            arc_own = p.subsequent[own][X[:-1], X[1:]]
-            pre = np.zeros(n + 1)
-            pre[1:] = first[i, X[0]] + np.concatenate([[0.0], np.cumsum(arc_own)])
-            arc = p.subsequent[other][X[:-1], X[1:]]
-            good = ok(arc)
-            suf = np.zeros(n + 1)
-            suf[:n - 1] = np.cumsum(np.where(good, arc, 0.0)[::-1])[::-1]
-            bad = np.zeros(n + 1, dtype=bool)  # X[q:] not doable by `other`
-            bad_arc = np.concatenate([~good, [False, False]])
-            bad_task = np.concatenate([~elig[other, X], [False]])
-            bad[:] = np.logical_or.accumulate((bad_arc | bad_task)[::-1])[::-1]
-            return X, pre, suf, bad
-
         changed = set()
         for _ in range(rounds):
             moved = False
             for c in range(L):
                 for d in range(c + 1, L):
-                    for ai in range(len(chains[c])):
-                        for bi in range(len(chains[d])):
-                            a, A = chains[c][ai]
-                            b, B = chains[d][bi]
-                            if not A or not B:
-                                continue  # emptied by an earlier exchange: its robot is free
-                            A_, preA, sufA_d, badA = parts(a, A, c, d)
-                            B_, preB, sufB_c, badB = parts(b, B, d, c)
-                            nA, nB = len(A_), len(B_)
-                            # new A' = A[:p] + B[q:] in class c; B' = B[:q] + A[p:] in class d
-                            Sc, Sd = p.subsequent[c], p.subsequent[d]
-                            linkA = np.zeros((nA + 1, nB + 1))  # into B[q] after A[p-1] (or robot a)
-                            linkA[1:, :nB] = Sc[np.ix_(A_, B_)]
-                            linkA[0, :nB] = first[a, B_]
-                            linkB = np.zeros((nB + 1, nA + 1))
-                            linkB[1:, :nA] = Sd[np.ix_(B_, A_)]
-                            linkB[0, :nA] = first[b, A_]
-                            linkB = linkB.T  # [p, q]
-                            costA = preA[:, None] + np.where(ok(linkA), linkA, np.inf) + sufB_c[None, :]
-                            costA[:, nB] = preA  # nothing of B moves over
-                            costA[badB[None, :].repeat(nA + 1, 0)] = np.inf
-                            costA[:, nB] = preA
-                            costB = preB[None, :] + np.where(ok(linkB), linkB, np.inf) + sufA_d[:, None]
-                            costB[nA, :] = preB
-                            costB[badA[:, None].repeat(nB + 1, 1)] = np.inf
-                            costB[nA, :] = preB
-                            emptyA = np.zeros((nA + 1, nB + 1), dtype=bool)
-                            emptyA[0, nB] = True
-                            emptyB = np.zeros((nA + 1, nB + 1), dtype=bool)
-                            emptyB[nA, 0] = True
-                            costA[emptyA] = 0.0
-                            costB[emptyB] = 0.0
-                            d_rob = -(emptyA.astype(int) + emptyB.astype(int))
-                            d_wok = -(emptyA * int(rest[a]) + emptyB * int(rest[b]))
-                            d_dist = costA + costB - preA[nA] - preB[nB]
-                            key = d_rob * 1e15 + d_wok * 1e12 + d_dist
-                            key[nA, nB] = np.inf  # no change
-                            key[0, 0] = np.inf  # whole chains swap robots: not a change of labels
-                            k = int(np.argmin(key))
-                            pp, qq = divmod(k, nB + 1)
-                            if not key[pp, qq] < -1e-9:
-                                continue
-                            newA = A[:pp] + B[qq:]
-                            newB = B[:qq] + A[pp:]
-                            self.relabel({j: c for j in B[qq:]} | {j: d for j in A[pp:]})
-                            chains[c][ai] = (a, newA)
-                            chains[d][bi] = (b, newB)
-                            changed |= {c, d}
-                            moved = True
+                    after = (0, -1)  # pairs (ai, bi) after this one are still to price in this round
+                    while True:
+                        hit = self._exchange_prices(chains[c], chains[d], c, d, after)
+                        if hit is None:
+                            break
+                        ai, bi, pp, qq = hit
+                        (a, A), (b, B) = chains[c][ai], chains[d][bi]
+                        newA = A[:pp] + B[qq:]
+                        newB = B[:qq] + A[pp:]
+                        self.relabel({j: c for j in B[qq:]} | {j: d for j in A[pp:]})
+                        chains[c][ai] = (a, newA)
+                        chains[d][bi] = (b, newB)
+                        changed |= {c, d}
+                        moved = True
+                        after = (ai, bi)
                     chains[c] = [x for x in chains[c] if x[1]]
                     chains[d] = [x for x in chains[d] if x[1]]
             if not moved:
                 break
         return bool(changed) and self.commit_if_better(changed, saved)
+
+    def _exchange_prices(self, CA: list[tuple[int, list[int]]], CB: list[tuple[int, list[int]]], c: int, d: int,
+                         after: tuple[int, int]) -> tuple[int, int, int, int] | None:
+        """The first pair of chains (A in CA of class c, B in CB of class d) after `after` in (A, B) order
+        whose best tail exchange improves, and its cuts: (index of A, of B, p, q), or None. Every cut
+        pair of every chain pair is priced in one matrix: row (A, p) = "A keeps A[:p]", column (B, q) =
+        "B keeps B[:q]"; each block (A, B) holds exactly the prices a pairwise loop computes."""
+        p = self.p
+        kappa, first, rest, elig = p.kappa, p.first, p.is_rest(), self.elig
+        if not CA or not CB:
+            return None
+
+        def ok(v: FloatArray) -> BoolArray:
+            return np.isfinite(v) & (v < kappa)
+
+        def cuts(C: list[tuple[int, list[int]]], own: int, other: int) -> dict[str, npt.NDArray[np.generic]]:
+            """Per cut point (chain, p), p = 0..n: the chain's prefix cost in `own`, its suffix cost and
+            feasibility in `other`, the task before the cut and at it, and the chain's robot and length."""
+            pre, suf, bad, before, at, robot, chain, is_end, is_start, total = ([] for _ in range(10))
+            S_own, S_other = p.subsequent[own], p.subsequent[other]
+            for k, (i, X) in enumerate(C):
+                Xa = np.asarray(X, dtype=np.int64)
+                n = len(Xa)
+                pr = np.zeros(n + 1)
+                sf = np.zeros(n + 1)
+                bd = np.zeros(n + 1, dtype=bool)
+                if n:
+                    pr[1:] = first[i, Xa[0]] + np.concatenate([[0.0], np.cumsum(S_own[Xa[:-1], Xa[1:]])])
+                    arc = S_other[Xa[:-1], Xa[1:]]
+                    good = ok(arc)
+                    sf[:n - 1] = np.cumsum(np.where(good, arc, 0.0)[::-1])[::-1]
+                    bad_arc = np.concatenate([~good, [False, False]])
+                    bad_task = np.concatenate([~elig[other, Xa], [False]])
+                    bd[:] = np.logical_or.accumulate((bad_arc | bad_task)[::-1])[::-1]
+                pre.append(pr)
+                suf.append(sf)
+                bad.append(bd)
+                before.append(np.concatenate([[-1], Xa]))
+                at.append(np.concatenate([Xa, [-1]]))
+                robot.append(np.full(n + 1, i))
+                chain.append(np.full(n + 1, k))
+                is_end.append(np.arange(n + 1) == n)
+                is_start.append(np.arange(n + 1) == 0)
+                total.append(np.full(n + 1, pr[n]))
+            return {"pre": np.concatenate(pre), "suf": np.concatenate(suf), "bad": np.concatenate(bad),
+                    "before": np.concatenate(before), "at": np.concatenate(at), "robot": np.concatenate(robot),
+                    "chain": np.concatenate(chain), "end": np.concatenate(is_end),
+                    "start": np.concatenate(is_start), "total": np.concatenate(total)}
+
+        A = cuts(CA, c, d)
+        B = cuts(CB, d, c)
+        Sc, Sd = p.subsequent[c], p.subsequent[d]
+        # linkA[r, s]: into B[q] after A[p-1] (or robot a); linkB[r, s]: into A[p] after B[q-1] (or robot b)
+        bA, aB = np.maximum(A["before"], 0), np.maximum(B["at"], 0)
+        linkA = np.where(A["start"][:, None], first[np.ix_(A["robot"], aB)], Sc[np.ix_(bA, aB)])
+        linkA[:, B["end"]] = 0.0
+        bB, aA = np.maximum(B["before"], 0), np.maximum(A["at"], 0)
+        linkB = np.where(B["start"][None, :], first[np.ix_(B["robot"], aA)].T, Sd[np.ix_(bB, aA)].T)
+        linkB[A["end"], :] = 0.0
+        costA = A["pre"][:, None] + np.where(ok(linkA), linkA, np.inf) + B["suf"][None, :]
+        costA[:, B["bad"]] = np.inf
+        costA[:, B["end"]] = A["pre"][:, None]
+        costB = B["pre"][None, :] + np.where(ok(linkB), linkB, np.inf) + A["suf"][:, None]
+        costB[A["bad"], :] = np.inf
+        costB[A["end"], :] = B["pre"][None, :]
+        emptyA = A["start"][:, None] & B["end"][None, :]
+        emptyB = A["end"][:, None] & B["start"][None, :]
+        costA[emptyA] = 0.0
+        costB[emptyB] = 0.0
+        pa, pb = self.paid[A["robot"]][:, None], self.paid[B["robot"]][None, :]
+        d_rob = -(emptyA * pa + emptyB * pb)
+        d_wok = -(emptyA * rest[A["robot"]][:, None] * pa + emptyB * rest[B["robot"]][None, :] * pb)
+        d_dist = costA + costB - A["total"][:, None] - B["total"][None, :]
+        key = d_rob * 1e15 + d_wok * 1e12 + d_dist
+        key[A["end"][:, None] & B["end"][None, :]] = np.inf  # no change
+        key[A["start"][:, None] & B["start"][None, :]] = np.inf  # whole chains swap robots: not a change of labels
+        lenA = np.array([len(x) for _, x in CA])
+        lenB = np.array([len(x) for _, x in CB])
+        key[(lenA == 0)[A["chain"]], :] = np.inf  # emptied by an earlier exchange: its robot is free
+        key[:, (lenB == 0)[B["chain"]]] = np.inf
+        offA = np.concatenate([[0], np.cumsum(lenA + 1)])
+        offB = np.concatenate([[0], np.cumsum(lenB + 1)])
+        best = np.minimum.reduceat(np.minimum.reduceat(key, offA[:-1], axis=0), offB[:-1], axis=1)
+        for ai, bi in zip(*np.nonzero(best < -1e-9), strict=True):
+            if (ai, bi) <= after:
+                continue
+            block = key[offA[ai]:offA[ai + 1], offB[bi]:offB[bi + 1]]
+            pp, qq = divmod(int(np.argmin(block)), lenB[bi] + 1)
+            return int(ai), int(bi), pp, qq
+        return None
 
     def covers_drop(self, changes: dict[int, int]) -> bool:
         """Whether relabelling `changes` lowers the sum of class covers (a lower bound on robots); always
@@ -376,6 +435,7 @@ class _LabelSearch:
         prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
         robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]
         in_chain = [set(x.first_of.values()) | set(x.next_of.values()) for x in self.sols]
+        slots: list[_Slots | None] = [None] * self.L
         out = []
         for j in self.by_time:
             c = self.cls_of[j]
@@ -385,14 +445,17 @@ class _LabelSearch:
             a, b, i = prv[c].get(j), nxt[c].get(j), robot_of[c].get(j)
             enter = float(Sc[a, j]) if a is not None else float(first[i, j])
             if a is None and b is None:
-                gain = (-1, -int(rest[i]), -enter)
+                gain = (-int(self.paid[i]), -int(rest[i] and self.paid[i]), -enter)
             else:
                 link = 0.0 if b is None else float(Sc[a, b]) if a is not None else float(first[i, b])
                 if not ok(link):
                     continue
                 gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
             for d in self.others(j, c):
-                cost, _ = _cheapest_insertion(p, self.S[d], j, nxt[d], robot_of[d], in_chain[d])
+                sd = slots[d]
+                if sd is None:
+                    sd = slots[d] = _Slots(nxt[d], robot_of[d], in_chain[d], self.spare(d, robot_of[d]))
+                cost, _ = _cheapest_insertion(p, self.S[d], j, sd)
                 est = (gain[0], gain[1], gain[2] + cost) if np.isfinite(cost) else (gain[0] + 1, gain[1], gain[2])
                 out.append((est, j, d))
         out.sort(key=lambda m: (m[0], m[1], m[2]))
@@ -427,7 +490,8 @@ class _LabelSearch:
             # 1. Dissolve chains, shortest first: each movable task goes to the other class whose
             #    cheapest feasible predecessor for it is nearest (saves a robot when it works).
             for c in range(L):
-                for head in sorted(self.sols[c].first_of.values(), key=lambda h: _chain_len(self.sols[c], h)):
+                paid = [h for i, h in self.sols[c].first_of.items() if self.paid[i]]  # a free row's saves nothing
+                for head in sorted(paid, key=lambda h: _chain_len(self.sols[c], h)):
                     if K.solves >= budget:
                         break
                     if self.cls_of.get(head) != c:
@@ -473,32 +537,53 @@ class _LabelSearch:
                         break
 
 
-def _cheapest_insertion(p: Problem, Sd: _ArcCosts, j: int, nxt: dict[int, int], robot_of: dict[int, int],
-                        in_chain: set[int]) -> tuple[float, Where | None]:
-    """Cheapest place for task j in a class's chains (its subsequent costs `Sd`, next-task map `nxt`,
-    chain head -> robot `robot_of`): before a chain's first task, between two tasks, or after the
-    last; (cost, where)."""
-    if not in_chain:
-        return np.inf, None
+class _Slots:
+    """Where a task may go in one class's chains, as arrays (next-task map `nxt`, chain head -> robot
+    `robot_of`, the tasks in chains, and `spare`: free rows that start no chain)."""
+
+    __slots__ = ("empty", "ks", "vs", "hs", "rs", "tails", "spare")
+
+    def __init__(self, nxt: dict[int, int], robot_of: dict[int, int], in_chain: set[int],
+                 spare: IntArray | None) -> None:
+        self.empty = not in_chain
+        self.spare = spare if spare is not None and len(spare) else None
+        self.ks = np.fromiter(nxt.keys(), dtype=np.int64, count=len(nxt))
+        self.vs = np.fromiter(nxt.values(), dtype=np.int64, count=len(nxt))
+        self.hs = np.fromiter(robot_of.keys(), dtype=np.int64, count=len(robot_of))
+        self.rs = np.fromiter(robot_of.values(), dtype=np.int64, count=len(robot_of))
+        self.tails = np.fromiter(in_chain - nxt.keys(), dtype=np.int64) if in_chain else self.ks
+
+
+def _cheapest_insertion(p: Problem, Sd: _ArcCosts, j: int, slots: _Slots) -> tuple[float, Where | None]:
+    """Cheapest place for task j in a class's chains (its subsequent costs `Sd`, its `slots`): before
+    a chain's first task, between two tasks, or after the last, or as a new chain of a spare free
+    row; (cost, where)."""
     kappa, first = p.kappa, p.first
 
     def ok(v: FloatArray | float) -> BoolArray | np.bool_:
         return np.isfinite(v) & (v < kappa)
     opts: list[tuple[float, Where]] = []
-    ks = np.fromiter(nxt.keys(), dtype=np.int64, count=len(nxt))
+    spare = slots.spare
+    if spare is not None:
+        x = first[spare, j]
+        val = np.where(ok(x), x, np.inf)
+        k = int(np.argmin(val))
+        opts.append((float(val[k]), ("new", int(spare[k]), -1)))
+    if slots.empty:
+        return min(opts, key=lambda o: o[0]) if opts else (np.inf, None)
+    ks = slots.ks
     if len(ks):
-        vs = np.fromiter(nxt.values(), dtype=np.int64, count=len(ks))
+        vs = slots.vs
         x, y = Sd[ks, j], Sd[j, vs]
         val = np.where(ok(x) & ok(y), x + y - Sd[ks, vs], np.inf)
         k = int(np.argmin(val))
         opts.append((float(val[k]), ("mid", int(ks[k]), int(vs[k]))))
-    hs = np.fromiter(robot_of.keys(), dtype=np.int64, count=len(robot_of))
-    rs = np.fromiter(robot_of.values(), dtype=np.int64, count=len(hs))
+    hs, rs = slots.hs, slots.rs
     x, y = first[rs, j], Sd[j, hs]
     val = np.where(ok(x) & ok(y), x + y - first[rs, hs], np.inf)
     k = int(np.argmin(val))
     opts.append((float(val[k]), ("head", int(rs[k]), int(hs[k]))))
-    tails = np.fromiter(in_chain - nxt.keys(), dtype=np.int64)
+    tails = slots.tails
     x = Sd[tails, j]
     val = np.where(ok(x), x, np.inf)
     k = int(np.argmin(val))

@@ -225,7 +225,7 @@ class _CoverMatchings:
     graph and rewrites those entries in place."""
 
     def __init__(self, problem: Problem, robot_ok: BoolArray, weights: FloatArray, elig: BoolArray,
-                 T: IntArray, cls: IntArray) -> None:
+                 T: IntArray, cls: IntArray, paid: IntArray | None = None) -> None:
         due = np.array([t.delivery_time for t in problem.tasks], dtype=float)[T]
         self.parts: list[dict[str, Any] | None] = []  # per class: its graph's arrays (None: no task)
         self.bound = 1.0
@@ -273,6 +273,7 @@ class _CoverMatchings:
                 cols=cols, n=n, R=R, width=R + n, base=d, indices=r.astype(np.int32),
                 indptr=np.concatenate([[0], np.cumsum(np.bincount(j, minlength=n))]).astype(np.int32),
                 keys=j.astype(np.int64) * (R + n) + r, rob=rob, rob_w=weights[rows][r[rob]],
+                paid=None if paid is None else paid[rows],
                 diag=np.nonzero(kind == 2)[0]))
 
     def solve(self, lam: FloatArray, mu: float, leave: BoolArray) -> tuple[BoolArray, float, int]:
@@ -295,7 +296,7 @@ class _CoverMatchings:
             value += float(d[np.searchsorted(part["keys"], t.astype(np.int64) * part["width"] + pred)].sum())
             took = pred != R + t
             z[c, cols[t[took]]] = True
-            robots += int((pred < R).sum())
+            robots += int((pred < R).sum()) if part["paid"] is None else int(part["paid"][pred[pred < R]].sum())
         return z, value, robots
 
 
@@ -326,7 +327,7 @@ def _distance_lagrangian(problem: Problem, robot_ok: BoolArray, weights: FloatAr
         return None
     iters = int(np.clip(DISTANCE_WORK // len(T), 20, 60)) if iters is None else iters
     kept = [frozenset(j for j in rejected if search.cls_of[j] == c) for c in range(L)]
-    relax = _CoverMatchings(problem, robot_ok, weights, elig, T, K.cls)
+    relax = _CoverMatchings(problem, robot_ok, weights, elig, T, K.cls, None if K.free is None else K.paid)
     fleet = search.score[1]
     target = search.score[3]
     lam = np.where(flex, target / len(T), 0.0)

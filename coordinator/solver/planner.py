@@ -45,11 +45,13 @@ def _plan_from(problem: Problem, sols: list[ClassSolution], robot_ok: BoolArray,
 
 
 def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | None = CANDIDATES,
-          budget: int = SEARCH_BUDGET, check: bool = True, time_limit: float = 600.0) -> Plan:
+          budget: int = SEARCH_BUDGET, check: bool = True, time_limit: float = 600.0, windows: bool = True) -> Plan:
     """Plan `problem` with `method`; the plan is verified (PlanRejected if it fails) unless check=False.
 
     `budget` bounds the heterogeneous label search in class solves (deterministic: the same problem
-    always gives the same plan, whatever the machine's load); `time_limit` bounds each MILP stage."""
+    always gives the same plan, whatever the machine's load); `time_limit` bounds each MILP stage.
+    `windows=False` keeps the heterogeneous search in one piece at every size (above WINDOWS_ABOVE
+    tasks it goes window by window otherwise: the benchmark's baseline)."""
     if method not in METHODS:
         raise SolveError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     t0 = time.perf_counter()
@@ -71,7 +73,7 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     elif method == "lexicographic":
         rest = problem.is_rest()
         weights = np.where(rest, 1.0 + 1.0 / (N + 1), 1.0)  # a robot costs 1 bound; waking one a little more
-        sols, solves = _solve_consistent(problem, usable, weights, tasks, candidates, budget)
+        sols, solves = _solve_consistent(problem, usable, weights, tasks, candidates, budget, windows)
         plan = _plan_from(problem, sols, usable, method, solves, t0, pre)
     else:
         plan = _dream(problem, usable, tasks, candidates, budget, t0, pre)
