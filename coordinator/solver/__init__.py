@@ -39,8 +39,9 @@ from coordinator.solver.classsolve import solve_class
 from coordinator.solver.explanations import explain
 from coordinator.solver.heterogeneous import coverage_bound
 from coordinator.solver.horizon import solve_class_horizon
+from coordinator.solver.incremental import replan
 from coordinator.solver.literal import literal_orphans
 from coordinator.solver.planner import METHODS, solve
 
-__all__ = ["METHODS", "ClassSolution", "SolveError", "coverage_bound", "explain", "literal_orphans", "solve",
-           "solve_class", "solve_class_horizon"]
+__all__ = ["METHODS", "ClassSolution", "SolveError", "coverage_bound", "explain", "literal_orphans", "replan",
+           "solve", "solve_class", "solve_class_horizon"]

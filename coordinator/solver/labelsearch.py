@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import TypeAlias, cast
+from typing import Any, TypeAlias, cast
 
 import numpy as np
-import numpy.typing as npt
 import scipy.sparse as sp
 
 from coordinator.solver.assignment import BoolArray, ClassSolution, FloatArray, IntArray, Matrix
@@ -332,7 +331,7 @@ class _LabelSearch:
         def ok(v: FloatArray) -> BoolArray:
             return np.isfinite(v) & (v < kappa)
 
-        def cuts(C: list[tuple[int, list[int]]], own: int, other: int) -> dict[str, npt.NDArray[np.generic]]:
+        def cuts(C: list[tuple[int, list[int]]], own: int, other: int) -> dict[str, Any]:
             """Per cut point (chain, p), p = 0..n: the chain's prefix cost in `own`, its suffix cost and
             feasibility in `other`, the task before the cut and at it, and the chain's robot and length."""
             pre, suf, bad, before, at, robot, chain, is_end, is_start, total = ([] for _ in range(10))

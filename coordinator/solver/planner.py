@@ -55,15 +55,7 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
     if method not in METHODS:
         raise SolveError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     t0 = time.perf_counter()
-    M = len(problem.tasks)
-    N = len(problem.robots)
-    usable = np.array([r.mode != Mode.FAILED for r in problem.robots], dtype=bool)
-    fv = _valid(problem.first, problem.kappa)
-    if not usable.all():
-        fv &= usable[:, None]
-    alone = fv.any(axis=0) if N else np.zeros(M, dtype=bool)
-    pre = [explain(problem, int(j), usable) for j in np.nonzero(~alone)[0]]
-    tasks = np.nonzero(alone)[0]
+    usable, weights, tasks, pre = _prepare(problem)
 
     if method == "milp":
         sols, solves, optimal = solve_milp(problem, usable, tasks, time_limit)
@@ -71,8 +63,6 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
         plan.notes.append("MILP optimal" if optimal else
                           f"MILP stopped at its {time_limit:g} s time limit: best plan found, not proven optimal")
     elif method == "lexicographic":
-        rest = problem.is_rest()
-        weights = np.where(rest, 1.0 + 1.0 / (N + 1), 1.0)  # a robot costs 1 bound; waking one a little more
         sols, solves = _solve_consistent(problem, usable, weights, tasks, candidates, budget, windows)
         plan = _plan_from(problem, sols, usable, method, solves, t0, pre)
     else:
@@ -82,6 +72,21 @@ def solve(problem: Problem, method: str = "lexicographic", *, candidates: int | 
         if not verdict.ok:
             raise PlanRejected(verdict)
     return plan
+
+
+def _prepare(problem: Problem) -> tuple[BoolArray, FloatArray, IntArray, list[Rejection]]:
+    """What every method starts from: the usable robots, the lexicographic activation weights (a robot
+    costs 1 bound, waking one a little more), the tasks some usable robot can do alone, and the
+    explained rejections of the others."""
+    M, N = len(problem.tasks), len(problem.robots)
+    usable = np.array([r.mode != Mode.FAILED for r in problem.robots], dtype=bool)
+    fv = _valid(problem.first, problem.kappa)
+    if not usable.all():
+        fv &= usable[:, None]
+    alone = fv.any(axis=0) if N else np.zeros(M, dtype=bool)
+    pre = [explain(problem, int(j), usable) for j in np.nonzero(~alone)[0]]
+    weights = np.where(problem.is_rest(), 1.0 + 1.0 / (N + 1), 1.0)
+    return usable, weights, np.nonzero(alone)[0], pre
 
 
 def _dream(problem: Problem, usable: BoolArray, tasks: IntArray, candidates: int | None, budget: int, t0: float,

@@ -33,34 +33,35 @@ from coordinator.solver.labelsearch import _ArcCosts, _LabelSearch
 from coordinator.solver.lagrangians import _coverage_lagrangian, _distance_lagrangian
 from shared.costs import Problem
 
-WINDOWS_ABOVE = 600  # heterogeneous searches over more tasks than this go window by window
+WINDOWS_ABOVE = 1000  # heterogeneous searches over more tasks than this go window by window (build_problem's
+#                      matrices are sparse there; at or below it the one search is better at the fleet)
 WINDOW_BLOCK = 120  # tasks per window
-WINDOW_OVERLAP = 40  # tasks at the end of a window solved again by the next one
+WINDOW_OVERLAP = 20  # tasks at the end of a window solved again by the next one
 WINDOW_FRESH = 1  # unused robots kept per task and class (the nearest active ones, and rest ones)
 NONE = -1  # no task (prev, nxt, head) / not labelled yet
 
 
 @dataclass(slots=True)
 class WindowParams:
-    """A window's search schedule (budgets in exact class solves and class covers) and the sweeps."""
+    """A window's search schedule (budgets in exact class solves and class covers) and the sweeps.
+    Defaults measured on the bench's 2000- and 3000-task instances (tests/bench/README.md)."""
 
     block: int = WINDOW_BLOCK
     overlap: int = WINDOW_OVERLAP
     fresh: int = WINDOW_FRESH
-    fresh_rejected: int = 3  # ... per task its chains cannot do, when a window needs robots of its own
-    hybrids: int = 1  # starts from the current labels, each with one packing's labels for new tasks
-    packings: bool = True  # the packings on their own too
-    fresh_cap: int = 1 << 30
-    prepay: bool = True  # the robots each class needs for the tasks only it can do are free  # at most this many unused robots per class and group (active / rest)
+    fresh_rejected: int = 3  # ... per task the chains cannot do, when a window needs robots of its own
+    hybrids: int = 3  # starts: the current labels, each with one packing's labels for tasks without one
+    packings: bool = False  # the packings on their own too (they lose to the hybrids)
+    prepay: bool = True  # the robots each class needs for the tasks only it can do cost nothing
     cover_iters: int = 0  # coverage Lagrangian steps (0: skip it)
     fleet_covers: int = 60  # covers the fleet phase may spend
-    polish: int = 2  # rounds of tail exchanges and relocations
+    polish: int = 1  # rounds of tail exchanges and relocations
     distance_iters: int = 0  # distance Lagrangian steps (0: skip it)
-    descend: int = 30  # exact class solves the descent may spend
-    # windows that need robots of their own (their best start uses some) search harder for fewer:
+    descend: int = 15  # exact class solves the descent may spend
+    # windows that need robots of their own (their best start uses some) may search harder for fewer:
     peak_cover_iters: int = 0
     peak_fleet_covers: int = 60
-    peak_descend: int = 30
+    peak_descend: int = 15
     peak_distance_iters: int = 0
     sweeps: int = 0  # improvement sweeps over the whole plan after the forward pass
     sweep_block: int = 0  # their windows (0: block)
@@ -81,11 +82,10 @@ class _Chains:
     rejection), NONE while j is not planned; rejected[j]."""
 
     def __init__(self, problem: Problem, robot_ok: BoolArray, weights: FloatArray, tasks: IntArray,
-                 fresh: int = WINDOW_FRESH, fresh_cap: int = 1 << 30) -> None:
+                 fresh: int = WINDOW_FRESH) -> None:
         p = self.p = problem
         M, N = len(p.tasks), len(p.robots)
         self.robot_ok, self.weights, self.fresh = robot_ok, np.asarray(weights, dtype=float), fresh
-        self.fresh_cap = fresh_cap
         self.prepaid: list[int] | None = None  # per class: robots any plan needs (their use is free)
         self.cls = p.robot_class_index()
         self.rest = p.is_rest()
@@ -103,9 +103,17 @@ class _Chains:
         self.fv = _valid(p.first, p.kappa) & robot_ok[:, None]
         from coordinator.solver.heterogeneous import _eligible  # (it imports this module)
         self.elig = _eligible(p, robot_ok)  # which classes can do each task at all
+        self._S: list[_ArcCosts] | None = None
         self.solves = 0
         # a robot of each class: what a window's free rows are, as Problem robots (only the class counts)
         self.representative = [int(np.nonzero(self.cls == c)[0][0]) for c in range(self.L)]
+
+    @property
+    def S(self) -> list[_ArcCosts]:
+        """Per class, its subsequent costs by index (built on first use)."""
+        if self._S is None:
+            self._S = [_ArcCosts(x) for x in self.p.subsequent]
+        return self._S
 
     # --- the plan -----------------------------------------------------------------------------
     def solutions(self) -> list[ClassSolution]:
@@ -148,7 +156,7 @@ class _Chains:
             return
         self.prev[b] = NONE
         if a >= 0:
-            ok = _valid(np.asarray(_ArcCosts(self.p.subsequent[c])[a, b]), self.p.kappa)
+            ok = bool(_valid(np.asarray(self.S[c][a, b]), self.p.kappa))
         elif a <= -2:
             ok = bool(self.fv[-a - 2, b])
         else:
@@ -185,7 +193,7 @@ class _Chains:
         The window is first solved without the unused robots (but those that prepaid robots give,
         see `prepaid`): when its chains can do its tasks, a robot of its own would only cost one.
         Only if its best start rejects a task are they added."""
-        p, order, pos = self.p, self.order, self.pos
+        order, pos = self.order, self.pos
         a, b = max(0, a), min(len(order), b)
         if a >= b:
             return False
@@ -309,8 +317,6 @@ class _Chains:
                 hit = np.isfinite(np.take_along_axis(f, near, axis=0))
                 votes = np.bincount(near[hit], minlength=len(cand))
                 pick = np.nonzero(votes)[0]
-                if len(pick) > self.fresh_cap:  # the robots nearest to the most tasks
-                    pick = pick[np.argsort(-votes[pick], kind="stable")[:self.fresh_cap]]
                 keep[cand[pick]] = True
                 count[cand[pick]] += votes[pick]
         out = np.nonzero(keep)[0]
@@ -322,7 +328,7 @@ def _solve_windows(problem: Problem, robot_ok: BoolArray, weights: FloatArray, t
     """Class-consistent chains for `tasks` by windows (module docstring): built forward, then
     improved by `params.sweeps` sweeps. Returns the class solutions and the exact class solves spent."""
     prm = params or WindowParams()
-    ch = _Chains(problem, robot_ok, weights, tasks, prm.fresh, prm.fresh_cap)
+    ch = _Chains(problem, robot_ok, weights, tasks, prm.fresh)
     if prm.prepay:
         ch.prepaid = _forced_covers(problem, robot_ok, weights, tasks)
     M = len(ch.order)
@@ -364,8 +370,8 @@ def _chain_distance(p: Problem, c: int, first_of: dict[int, int], next_of: dict[
         j = np.fromiter(next_of.values(), dtype=np.int64, count=len(next_of))
         cost.update(zip(j.tolist(), np.asarray(S[k, j], dtype=float).tolist(), strict=True))
     dist = 0.0
-    for j in sorted(cost):
-        dist += cost[j]
+    for t in sorted(cost):
+        dist += cost[t]
     return dist
 
 
@@ -387,6 +393,13 @@ def _window_search(sub: Problem, ok: BoolArray, w: FloatArray, free: BoolArray, 
         return None, np.nonzero(~able)[0]
     if not len(tasks):
         return [ClassSolution({}, {}, np.nonzero(~able)[0].tolist() if c == 0 else [], 0.0) for c in range(L)], none
+    if L == 1:  # one class: its exact solve is the window's optimum
+        sol = K.solve(0, frozenset(tasks.tolist()))
+        solves[0] += K.solves
+        if probe and sol.rejected:
+            return None, np.asarray(sol.rejected, dtype=np.int64)
+        return [ClassSolution(sol.first_of, sol.next_of, sol.rejected + np.nonzero(~able)[0].tolist(),
+                              sol.distance)], none
     starts = _packings(sub, e, tasks, ok)
     if (labels >= 0).any():
         hybrid = []  # the current labels, and a packing's for tasks without one
