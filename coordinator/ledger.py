@@ -1,7 +1,8 @@
 """The coordinator's SQLite ledger: every accepted (or rejected) task and each of its state changes.
 
 Tables: `tasks` (the current record of each task), `history` (one row per state change, append-only),
-`meta` (key/value: the last plan id, so plan ids keep growing across restarts). On restart
+`meta` (key/value: the last plan id, so plan ids keep growing across restarts; the decommissioned robots),
+`controls` (one row per operator control request: cancel, decommission, ..., done or refused). On restart
 `load_tasks()` gives every task back, so nothing accepted is lost. Writes are committed at once
 (autocommit): a crash loses at most the change being written. `":memory:"` is allowed (tests).
 """
@@ -13,8 +14,11 @@ import sqlite3
 import time
 from pathlib import Path
 
-from coordinator.state import TaskRec, TaskState
+from coordinator.errors import LedgerError
+from coordinator.records import TaskRec, TaskState
 from shared.model import Task
+
+__all__ = ["DEFAULT_PATH", "Ledger", "LedgerError"]
 
 DEFAULT_PATH = Path("runs") / "coordinator-ledger.sqlite"
 
@@ -41,11 +45,17 @@ CREATE TABLE IF NOT EXISTS history (
     wall REAL NOT NULL
 );
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS controls (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    action TEXT NOT NULL,
+    target TEXT NOT NULL,
+    ok INTEGER NOT NULL,
+    code TEXT NOT NULL DEFAULT '',
+    reason TEXT NOT NULL DEFAULT '',
+    t REAL NOT NULL,
+    wall REAL NOT NULL
+);
 """
-
-
-class LedgerError(RuntimeError):
-    pass
 
 
 class Ledger:
@@ -100,9 +110,19 @@ class Ledger:
         row = self.db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
         return default if row is None else row[0]
 
-    def set_meta(self, key: str, value) -> None:
+    def set_meta(self, key: str, value: object) -> None:
         self.db.execute("INSERT INTO meta (key, value) VALUES (?, ?) ON CONFLICT(key) DO UPDATE SET "
                         "value=excluded.value", (key, str(value)))
+
+    def record_control(self, action: str, target: str, ok: bool, code: str, reason: str, t: float) -> None:
+        """Append one operator control request and its outcome (fleet time `t`)."""
+        self.db.execute("INSERT INTO controls (action, target, ok, code, reason, t, wall) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                        (action, target, int(ok), code, reason, t, time.time()))
+
+    def controls(self) -> list[tuple[str, str, bool, str, str]]:
+        """Every recorded control request as (action, target, ok, code, reason), oldest first."""
+        return [(a, tg, bool(ok), c, r) for a, tg, ok, c, r in self.db.execute(
+            "SELECT action, target, ok, code, reason FROM controls ORDER BY seq")]
 
     def close(self) -> None:
         self.db.close()

@@ -15,11 +15,14 @@ import math
 import queue
 import sys
 import time
+from typing import Any
 
 import zenoh
 
+from deploy.errors import NoAnswer
+from shared.bus.errors import BusError
 from shared.bus.node import StopFlag
-from shared.bus.options import point
+from shared.bus.options import add_auth_argument, point
 from shared.bus.session import DEFAULT_ENDPOINT, client_config
 from shared.keys import DEFAULT_NS, Keys
 from shared.msgs_fleet import FleetEvent, StatusQuery, StatusReply, SubmitReply, SubmitTask
@@ -28,26 +31,33 @@ from shared.wire import ErrorReply, WireError, decode, encode
 REJECTED = 3
 
 
-class NoAnswer(RuntimeError):
-    pass
-
-
 def _common(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     ap.add_argument("--ns", default=DEFAULT_NS, help=f"fleet namespace (default {DEFAULT_NS})")
+    add_auth_argument(ap)
     ap.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the coordinator (default 5)")
 
 
 def _no_answer(args) -> str:
-    return f"no coordinator answered on {args.connect} within {args.timeout:g} s"
+    who = (f" (or the fleet refuses this request to the user of {args.auth})" if getattr(args, "auth", None)
+           else "")
+    return f"no coordinator answered on {args.connect} within {args.timeout:g} s{who}"
 
 
 def _open(args):
 
     try:
-        return zenoh.open(client_config(args.connect, connect_timeout_ms=max(1, int(args.timeout * 1000))))
-    except Exception as e:  # ZError: no router reachable
-        raise NoAnswer(f"{_no_answer(args)} (no router reachable there: {str(e).split(' at ')[0]})") from None
+        cfg = client_config(args.connect, connect_timeout_ms=max(1, int(args.timeout * 1000)),
+                            auth=getattr(args, "auth", None))
+    except BusError as e:  # a missing or unreadable auth file
+        raise NoAnswer(str(e)) from None
+    try:
+        return zenoh.open(cfg)
+    except Exception as e:  # ZError: no router reachable, or the credentials were refused
+        auth = getattr(args, "auth", None)
+        why = (f"no router reachable there, or it refused the credentials of {auth}" if auth else
+               "no router reachable there, or it is secured and refuses clients without --auth FILE")
+        raise NoAnswer(f"{_no_answer(args)} ({why}: {str(e).split(' at ')[0]})") from None
 
 
 def _ask(session, key: str, payload: bytes, args, *types):
@@ -96,16 +106,48 @@ def parse_submit(argv):
                                  description="Submit a task: pick up at PICKUP, deliver at DELIVERY exactly at TIME. "
                                              "Prints the acceptance (robot, planned times) or the reason it was "
                                              "rejected.")
-    ap.add_argument("pickup", type=point, help="pick-up point X,Y (metres)")
-    ap.add_argument("delivery", type=point, help="delivery point X,Y (metres)")
+    ap.add_argument("pickup", help="pick-up point X,Y (metres) or a station name of the map (e.g. P00)")
+    ap.add_argument("delivery", help="delivery point X,Y (metres) or a station name of the map (e.g. K1)")
     ap.add_argument("time", type=_when, help="delivery time: absolute fleet seconds, or +SECONDS from now")
     ap.add_argument("--load", type=float, default=0.0, help="loading time, s")
     ap.add_argument("--unload", type=float, default=0.0, help="unloading time, s")
     ap.add_argument("--skills", default="", help="comma-separated skills the task needs (e.g. heavy,cold)")
     ap.add_argument("--id", default=None, help="task id (default: the coordinator names it)")
     ap.add_argument("--json", action="store_true", help="print the reply as JSON")
+    ap.add_argument("--map", default=None, help="the fleet's map YAML, for station names (default: the bundled map)")
     _common(ap)
-    return ap.parse_args(argv)
+    a = ap.parse_args(argv)
+    for name in ("pickup", "delivery"):
+        try:
+            setattr(a, name, station_or_point(getattr(a, name), a.map))
+        except ValueError as e:
+            ap.error(f"{name}: {e}")
+    return a
+
+
+def station_or_point(v, map_path=None, omap=None) -> tuple[float, float]:
+    """'X,Y', [x, y] or a station name of the map (loaded from `map_path`, default the bundled map)."""
+    if isinstance(v, (list, tuple)):
+        if len(v) == 2 and all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
+                               for a in v):
+            return (float(v[0]), float(v[1]))
+        raise ValueError(f"a point is [x, y] (two finite numbers), got {v!r}")
+    if not isinstance(v, str):
+        raise ValueError(f"a point is [x, y] or a station name, got {v!r}")
+    if "," in v:
+        try:
+            return point(v)
+        except argparse.ArgumentTypeError as e:
+            raise ValueError(str(e)) from None
+    if omap is None:
+        from shared.maps import OccupancyMap, default_map_path
+        omap = OccupancyMap.load(map_path or default_map_path())
+    for named in omap.stations.values():
+        if v in named:
+            return (float(named[v][0]), float(named[v][1]))
+    names = sorted(n for named in omap.stations.values() for n in named)
+    raise ValueError(f"no station named {v!r} on the map (stations: {', '.join(names[:12])}"
+                     f"{', ...' if len(names) > 12 else ''})")
 
 
 def main_submit(argv=None) -> int:
@@ -160,9 +202,9 @@ def fetch_status(args) -> StatusReply | ErrorReply:
         s.close()
 
 
-def status_dict(rep: StatusReply) -> dict:
-    return {"t": rep.t, "robots": rep.robots, "tasks": rep.tasks, "last_plan": rep.last_plan,
-            "events": rep.events, "utilisation": rep.utilisation}
+def status_dict(rep: StatusReply) -> dict[str, Any]:
+    """The status as plain data (what `--json` prints and the renderer reads)."""
+    return rep.to_dict()
 
 
 def _table(rows: list[list[str]]) -> list[str]:

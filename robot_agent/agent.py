@@ -8,6 +8,9 @@
 - Each `PlanRequest`: its own first-task row on its own inflated map (with the availability the request
   gives it) plus its shard of its class's subsequent rows -> `CostRows` on keys.plan_rows(id).
 - Each `Assignment`: its chain from the links (paper Algorithm 2), handed to the executor.
+- It follows one coordinator: the one whose `Hello` it heard last (before any Hello, the first that sends it a
+  plan request or an assignment); plan requests and assignments carrying another coordinator's id are
+  ignored and counted (AgentStatus.ignored). Not an authentication: README, "Run across hosts (secured)".
 - Drives the body with the path follower every control period (world time), from the world's poses
   (its neighbours' too, for local avoidance) and the world clock; reports on keys.agent_report(id);
   answers status queries on keys.agent_status(id).
@@ -37,6 +40,7 @@ from robot_agent.avoidance import Neighbour
 from robot_agent.executor import Executor, Phase, default_follower_factory
 from shared.bus.node import Bad, Node, decoder, run_node
 from shared.bus.options import add_bus_arguments, point, positive
+from shared.bus.qos import Role, declare_publisher
 from shared.bus.session import BusConfig
 from shared.clock import WallClock, WorldClock
 from shared.costs import KAPPA, first_row, subsequent_rows, task_legs
@@ -148,7 +152,7 @@ def parse_args(argv: list[str]) -> AgentConfig:
         spec = RobotSpec.from_dict(base)
     except ValidationError as e:
         ap.error(str(e))
-    return AgentConfig(spec=spec, bus=BusConfig(a.connect, a.ns, a.lease_ms), map=a.map, world=a.world,
+    return AgentConfig(spec=spec, bus=BusConfig(a.connect, a.ns, a.lease_ms, auth=a.auth), map=a.map, world=a.world,
                        control_dt=a.control_dt, margin=a.margin)
 
 
@@ -299,6 +303,8 @@ class Agent:
         self.plan_q: queue.Queue = queue.Queue()  # PlanRequests for the costing thread
         self._costing: threading.Thread | None = None
         self.decl = []  # every declared entity, kept alive for the process's life
+        self.coordinator: str | None = None  # the coordinator followed (module docstring)
+        self.ignored = 0  # plan requests and assignments from another coordinator
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -373,10 +379,10 @@ class Agent:
     def declare(self) -> None:
         s, k, cfg = self.session, self.keys, self.cfg
         self.token = s.liveliness().declare_token(k.alive(self.spec.id))
-        self.pub_report = s.declare_publisher(k.agent_report(self.spec.id))
-        self.pub_rows = s.declare_publisher(k.plan_rows(self.spec.id))
-        self.pub_register = s.declare_publisher(k.agent_register(self.spec.id))
-        self.pub_cmd = s.declare_publisher(k.world_cmd(self.spec.id)) if cfg.world else None
+        self.pub_report = declare_publisher(s, k.agent_report(self.spec.id), Role.REPORT)
+        self.pub_rows = declare_publisher(s, k.plan_rows(self.spec.id), Role.ROWS)
+        self.pub_register = declare_publisher(s, k.agent_register(self.spec.id), Role.REPORT)
+        self.pub_cmd = declare_publisher(s, k.world_cmd(self.spec.id), Role.COMMAND) if cfg.world else None
         self.decl += [
             self.token, self.pub_report, self.pub_rows, self.pub_register,
             s.declare_subscriber(k.plan_request, decoder(self._on_plan_request, PlanRequest, Hello)),
@@ -403,7 +409,7 @@ class Agent:
         last = "no answer from the world's control queryable"
         while time.monotonic() < deadline and not self.stop.is_set():
             reply = None
-            for r in self.session.get(self.keys.world_control, payload=encode(req), timeout=3.0):
+            for r in self.session.get(self.keys.world_body(sp.id), payload=encode(req), timeout=3.0):
                 if r.ok is not None:
                     try:
                         reply = decode(r.ok.payload.to_bytes(), ControlReply)
@@ -420,7 +426,8 @@ class Agent:
                     # where the old one stands (the same robot rebooted)
                     replaced = True
                     old = self.world_body()
-                    list(self.session.get(self.keys.world_control, payload=encode(RemoveRobot(self.spec.id)), timeout=3.0))
+                    list(self.session.get(self.keys.world_body(self.spec.id), payload=encode(RemoveRobot(self.spec.id)),
+                                          timeout=3.0))
                     if old is not None:
                         req.x, req.y = old.x, old.y
                         self.spec = self.spec.with_(pose=(old.x, old.y))
@@ -479,22 +486,45 @@ class Agent:
             self.report(ev.kind, ev.task, detail, t=ev.t)
 
     # --- handlers ------------------------------------------------------------------------------
+    def from_coordinator(self, msg, what: str) -> bool:
+        """True for a plan request or assignment of the coordinator this agent follows (before any, the first
+        one heard is adopted); another coordinator's is counted and logged (the first and every 100th)."""
+        sender = getattr(msg, "coordinator", "")
+        if self.coordinator is None:
+            self.coordinator = sender
+            log.info("following coordinator %r (its %s)", sender, what)
+        if sender == self.coordinator:
+            return True
+        self.ignored += 1
+        if self.ignored % 100 == 1:
+            log.warning("ignored a %s from coordinator %r: this agent follows %r (%d ignored so far)", what,
+                        sender, self.coordinator, self.ignored)
+        return False
+
     def on_plan(self, msg) -> None:
         if isinstance(msg, Hello):
+            if msg.coordinator != self.coordinator:
+                log.info("following coordinator %r (its Hello; was %r)", msg.coordinator, self.coordinator)
+                self.coordinator = msg.coordinator
             self.register()
+            return
+        if not self.from_coordinator(msg, "plan request"):
             return
         self.plans_seen += 1
         oracle = self.oracle  # one reference for the whole request: a map change replaces it, not this one
         version = oracle.map.version if hasattr(oracle, "map") else self.map.version
         rows = cost_rows(self.spec, msg, oracle, version, self.task_cache)
         if rows is not None:
-            self.pub_rows.put(encode(rows))
             self.rows_sent += 1
+            rows.seq = self.rows_sent
+            self.pub_rows.put(encode(rows))
 
     def on_assignment(self, asg) -> None:
+        if not self.from_coordinator(asg, "assignment"):
+            return
         chain, elsewhere = chain_for(self.spec.id, asg)
         if self.executor.apply(asg.plan_id, chain, elsewhere, rest=self.spec.id in asg.rest,
-                               committed=asg.committed):
+                               committed=asg.committed, release=asg.release):
             if self.spec.id in asg.rest and not chain:
                 self.executor.go_rest()
             self.flush_events()
@@ -519,7 +549,7 @@ class Agent:
         st = AgentStatus(self.spec.id, self.mode(), ex.phase.value, self.clock.now(), tuple(self.pose),
                          ex.committed.id if ex.committed else None, ex.loaded, ex.chain_ids(), ex.plan_id,
                          self.map.version, self.cfg.world, os.getpid(), len(ex.delivered), self.plans_seen,
-                         self.rows_sent)
+                         self.rows_sent, self.coordinator or "", self.ignored)
         try:
             q.reply(self.keys.agent_status(self.spec.id), encode(st))
         finally:

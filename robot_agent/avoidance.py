@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
+from scipy import ndimage
 
 from shared.maps import merge_rects
 
@@ -35,12 +37,16 @@ class Neighbour:
     id: str = ""
 
 
+class Walls(Protocol):
+    """What the safety filter asks of the walls: WallField, or any other source of wall constraints."""
+
+    def near(self, x: float, y: float, reach: float) -> list[tuple[float, float, float]]: ...
+
+
 class WallField:
     """Distance from any point to the nearest blocked cell, and that cell's centre (O(1) lookups)."""
 
     def __init__(self, omap) -> None:
-        from scipy import ndimage
-
         self.map = omap
         blocked = np.pad(omap.blocked, 1, constant_values=True)  # the border is a wall
         dist, idx = ndimage.distance_transform_edt(~blocked, return_indices=True)
@@ -279,7 +285,7 @@ def brake_speed(gap: float, decel: float, lag: float) -> float:
 
 
 def safety_filter(pos, vel, radius: float, cmd, max_speed: float, max_accel: float, neighbours=(),
-                  walls: WallField | None = None, *, dt: float = 0.1, lag: float | None = None,
+                  walls: Walls | None = None, *, dt: float = 0.1, lag: float | None = None,
                   brake: float = 0.75, margin: float = 0.05, wall_margin: float = 0.05, share: float = 0.5,
                   sense_range: float = 3.0):
     """The command closest to `cmd` after which the robot's velocity toward every neighbour and every

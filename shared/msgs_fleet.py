@@ -22,17 +22,17 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import Enum, StrEnum
 from typing import Any
 
 import numpy as np
 
 from shared.model import Mode, Point, Task
 from shared.spec import RobotSpec
-from shared.wire import Floats, message
+from shared.wire import Floats, message, plain
 
 
-class ReportKind(str, Enum):
+class ReportKind(StrEnum):
     """What an agent reports (`AgentReport.kind`)."""
 
     STARTED = "started"  # it set off to a task's pick-up: the task is committed to it
@@ -46,7 +46,7 @@ class ReportKind(str, Enum):
     STATE = "state"  # periodic: pose and availability only
 
 
-class EventKind(str, Enum):
+class EventKind(StrEnum):
     """What the coordinator tells the fleet's observers (`FleetEvent.kind`)."""
 
     TASK_ACCEPTED = "task_accepted"
@@ -65,9 +65,16 @@ class EventKind(str, Enum):
     BAD_MESSAGE = "bad_message"
     CONFLICT = "conflict"
     RELEASED = "released"
+    TASK_CANCELLED = "task_cancelled"  # an operator cancelled it before its pick-up
+    ROBOT_DECOMMISSIONED = "robot_decommissioned"  # an operator took it out of service: it takes no work
+    ROBOT_RECOMMISSIONED = "robot_recommissioned"
+    ROBOT_CLEARED = "robot_cleared"  # a failed robot's body was removed (by a person), and the robot forgotten
+    ROAD_CLOSED = "road_closed"
+    ROAD_OPENED = "road_opened"
+    CONTROL_REFUSED = "control_refused"  # an operator's control request was refused (detail: why)
 
 
-class ReplyCode(str, Enum):
+class ReplyCode(StrEnum):
     """Why a submission was answered as it was (`SubmitReply.code`), and a task record's outcome code."""
 
     NONE = ""  # accepted, nothing to add
@@ -86,6 +93,7 @@ class ReplyCode(str, Enum):
     ROBOT_FAILED = "robot_failed"  # accepted, then its robot failed with the item on board
     AGENT_FAILED = "agent_failed"  # accepted, then its agent reported that it failed
     OVERDUE = "overdue"  # accepted, and no delivery report came by its delivery time plus grace
+    CANCELLED = "cancelled"  # accepted, then cancelled by an operator before its pick-up
 
 
 def _enum(cls: type[Enum], v: Any, what: str) -> Any:
@@ -234,6 +242,9 @@ class Availability:
 @message("plan_request")
 @dataclass(slots=True)
 class PlanRequest:
+    """A planning round's request to every agent: the open tasks and the candidates' availability, with
+    each agent's shard of its class's subsequent rows (module docstring, step 1)."""
+
     plan_id: int
     t_ref: float  # reference world time the plan is made for
     deadline_s: float  # wall seconds from sending within which rows must arrive
@@ -242,6 +253,7 @@ class PlanRequest:
     tasks: TaskTable  # the open (uncommitted) tasks, column order of every row (a list of TaskMsg is packed)
     robots: dict[str, Availability]  # candidate robots (active and rest)
     shards: dict[str, list[int]]  # robot -> indices k of its class's subsequent rows it computes
+    coordinator: str = ""  # the sending coordinator's id (its Hello's): agents answer only their coordinator
 
     def __post_init__(self) -> None:
         self.tasks = _table(self.tasks)
@@ -268,6 +280,7 @@ class CostRows:
     rows: dict[int, Floats]  # k -> this class's subsequent row C^s[k, :] (d2, kappa or inf), [M] each
     kappa: float
     compute_ms: float
+    seq: int = 0  # this agent's rows messages, 1, 2, ... (0: not counted): a gap is a message lost on the bus
 
     def __post_init__(self) -> None:
         f = self.first = np.asarray(self.first, dtype=np.float64)
@@ -296,6 +309,9 @@ class CostRows:
 @message("assignment")
 @dataclass(slots=True)
 class Assignment:
+    """A verified plan as links (first task of each robot, next task after each task): each agent builds its
+    own chain from it (module docstring, step 3)."""
+
     plan_id: int
     t_ref: float
     first: dict[str, str]  # robot -> its first (uncommitted) task
@@ -308,6 +324,9 @@ class Assignment:
     # started a task this map gives to another robot gives it up (two robots started it in a race, and
     # the coordinator took the other claim); a task merely planned for another robot it keeps.
     committed: dict[str, str] = field(default_factory=dict)
+    # robot -> a task it has started but must give up before loading (cancelled, or its robot decommissioned)
+    release: dict[str, str] = field(default_factory=dict)
+    coordinator: str = ""  # the publishing coordinator's id (its Hello's): agents obey only their coordinator
 
     def __post_init__(self) -> None:
         self.tasks = _table(self.tasks)
@@ -346,6 +365,8 @@ class AgentReport:
 @message("submit")
 @dataclass(slots=True)
 class SubmitTask:
+    """A task submission (client -> coordinator's tasks queryable); points in m, times in fleet seconds."""
+
     pickup: tuple[float, float]
     delivery: tuple[float, float]
     delivery_time: float
@@ -373,21 +394,124 @@ class SubmitReply:
         self.code = _enum(ReplyCode, self.code, "reply code")
 
 
+@dataclass(slots=True)
+class RobotStatus:
+    """One robot as the coordinator sees it (world seconds, metres)."""
+
+    mode: Mode
+    live: bool  # its liveliness token is present
+    pose: Point  # last reported
+    current: str | None = None  # the committed task
+    loaded: str | None = None  # the task whose item is on board
+    chain: list[str] = field(default_factory=list)  # planned, uncommitted tasks in order
+    last_seen: float | None = None  # fleet time of the last message from its agent
+    last_report: str = ""  # the kind of that message
+    speed: float | None = None  # from its spec; None until it registered
+    radius: float | None = None
+    skills: list[str] = field(default_factory=list)
+    failed_reason: str = ""
+    working: bool = False  # counted active in the utilisation (RUF) now
+    decommissioned: bool = False  # taken out of service by an operator: planned for no task
+    distance: float = 0.0  # metres driven, from its reported poses
+
+    def __post_init__(self) -> None:
+        self.mode = _enum(Mode, self.mode, "mode")
+
+
+@dataclass(slots=True)
+class TaskStatus:
+    """One task's record (world seconds, metres)."""
+
+    state: str  # accepted | planned | started | picked | delivered | late | failed | rejected | cancelled
+    robot: str | None
+    delivery_time: float
+    pickup: Point
+    delivery: Point
+    skills: list[str] = field(default_factory=list)
+    planned: dict[str, float] = field(default_factory=dict)  # arrive_pickup, arrive_delivery, deliver, free
+    actual: float | None = None  # actual delivery time
+    reason: str = ""
+    code: ReplyCode = ReplyCode.NONE
+    plan_id: int = 0
+
+    def __post_init__(self) -> None:
+        self.code = _enum(ReplyCode, self.code, "task code")
+
+
+@dataclass(slots=True)
+class ClockStatus:
+    """Which clock the coordinator runs on."""
+
+    source: str  # world | wall
+    synced: bool  # it has heard the clock
+    speed: float  # world seconds per wall second (0 in lockstep)
+
+
+@dataclass(slots=True)
+class PlanStatus:
+    """The last planning round's figures (all None/empty before the first plan), and the round counters."""
+
+    id: int | None = None
+    t_ref: float | None = None  # the world time it planned for
+    tasks: int = 0  # open tasks in it
+    robots_used: int = 0
+    missing: list[str] = field(default_factory=list)  # agents whose rows missed the deadline
+    solve_ms: float | None = None
+    rows_ms: float | None = None  # wall ms from request to the last rows
+    local_rows: int = 0  # rows the coordinator computed itself
+    rejected: int = 0
+    deferred: list[str] = field(default_factory=list)
+    triggers: list[str] = field(default_factory=list)
+    method: str = ""
+    candidates: int = 0
+    expected_delay_s: float | None = None
+    finish_ms: float | None = None
+    discarded_rounds: int = 0
+    stale_rows: int = 0
+    pending: int = 0  # submissions waiting for a plan
+    in_flight: int | None = None  # the plan id of the round in flight
+    clock: ClockStatus | None = None
+    ledger: str = ""
+
+
+@dataclass(slots=True)
+class UtilisationStatus:
+    """Time spent with n robots active (the paper's RUF(n)) and active time per robot, world seconds."""
+
+    since: float | None = None
+    seconds: float = 0.0
+    active_now: int = 0
+    seconds_by_active: dict[str, float] = field(default_factory=dict)
+    fraction_by_active: dict[str, float] = field(default_factory=dict)
+    robot_active_seconds: dict[str, float] = field(default_factory=dict)
+    mean_active: float = 0.0
+
+
 @message("status_query")
 @dataclass(slots=True)
 class StatusQuery:
+    """Ask the coordinator for its status."""
+
     detail: bool = True
 
 
 @message("status")
 @dataclass(slots=True)
 class StatusReply:
+    """The coordinator's whole view at fleet time `t`; `to_dict()` gives it as plain JSON-ready data."""
+
     t: float
-    robots: dict[str, Any]
-    tasks: dict[str, Any]
-    last_plan: dict[str, Any]
-    events: dict[str, int]
-    utilisation: dict[str, Any]
+    robots: dict[str, RobotStatus]
+    tasks: dict[str, TaskStatus]
+    last_plan: PlanStatus
+    events: dict[str, int]  # count of each event kind so far
+    utilisation: UtilisationStatus
+    task_counts: dict[str, int] = field(default_factory=dict)  # tasks per state
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (enums as their values, points as lists), the shape `jitfleet status --json` prints."""
+        out: dict[str, Any] = plain(self)
+        return out
 
 
 @message("event")
@@ -426,6 +550,64 @@ class AgentStatus:
     delivered: int = 0
     plans_seen: int = 0
     rows_sent: int = 0
+    coordinator: str = ""  # the coordinator it follows (the id of the last Hello; "" before any)
+    ignored: int = 0  # plan requests and assignments it ignored because another coordinator sent them
 
     def __post_init__(self) -> None:
         self.mode = _enum(Mode, self.mode, "mode")
+
+
+class ControlAction(StrEnum):
+    """What an operator's `ControlRequest` asks the coordinator (keys.control)."""
+
+    CANCEL = "cancel"  # target: a task id. Before its pick-up only: a loaded item is always delivered
+    DECOMMISSION = "decommission"  # target: a robot id. Its unloaded tasks are replanned; it takes no work
+    RECOMMISSION = "recommission"  # target: a robot id. It takes work again
+    CLEAR = "clear"  # target: a failed robot. Its body is removed from the world and the robot forgotten
+    CLOSE_ROAD = "close_road"  # rect [x0, y0, x1, y1]; target: an optional road id
+    OPEN_ROAD = "open_road"  # target: a road id
+
+
+class ControlCode(StrEnum):
+    """Why a control request was refused (`ControlResult.code`); empty when it was done."""
+
+    NONE = ""
+    NOT_FOUND = "not_found"  # no such task, robot or road
+    PICKED = "picked"  # cancel: the item is on board; it is delivered
+    ENDED = "ended"  # cancel: the task has ended already
+    PENDING = "pending"  # cancel: the submission is still being decided; try again
+    ALREADY = "already"  # decommission/recommission: it is so already
+    NOT_FAILED = "not_failed"  # clear: only a failed robot's body can be cleared
+    INVALID = "invalid"  # the request itself is malformed (the reason names the field)
+    WORLD = "world"  # the world refused or did not answer
+
+
+@message("control")
+@dataclass(slots=True)
+class ControlRequest:
+    """An operator's request to the coordinator (`ControlAction`); answered with a `ControlResult`."""
+
+    action: ControlAction
+    target: str = ""
+    rect: list[float] = field(default_factory=list)  # close_road: [x0, y0, x1, y1] metres
+
+    def __post_init__(self) -> None:
+        self.action = _enum(ControlAction, self.action, "control action")
+
+
+@message("control_result")
+@dataclass(slots=True)
+class ControlResult:
+    """The answer to a ControlRequest: done (`ok`) or refused with a code and a reason a person understands."""
+
+    ok: bool
+    action: ControlAction
+    target: str
+    reason: str = ""
+    code: ControlCode = ControlCode.NONE
+    t: float = 0.0  # fleet time
+    detail: dict[str, Any] = field(default_factory=dict)  # e.g. the tasks replanned, a road's map version
+
+    def __post_init__(self) -> None:
+        self.action = _enum(ControlAction, self.action, "control action")
+        self.code = _enum(ControlCode, self.code, "control code")

@@ -32,7 +32,8 @@ from typing import Any
 import zenoh
 
 from shared.bus.node import Bad, Node, StopFlag, run_node
-from shared.bus.options import positive
+from shared.bus.options import add_auth_argument, positive
+from shared.bus.qos import Role, declare_publisher
 from shared.bus.session import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import ValidationError, WireError
 from shared.keys import DEFAULT_NS, Keys, robot_from_key
@@ -55,8 +56,9 @@ from shared.msgs_world import (
     WorldStatus,
 )
 from shared.wire import decode, encode
+from sim2d.errors import WorldError
 from sim2d.lockstep import Barrier, Holds
-from sim2d.world import RobotSpec, World, WorldError
+from sim2d.world import RobotSpec, World
 
 log = logging.getLogger("jitfleet.sim2d")
 
@@ -84,6 +86,7 @@ class Config:
     lockstep: bool | None = None  # None: on exactly when speed is max; with a finite speed also paced to it
     lockstep_timeout: float = 2.0  # wall seconds the world waits for one agent's answer to one step
     paused: bool = False  # lockstep: start held by "start" until a WorldHold("start", inf) releases it
+    auth: str | None = None  # client auth file of a secured fleet (--auth / $JITFLEET_AUTH)
 
     @property
     def is_lockstep(self) -> bool:
@@ -114,6 +117,7 @@ def parse_args(argv) -> Config:
     ap = argparse.ArgumentParser(prog="jitfleet world", description="The jitfleet 2-D warehouse world (Pymunk) over Zenoh.")
     ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     ap.add_argument("--ns", default=DEFAULT_NS, help="fleet namespace: keys live under jitfleet/<ns>/")
+    add_auth_argument(ap)
     ap.add_argument("--map", dest="map_path", type=Path, default=default_map_path(), help="map.yaml (ROS map_server format)")
     ap.add_argument("--speed", type=_speed, default=1.0, help="simulated seconds per wall second, or 'max'")
     ap.add_argument("--rate", type=positive("--rate"), default=20.0, help="poses/clock per simulated second")
@@ -138,7 +142,7 @@ def parse_args(argv) -> Config:
     if a.substeps < 1:
         ap.error("--substeps must be >= 1")
     cfg = Config(a.connect, a.ns, a.map_path, a.speed, a.rate, a.record, a.record_rate, a.closure,
-                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused)
+                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused, a.auth)
     if cfg.paused and not cfg.is_lockstep:
         ap.error("--paused needs lockstep (--speed max or --lockstep)")
     return cfg
@@ -164,12 +168,14 @@ class Service:
         self.holds = Holds()
         self.seq = 0
         self.held: list[str] = []
+        self.refused_cmds: dict[str, int] = {}  # key's robot -> commands naming another robot
 
     def status(self) -> WorldStatus:
         w, b = self.world, self.barrier
         st = WorldStatus(w.time, self.speed, robot_states(w), w.counts["robot-robot"], w.counts["robot-wall"],
                          w.counts["robot-failed"], w.map_version, [r.to_list() for r in w.closures],
-                         self.measured, lockstep=b is not None, seq=self.seq)
+                         self.measured, lockstep=b is not None, seq=self.seq, closure_ids=list(w.closure_ids()),
+                         refused_cmds=dict(self.refused_cmds))
         if b is not None:
             st.waited, st.stale, st.missed, st.dropped = b.waited(), b.stale(), dict(b.missed), dict(b.dropped)
             st.held_by, st.lockstep_wait_s = list(self.held), round(b.timed_out_s, 3)
@@ -204,6 +210,15 @@ class Service:
         return ControlReply(True, "", w.time, map_version=w.map_version)
 
     def command(self, rid: str, msg: VelocityCmd) -> None:
+        """`msg` arrived on robot `rid`'s command key. A command naming another robot is refused (counted,
+        logged at the first and every 100th): the router's access control lets only `rid` publish on its key,
+        so a mismatch is a bug or a forgery by `rid` itself, never a reason to drive anyone."""
+        if msg.robot != rid:
+            n = self.refused_cmds[rid] = self.refused_cmds.get(rid, 0) + 1
+            if n % 100 == 1:
+                log.warning("refused a velocity command on %s's key naming robot %r (%d refused so far)",
+                            rid, msg.robot, n)
+            return
         r = self.world.robots.get(rid)
         if r is not None:
             if not r.failed:
@@ -247,8 +262,8 @@ def run(cfg: Config, stop: StopFlag | None = None) -> int:
     except ValidationError as e:
         log.error("%s", e)
         return 2
-    return run_node("sim2d", BusConfig(cfg.connect, cfg.ns), lambda node: _serve(cfg, omap, node), stop=stop,
-                    prog="sim2d")
+    return run_node("sim2d", BusConfig(cfg.connect, cfg.ns, auth=cfg.auth), lambda node: _serve(cfg, omap, node),
+                    stop=stop, prog="sim2d")
 
 
 def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
@@ -278,14 +293,15 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
         if cfg.record is not None:
             record_fp = open(cfg.record, "w", buffering=1 << 16)
             world.record_to(record_fp, cfg.record_rate)
-        pub_poses = session.declare_publisher(keys.world_poses)
-        pub_clock = session.declare_publisher(keys.world_clock)
-        pub_contacts = session.declare_publisher(keys.world_contacts)
-        pub_map = session.declare_publisher(keys.world_map)
+        pub_poses = declare_publisher(session, keys.world_poses, Role.STATE)
+        pub_clock = declare_publisher(session, keys.world_clock, Role.STATE)
+        pub_contacts = declare_publisher(session, keys.world_contacts, Role.EVENT)
+        pub_map = declare_publisher(session, keys.world_map, Role.PLAN)  # closures: never dropped
         node.keep(pub_poses, pub_clock, pub_contacts, pub_map)
         node.subscribe(keys.world_cmd_all, put, VelocityCmd, wrap=lambda key, m: ("cmd", robot_from_key(key), m))
         node.keep(session.declare_queryable(keys.world_status, lambda q: inbox.put(("status", q))),
-                  session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))))
+                  session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))),
+                  session.declare_queryable(keys.world_body_all, lambda q: inbox.put(("body", q))))
         if lockstep:
             node.subscribe(keys.world_hold, put, WorldHold, wrap=lambda key, m: ("hold", m))
             node.keep(session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True))
@@ -301,7 +317,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
             for c in world.drain_contacts():
                 pub_contacts.put(encode(ContactEvent(c.t, c.kind, c.a, c.b, c.x, c.y)))
             for ev in world.drain_map_events():
-                pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures])))
+                pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures], list(ev.ids))))
 
         def handle(item) -> None:
             kind = item[0]
@@ -320,7 +336,20 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                         reply = ControlReply(False, f"bad control request: {e}", world.time)
                     q.reply(keys.world_control, encode(reply))
                     for ev in world.drain_map_events():
-                        pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures])))
+                        pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures],
+                                                     list(ev.ids))))
+            elif kind == "body":  # a robot's own body: the id in the key must be the id in the request
+                with item[1] as q:
+                    rid = str(q.key_expr).rsplit("/", 1)[-1]
+                    payload = q.payload
+                    try:
+                        msg = decode(payload.to_bytes() if payload is not None else b"", SpawnRobot, RemoveRobot)
+                        reply = (service.control(msg) if msg.id == rid else
+                                 ControlReply(False, f"{keys.world_body(rid)} is for {rid}'s body, not {msg.id}'s",
+                                              world.time))
+                    except WireError as e:
+                        reply = ControlReply(False, f"bad body request: {e}", world.time)
+                    q.reply(keys.world_body(rid), encode(reply))
             elif kind == "hold":
                 service.hold(item[1], time.monotonic())
             elif kind == "alive":

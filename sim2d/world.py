@@ -25,6 +25,7 @@ from typing import IO
 import pymunk
 
 from shared.maps import OccupancyMap, Rect, merge_rects
+from sim2d.errors import WorldError
 
 ROBOT, WALL, FAILED = 1, 2, 3  # collision types; 0 is Pymunk's default and is not used for robots
 
@@ -61,6 +62,7 @@ class MapEvent:
     t: float
     version: int
     closures: tuple[Rect, ...]
+    ids: tuple[str, ...] = ()  # the road id of each closure
 
 
 @dataclass
@@ -80,10 +82,6 @@ class _Closure:
     t_close: float
     t_open: float  # inf = until opened
     shape: pymunk.Poly | None = None
-
-
-class WorldError(ValueError):
-    """A request the world refuses (unknown robot, duplicate id, spawn inside an obstacle, ...)."""
 
 
 class World:
@@ -207,7 +205,7 @@ class World:
 
     def remove_robot(self, rid: str) -> None:
         r = self._robot(rid)
-        items = [r.body, r.shape]
+        items: list[pymunk.Body | pymunk.Shape | pymunk.Constraint] = [r.body, r.shape]
         if r.joint is not None:
             items.append(r.joint)
         if not r.failed:
@@ -279,7 +277,8 @@ class World:
                 del self._closures[cid]
         if changed:
             self.map_version += 1
-            self._map_events.append(MapEvent(self.time, self.map_version, self.closures))
+            self._map_events.append(MapEvent(self.time, self.map_version, self.closures,
+                                             tuple(self.closure_ids())))
 
     # --- stepping ---------------------------------------------------------------------------------
     def step(self, n: int = 1) -> None:
@@ -306,7 +305,9 @@ class World:
         if pts:
             x, y = pts[0].point_a
         else:
-            x, y = (sa.body.position + sb.body.position) / 2
+            ba, bb = sa.body, sb.body
+            assert ba is not None and bb is not None  # shapes in the space are attached to bodies
+            x, y = (ba.position + bb.position) / 2
         # The step being integrated ends at self.time + dt; report the contact within it.
         c = Contact(round(self.time + self.dt, 9), kind, a, b, float(x), float(y))
         self.counts[kind] += 1

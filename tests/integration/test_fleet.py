@@ -6,14 +6,17 @@ Each test gets a free port and its own namespace; every process is torn down by 
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import time
 
 import pytest
 
+from deploy.launcher import commands, load_config, main
+from deploy.process import Child, free_port
 from shared.maps import OccupancyMap, default_map_path
-from shared.msgs_fleet import Assignment, SubmitTask, TaskMsg
+from shared.msgs_fleet import Assignment, SubmitTask, TaskMsg, TaskTable
 from shared.wire import encode
 
 integration = pytest.mark.integration
@@ -36,7 +39,7 @@ def test_agent_drives_its_body_in_the_world_and_delivers_at_the_exact_time(fleet
     fleet.start_agent("r1", CHG["C01"])
     t0 = fleet.wait_for(lambda: fleet.reports_of("state", "r1"), 10, "a state report")[-1].t
     task = TaskMsg("a", PICK["P00"], PACK["K0"], t0 + 40.0, 2.0, 2.0)
-    fleet.session.put(fleet.keys.assignment, encode(Assignment(1, t0, {"r1": "a"}, {}, [task], [], [])))
+    fleet.session.put(fleet.keys.assignment, encode(Assignment(1, t0, {"r1": "a"}, {}, TaskTable.of([task]), [], [])))
     d = fleet.wait_for(lambda: fleet.reports_of("delivered", "r1", "a"), 15, "the delivery")[0]
     assert abs(actual_of(d) - task.delivery_time) <= 0.5, d.detail
     kinds = [r.kind for r in fleet.reports_of(robot="r1") if r.kind != "state"]
@@ -57,7 +60,7 @@ def start_fleet(fleet, n=3, speed="10"):
         fleet.start_agent(f"r{i + 1}", c, charger=f"{c[0]},{c[1]}")
     # every agent registered and live at the coordinator
     fleet.wait_for(lambda: (st := fleet.status()) is not None and all(
-        st.robots.get(f"r{i + 1}", {}).get("live") for i in range(n)), 20, "all agents registered")
+        (r := st.robots.get(f"r{i + 1}")) is not None and r.live for i in range(n)), 20, "all agents registered")
 
 
 def submit(fleet, pickup, delivery, in_s, tid, lt=2.0, ut=2.0, skills=()):
@@ -67,7 +70,7 @@ def submit(fleet, pickup, delivery, in_s, tid, lt=2.0, ut=2.0, skills=()):
 
 def task_states(fleet):
     st = fleet.status()
-    return {} if st is None else {tid: t["state"] for tid, t in st.tasks.items()}
+    return {} if st is None else {tid: t.state for tid, t in st.tasks.items()}
 
 
 @integration
@@ -83,8 +86,8 @@ def test_three_agents_deliver_every_task_on_time(fleet):
     st = fleet.status()
     for tid in "abcd":
         t = st.tasks[tid]
-        assert t["state"] == "delivered", (tid, t)
-        assert abs(t["actual"] - t["delivery_time"]) <= 0.5, (tid, t)
+        assert t.state == "delivered", (tid, t)
+        assert abs(t.actual - t.delivery_time) <= 0.5, (tid, t)
     # the agents' own reports agree: delivered at the exact time, each by the robot that started it
     for tid in "abcd":
         started = fleet.reports_of("started", task=tid)
@@ -100,54 +103,56 @@ def test_kill_9_mid_chain_others_take_over_and_the_restarted_agent_rejoins_as_re
         rep = submit(fleet, p, d, dt, tid)
         assert rep.accepted, rep
     st = fleet.status()
-    holder = st.tasks["a"]["robot"]
-    assert st.tasks["b"]["robot"] == holder and st.tasks["c"]["robot"] == holder, st.tasks
+    holder = st.tasks["a"].robot
+    assert st.tasks["b"].robot == holder and st.tasks["c"].robot == holder, st.tasks
     fleet.wait_for(lambda: fleet.reports_of("picked", holder, "a"), 20, f"{holder} loading task a")
     victim = fleet.by_name[f"agent-{holder}"]
     t_kill = time.monotonic()
     victim.signal(signal.SIGKILL)
     victim.proc.wait(5)
     # the coordinator sees the token vanish: robot failed, the loaded task failed with that reason
-    st = fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder]["mode"] == "failed" and s, 5,
+    st = fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder].mode == "failed" and s, 5,
                         f"{holder} marked failed")
     detection = time.monotonic() - t_kill
     assert detection < 2.0, detection
     fleet.wait_for(lambda: task_states(fleet).get("a") == "failed", 5, "task a failed")
     st = fleet.status()
-    assert "board" in st.tasks["a"]["reason"] or "loaded" in st.tasks["a"]["reason"] or \
-        holder in st.tasks["a"]["reason"], st.tasks["a"]
+    assert "board" in st.tasks["a"].reason or "loaded" in st.tasks["a"].reason or \
+        holder in st.tasks["a"].reason, st.tasks["a"]
     # its unloaded tasks go to the others and are delivered on time
     fleet.wait_for(lambda: all(task_states(fleet).get(t) in ("delivered", "late", "failed") for t in "bc"), 40,
                    "b and c finished")
     st = fleet.status()
     for tid in "bc":
         t = st.tasks[tid]
-        assert t["state"] == "delivered" and t["robot"] != holder, (tid, t)
-        assert abs(t["actual"] - t["delivery_time"]) <= 0.5, (tid, t)
+        assert t.state == "delivered" and t.robot != holder, (tid, t)
+        assert abs(t.actual - t.delivery_time) <= 0.5, (tid, t)
     # the world keeps the failed body as an obstacle until the agent restarts
     fleet.wait_for(lambda: any(b.id == holder and b.failed for b in fleet.world_status().robots), 5,
                    "the body failed in the world")
     # a restarted agent with the same id rejoins as a rest robot
     fleet.start_agent(holder, None, "--mode", "rest", name=f"agent-{holder}-2",
                       charger=",".join(map(str, CHG["C01"])))
-    fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder]["live"] and
-                   s.robots[holder]["mode"] == "rest", 15, f"{holder} back as rest")
+    fleet.wait_for(lambda: (s := fleet.status()) and s.robots[holder].live and
+                   s.robots[holder].mode == "rest", 15, f"{holder} back as rest")
 
 
 @integration
 def test_rejections_name_the_specific_reason(fleet):
     start_fleet(fleet, n=2)
     rep = submit(fleet, "P00", "K0", 60.0, "cold1", skills=["cold"])
-    assert not rep.accepted and "cold" in rep.reason, rep
+    assert not rep.accepted and rep.code == "missing_skill" and "needs skills ['cold']" in rep.reason, rep
     rep = submit(fleet, "P55", "K0", 3.0, "soon")  # 30 m away, 3 s
-    assert not rep.accepted and rep.code and rep.reason, rep
-    assert any(w in rep.reason for w in ("late", "short", "s ")), rep
+    assert not rep.accepted and rep.code == "too_late", rep
+    assert "the best placed robot with the skills" in rep.reason and "after the delivery time" in rep.reason, rep
     rep = submit(fleet, "P00", "K0", 60.0, "ok1")
     assert rep.accepted, rep
     rep = submit(fleet, "P00", "K0", 80.0, "ok1")
     assert not rep.accepted and "ok1" in rep.reason, rep  # duplicate id
     st = fleet.status()
-    assert st.tasks["cold1"]["state"] == "rejected" if "cold1" in st.tasks else True
+    assert st.tasks["cold1"].state == "rejected" and st.tasks["cold1"].code == "missing_skill", st.tasks.get("cold1")
+    assert st.tasks["soon"].state == "rejected" and st.tasks["ok1"].state in ("planned", "started", "picked",
+                                                                             "delivered")
 
 
 # --- the launcher -------------------------------------------------------------------------------
@@ -158,8 +163,6 @@ def _config(tmp_path, body: str) -> str:
 
 
 def test_launcher_rejects_a_bad_config_with_clear_lines(tmp_path, capsys):
-    from deploy.launcher import main
-
     path = _config(tmp_path, """
 map = "missing.yaml"
 colour = "red"
@@ -202,8 +205,6 @@ delivery_time = "+x"
 
 
 def test_launcher_assigns_distinct_chargers():
-    from deploy.launcher import commands, load_config
-
     cfg = load_config("deploy/configs/fleet.toml")
     chargers = [r.charger for r in cfg.robots]
     assert len(set(chargers)) == len(chargers) == 4
@@ -213,17 +214,14 @@ def test_launcher_assigns_distinct_chargers():
 
 @integration
 def test_jitfleet_up_runs_the_scripted_fleet_and_writes_the_final_status(tmp_path):
-    import json
-
-    from deploy.process import Child, free_port
-
     src = open("deploy/configs/fleet.toml").read()
     src = src.replace('router = "tcp/127.0.0.1:7447"', f'router = "tcp/127.0.0.1:{free_port()}"')
     src = src.replace('ns = "demo"', f'ns = "up{free_port()}"').replace('map = "warehouse.yaml"', "")
     path = _config(tmp_path, src)
     out = tmp_path / "status.json"
     up = Child("up", [sys.executable, "-m", "deploy.cli", "up", path, "--duration", "300", "--until-done",
-                      "--json-status", str(out), "--view-every", "1"])
+                      "--json-status", str(out), "--view-every", "1", "--no-dashboard"])  # not on the
+    # fixed default port 8765 (another run may hold it); tests/integration/test_controls_cli.py tests the dashboard
     try:
         for name in ("router", "world", "coordinator", "agent-r1", "agent-c2"):
             line = up.wait_for(lambda ln, n=name: ln.startswith(f"started {n} "), 60)

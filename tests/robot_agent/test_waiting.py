@@ -10,7 +10,7 @@ from robot_agent.executor import Executor, default_follower_factory
 from robot_agent.waiting import waiting_spot
 from shared.maps import OccupancyMap, default_map_path
 from shared.model import Task
-from shared.paths import oracle_for
+from shared.paths import GridPaths, oracle_for
 from sim2d.world import RobotSpec, World
 from tests.harness import neighbours_of
 
@@ -27,6 +27,7 @@ def stations(omap):
 def test_spot_is_a_free_visible_cell_beside_the_station_away_from_other_stations(warehouse):
     for radius in (0.3, 0.4):
         paths = oracle_for(warehouse, radius)
+        assert isinstance(paths, GridPaths)  # on a map: the grid planner, which has segment_free
         for name, st in warehouse.station_points("packing").items():
             others = [p for p in stations(warehouse) if p != st]
             spot = waiting_spot(paths, st, avoid=others)
@@ -66,7 +67,7 @@ def drive(world, robots, t_end):
     return events
 
 
-@pytest.mark.parametrize("hold_early", [True])  # False (the old behaviour): "due" is blocked, never delivers
+@pytest.mark.parametrize("hold_early", [True, False])  # False: the old behaviour, the control that shows the bug
 def test_robot_early_at_a_station_does_not_block_one_due_there_earlier(warehouse, hold_early):
     k1 = warehouse.station_points("packing")["K1"]  # (15, 1.2)
     world = World(warehouse, dt=0.05)
@@ -84,6 +85,9 @@ def test_robot_early_at_a_station_does_not_block_one_due_there_earlier(warehouse
     holding = [rid for rid, e in events if e.kind == "picked"]
     assert sorted(holding) == ["due", "early"]
     got = {e.task: e.data["actual"] for _, e in events if e.kind == "delivered"}
+    if not hold_early:  # "early" waits on the station itself: "due" cannot reach it in time
+        assert "due_one" not in got or abs(got["due_one"] - 40.0) > 0.5, got
+        return
     assert got == {"due_one": pytest.approx(40.0, abs=0.5), "late_one": pytest.approx(50.0, abs=0.5)}
     assert not [e for _, e in events if e.kind == "failed"]
     assert world.counts["robot-robot"] == 0
