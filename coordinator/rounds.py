@@ -30,7 +30,8 @@ from coordinator.records import (
     as_point,
 )
 from coordinator.registry import Registry
-from coordinator.solver import solve
+from coordinator.solver import replan, solve
+from coordinator.solver.incremental import grew
 from coordinator.taskbook import TaskBook
 from shared.costs import Problem, build_problem
 from shared.maps import OccupancyMap
@@ -42,6 +43,12 @@ from shared.verify import PlanRejected, TaskTimes, Verdict, verify
 __all__ = ["Round", "RoundResult", "Rounds"]  # the records re-exported: results are read with the rounds
 
 log = logging.getLogger("jitfleet.coordinator")
+
+# Rounds whose change since the last plan is at most one task (new or gone) and one robot (gone or new),
+# beyond the chain heads robots started, are planned from the last plan (coordinator.solver.replan);
+# every FULL_REFRESH_EVERY-th round, and a round whose repair used more robots or rejected more than
+# the last plan, solves from scratch. Either plan is verified before it is applied.
+FULL_REFRESH_EVERY = 10
 
 
 class Rounds:
@@ -61,6 +68,8 @@ class Rounds:
         self.discarded_rounds = 0
         self._retries = 0
         self._verdict: tuple[Plan, Problem, Verdict] | None = None  # of the last _solve
+        self._last: Plan | None = None  # the last plan applied, for incremental replans
+        self._since_full = 0  # rounds planned incrementally since the last full solve
 
     # --- starting a round ------------------------------------------------------------------------------
     def t_ref(self, now: float, speed: float) -> float:
@@ -146,10 +155,37 @@ class Rounds:
         return rnd is not None and (rnd.expected <= set(rnd.rows) or wall >= rnd.deadline_wall)
 
     # --- solving -----------------------------------------------------------------------------------------
-    def _solve(self, problem: Problem, rnd: Round, omap: OccupancyMap | None) -> Plan:
-        """Solve and verify once; the verdict (its times) is kept for _apply, which needs the same walk."""
+    def _incremental(self, problem: Problem, rnd: Round) -> bool:
+        """Whether this round may be planned from the last plan (FULL_REFRESH_EVERY)."""
+        last = self._last
+        if last is None or self.cfg.method != "lexicographic" or self._since_full + 1 >= FULL_REFRESH_EVERY:
+            return False
+        if Trigger.MAP_CHANGE in rnd.triggers:
+            return False  # every cost changed
+        ids = {t.id for t in problem.tasks}
+        planned = {t for chain in last.chains.values() for t in chain} | {r.task for r in last.rejected}
+        started = {chain[0] for chain in last.chains.values() if chain}  # robots take their chain heads
+        tasks = len(ids - planned) + len(planned - ids - started)
+        robots = {r.id for r in problem.robots}
+        before = set(last.chains) | set(last.rest)
+        return tasks <= 1 and len(robots ^ before) <= 1
+
+    def _solve(self, problem: Problem, rnd: Round, omap: OccupancyMap | None, warm: bool = False) -> Plan:
+        """Solve and verify once; the verdict (its times) is kept for _apply, which needs the same walk.
+        With `warm`, a round with a small change is planned from the last plan (`_incremental`)."""
         try:
-            plan = solve(problem, self.cfg.method, check=False)
+            if warm and self._incremental(problem, rnd):
+                assert self._last is not None
+                plan = replan(problem, self._last, self.cfg.method, check=False)
+                if grew(plan, problem, self._last):  # the check: a full solve, the better plan kept
+                    full = solve(problem, self.cfg.method, check=False)
+                    plan = full if _better(full, plan) else plan
+                    self._since_full = 0
+                else:
+                    self._since_full += 1
+            else:
+                plan = solve(problem, self.cfg.method, check=False)
+                self._since_full = 0 if warm else self._since_full
             verdict = verify(plan, problem)
             if not verdict.ok:
                 raise PlanRejected(verdict)
@@ -225,7 +261,7 @@ class Rounds:
         try:
             problem, missing, local = assemble(rnd, omap, self.cfg.speed_factor)
             result.missing, result.local_rows = missing, local
-            plan, problem = self._protect_accepted(self._solve(problem, rnd, omap), problem, rnd, omap)
+            plan, problem = self._protect_accepted(self._solve(problem, rnd, omap, warm=True), problem, rnd, omap)
         except Exception as e:  # a bug or an inconsistent input must not lose the submissions
             log.exception("plan %d failed", rnd.plan_id)
             result.error = f"planning failed: {e}"
@@ -247,6 +283,7 @@ class Rounds:
             return result
         result.plan = plan
         result.assignment = self._apply(plan, problem, rnd, missing, now, result, wall)
+        self._last = plan
         alpha = self.cfg.alpha
         elapsed = wall - rnd.started_wall + plan.solve_ms / 1e3
         self.delay_wall = (1 - alpha) * self.delay_wall + alpha * elapsed
@@ -363,3 +400,9 @@ class Rounds:
                              reason=f"no longer feasible: {reason}")
             self.out.event(now, EventKind.TASK_FAILED, None, t.id, rec.reason)
         return False
+
+
+def _better(a: Plan, b: Plan) -> bool:
+    """Whether plan a beats b lexicographically: rejections, robots, woken robots, distance."""
+    return ((len(a.rejected), a.robots_used, len(a.activated), a.total_distance)
+            < (len(b.rejected), b.robots_used, len(b.activated), b.total_distance))
