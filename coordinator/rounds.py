@@ -158,7 +158,7 @@ class Rounds:
     def _incremental(self, problem: Problem, rnd: Round) -> bool:
         """Whether this round may be planned from the last plan (FULL_REFRESH_EVERY)."""
         last = self._last
-        if last is None or self.cfg.method != "lexicographic" or self._since_full + 1 >= FULL_REFRESH_EVERY:
+        if last is None or self.cfg.method != "lexicographic" or self._since_full >= FULL_REFRESH_EVERY - 1:
             return False
         if Trigger.MAP_CHANGE in rnd.triggers:
             return False  # every cost changed

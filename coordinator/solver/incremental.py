@@ -7,7 +7,7 @@ chain cut where an arc no longer holds, a lost robot's chain (handed whole to th
 robot of its class that can start it, when there is one, else planned again task by task). Outside
 those windows the chains are kept as they are; inside, the label search starts from the previous
 labels and keeps only what scores better. When too much changed (more than REPLAN_MAX_SHARE of the
-tasks to plan again, or no previous plan) it solves from scratch: a full `solve` is also what the
+tasks to plan again, and more than REPLAN_MAX_CHANGES; or no previous plan) it solves from scratch: a full `solve` is also what the
 caller runs as its periodic refresh.
 """
 
@@ -25,7 +25,8 @@ from shared.plan import Plan
 from shared.verify import PlanRejected, verify
 
 REPLAN_BLOCK = 80  # tasks per repair window, centred on the change
-REPLAN_MAX_SHARE = 0.25  # more changed tasks than this share of the problem: solve from scratch
+REPLAN_MAX_SHARE = 0.25  # more changes than this share of the tasks (and than REPLAN_MAX_CHANGES): from scratch
+REPLAN_MAX_CHANGES = 4
 # a repair window's search: one window, so it may search harder than the rolling horizon's
 REPLAN_PARAMS = WindowParams(block=REPLAN_BLOCK, overlap=0, descend=30, polish=2, peak_descend=60,
                              peak_fleet_covers=120)
@@ -42,7 +43,7 @@ def replan(problem: Problem, previous: Plan | None, method: str = "lexicographic
     usable, weights, tasks, pre = _prepare(problem)
     ch = _Chains(problem, usable, weights, tasks, params.fresh)
     changed = _load(ch, previous)
-    if len(changed) > REPLAN_MAX_SHARE * max(len(tasks), 1) or len(problem.classes) == 0:
+    if len(changed) > max(REPLAN_MAX_CHANGES, REPLAN_MAX_SHARE * len(tasks)) or len(problem.classes) == 0:
         plan = solve(problem, method, check=check)
         plan.notes.append(f"replan: {len(changed)} of {len(tasks)} tasks changed, solved from scratch")
         return plan

@@ -458,3 +458,25 @@ def test_a_map_change_event_and_a_jump_of_versions():
     (ev,) = [e for e in st.drain_events() if e.kind == EventKind.MAP_CHANGED]
     assert (ev.t, ev.detail, ev.data) == (2.5, f"version {omap.version + 3}, 1 closure(s)",
                                           {"version": omap.version + 3})
+
+
+# --- incremental replans ------------------------------------------------------------------------------
+
+def test_a_round_with_one_new_task_is_planned_from_the_last_plan_and_every_tenth_round_from_scratch():
+    from coordinator.rounds import FULL_REFRESH_EVERY
+
+    H = register("H", (10.0, 8.0), speed=0.8, skills=("heavy",))
+    st = make(None, A, B, H)
+    how = []
+    for k in range(FULL_REFRESH_EVERY + 1):
+        st.submit(submit((1 + k % 15, 2), (3 + k % 15, 5), 30.0 + 15 * k, skills=("heavy",) if k % 3 == 0 else (),
+                         tid=f"t{k}"), 0.0, 0.0, f"k{k}")
+        rnd = st.begin_round(0.0, 0.0)
+        answer_all(st, rnd, [A, B, H])
+        res = finish(st, rnd)
+        assert res.plan is not None and replies(res)[f"t{k}"].accepted
+        problem = build_problem([rnd.robots[r] for r in sorted(rnd.robots)], rnd.tasks, rnd.request.t_ref)
+        assert verify(res.plan, problem).ok
+        how.append("repaired" in " ".join(res.plan.notes))
+    # the first round has no plan to start from; then one new task a round, and every tenth a full solve
+    assert how == [False] + [True] * (FULL_REFRESH_EVERY - 1) + [False]
