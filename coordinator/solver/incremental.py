@@ -7,8 +7,9 @@ chain cut where an arc no longer holds, a lost robot's chain (handed whole to th
 robot of its class that can start it, when there is one, else planned again task by task). Outside
 those windows the chains are kept as they are; inside, the label search starts from the previous
 labels and keeps only what scores better. When too much changed (more than REPLAN_MAX_SHARE of the
-tasks to plan again, and more than REPLAN_MAX_CHANGES; or no previous plan) it solves from scratch: a full `solve` is also what the
-caller runs as its periodic refresh.
+tasks to plan again, and more than REPLAN_MAX_CHANGES; or no previous plan) it solves from scratch:
+a full `solve` is also what the caller runs as its periodic refresh. Below REPLAN_FULL_BELOW tasks a
+full solve is cheap, so both run and the better plan is kept.
 """
 
 from __future__ import annotations
