@@ -143,22 +143,17 @@ def _chain_onto(ch: _Chains, i: int, js: list[int]) -> list[int]:
     """Link robot i's chain `js` as far as its class and the matrices allow; the rest stays unplanned.
     Returns the position of the cut, if any."""
     c = int(ch.cls[i])
-    S = ch.p.subsequent[c]
-    prev = -(i + 2)
-    for j in js:
-        if ch.label[j] != NONE or not ch.elig[c, j] or not _arc_ok(ch, c, S, prev, j):
-            return [int(ch.pos[j])]
-        ch._link(prev, j)
-        ch.label[j] = c
-        prev = j
-    return []
-
-
-def _arc_ok(ch: _Chains, c: int, S: object, a: int, j: int) -> bool:
-    if a <= -2:
-        return bool(ch.fv[-a - 2, j])
-    v = np.asarray(ch.S[c][a, j])
-    return bool(_valid(v, ch.p.kappa))
+    J = np.asarray(js, dtype=np.int64)
+    good = (ch.label[J] == NONE) & ch.elig[c, J]  # (a task twice in the plan: the second is cut)
+    good[0] &= bool(ch.fv[i, J[0]])
+    if len(J) > 1:
+        good[1:] &= _valid(np.asarray(ch.S[c][J[:-1], J[1:]], dtype=float), ch.p.kappa)
+    n = int(np.argmin(good)) if not good.all() else len(J)
+    if n:
+        ch.head[i], ch.prev[J[0]] = J[0], -(i + 2)
+        ch.nxt[J[:n - 1]], ch.prev[J[1:n]] = J[1:n], J[:n - 1]
+        ch.label[J[:n]] = c
+    return [] if n == len(J) else [int(ch.pos[J[n]])]
 
 
 def _heir(ch: _Chains, js: list[int]) -> int | None:
