@@ -184,7 +184,7 @@ class _Classes:
             G = self._free_arcs[c] = np.vstack([arcs, starts])
         M = len(self.p.tasks)
         rows = np.concatenate([idx, np.arange(M, G.shape[0])])
-        m = maximum_bipartite_matching(sp.csr_array(G[np.ix_(rows, idx)]), perm_type="column")
+        m = maximum_bipartite_matching(_bool_csr(G[np.ix_(rows, idx)]), perm_type="column")
         return len(idx) - int((m >= 0).sum())
 
     def _dense_arc(self, c: int) -> BoolArray:
@@ -234,6 +234,14 @@ class _Classes:
             woken = sum(1 for s in sols for i in s.first_of if rest[i] and paid[i])
             robots = sum(int(paid[i]) for s in sols for i in s.first_of)
         return (sum(len(s.rejected) for s in sols), robots, woken, round(sum(s.distance for s in sols), 9))
+
+
+def _bool_csr(D: BoolArray) -> Matrix:
+    """A dense boolean matrix as a CSR of ones (without scipy's COO route, which costs more here)."""
+    r, c = np.nonzero(D)
+    indptr = np.zeros(D.shape[0] + 1, dtype=np.int32)
+    np.cumsum(np.bincount(r, minlength=D.shape[0]), out=indptr[1:])
+    return sp.csr_array((np.ones(len(c), dtype=np.int8), c.astype(np.int32), indptr), shape=D.shape)
 
 
 def _rejected_set(sols: Iterable[ClassSolution]) -> set[int]:

@@ -41,20 +41,16 @@ def _packings(problem: Problem, elig: BoolArray, tasks: IntArray, robot_ok: Bool
     anyway (pack into few classes), to the fastest class, and to the class with the most robots."""
     L = len(problem.classes)
     cls = problem.robot_class_index()
-    forced = np.zeros(L)
-    for j in tasks:
-        c = np.nonzero(elig[:, j])[0]
-        if len(c) == 1:
-            forced[c[0]] += 1
+    T = np.asarray(tasks, dtype=np.int64)
+    E = elig[:, T]
+    only = E.sum(axis=0) == 1
+    forced = E[:, only].sum(axis=1).astype(float)
     robots = np.array([((cls == c) & robot_ok).sum() for c in range(L)], dtype=float)
     speed = np.array([c.speed for c in problem.classes])
     out = []
     for key in (forced + 1e-3 * robots, speed, robots + 1e-3 * speed):
-        sets: list[set[int]] = [set() for _ in range(L)]
-        for j in tasks:
-            c = np.nonzero(elig[:, j])[0]
-            sets[int(c[np.argmax(key[c])])].add(int(j))
-        out.append(sets)
+        lab = np.argmax(np.where(E, key[:, None], -np.inf), axis=0)  # the first able class of largest key
+        out.append([set(T[lab == c].tolist()) for c in range(L)])
     return out
 
 

@@ -434,8 +434,8 @@ class _LabelSearch:
         prv = [{b: a for a, b in x.next_of.items()} for x in self.sols]
         robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]
         in_chain = [set(x.first_of.values()) | set(x.next_of.values()) for x in self.sols]
-        slots: list[_Slots | None] = [None] * self.L
-        out = []
+        gains: list[tuple[int, tuple[int, int, float]]] = []
+        wanted: list[list[int]] = [[] for _ in range(self.L)]  # tasks to price into each class
         for j in self.by_time:
             c = self.cls_of[j]
             if j not in in_chain[c]:
@@ -450,11 +450,19 @@ class _LabelSearch:
                 if not ok(link):
                     continue
                 gain = (0, 0, link - enter - (float(Sc[j, b]) if b is not None else 0.0))
+            gains.append((j, gain))
             for d in self.others(j, c):
-                sd = slots[d]
-                if sd is None:
-                    sd = slots[d] = _Slots(nxt[d], robot_of[d], in_chain[d], self.spare(d, robot_of[d]))
-                cost, _ = _cheapest_insertion(p, self.S[d], j, sd)
+                wanted[d].append(j)
+        price: list[dict[int, float]] = []
+        for d in range(self.L):
+            sd = _Slots(nxt[d], robot_of[d], in_chain[d], self.spare(d, robot_of[d])) if wanted[d] else None
+            J = np.asarray(wanted[d], dtype=np.int64)
+            price.append({} if sd is None else dict(zip(wanted[d], _insertion_costs(p, self.S[d], J, sd).tolist(),
+                                                         strict=True)))
+        out = []
+        for j, gain in gains:
+            for d in self.others(j, self.cls_of[j]):
+                cost = price[d][j]
                 est = (gain[0], gain[1], gain[2] + cost) if np.isfinite(cost) else (gain[0] + 1, gain[1], gain[2])
                 out.append((est, j, d))
         out.sort(key=lambda m: (m[0], m[1], m[2]))
@@ -551,6 +559,33 @@ class _Slots:
         self.hs = np.fromiter(robot_of.keys(), dtype=np.int64, count=len(robot_of))
         self.rs = np.fromiter(robot_of.values(), dtype=np.int64, count=len(robot_of))
         self.tails = np.fromiter(in_chain - nxt.keys(), dtype=np.int64) if in_chain else self.ks
+
+
+def _insertion_costs(p: Problem, Sd: _ArcCosts, J: IntArray, slots: _Slots) -> FloatArray:
+    """`_cheapest_insertion`'s costs for every task in J at once (the same values, entry by entry)."""
+    kappa, first = p.kappa, p.first
+
+    def ok(v: FloatArray) -> BoolArray:
+        return np.isfinite(v) & (v < kappa)
+    best = np.full(len(J), np.inf)
+    if slots.spare is not None:
+        x = first[np.ix_(slots.spare, J)]
+        best = np.minimum(best, np.where(ok(x), x, np.inf).min(axis=0))
+    if slots.empty:
+        return best
+    ks = slots.ks
+    if len(ks):
+        x = np.asarray(Sd[ks[:, None], J[None, :]])
+        y = np.asarray(Sd[J[None, :], slots.vs[:, None]])
+        z = np.asarray(Sd[ks, slots.vs])
+        best = np.minimum(best, np.where(ok(x) & ok(y), x + y - z[:, None], np.inf).min(axis=0))
+    hs, rs = slots.hs, slots.rs
+    x = first[np.ix_(rs, J)]
+    y = np.asarray(Sd[J[None, :], hs[:, None]])
+    best = np.minimum(best, np.where(ok(x) & ok(y), x + y - first[rs, hs][:, None], np.inf).min(axis=0))
+    x = np.asarray(Sd[slots.tails[:, None], J[None, :]])
+    out: FloatArray = np.minimum(best, np.where(ok(x), x, np.inf).min(axis=0))
+    return out
 
 
 def _cheapest_insertion(p: Problem, Sd: _ArcCosts, j: int, slots: _Slots) -> tuple[float, Where | None]:

@@ -61,7 +61,7 @@ class WindowParams:
     # windows that need robots of their own (their best start uses some) may search harder for fewer:
     peak_cover_iters: int = 0
     peak_fleet_covers: int = 60
-    peak_descend: int = 15
+    peak_descend: int = 30
     peak_distance_iters: int = 0
     sweeps: int = 0  # improvement sweeps over the whole plan after the forward pass
     sweep_block: int = 0  # their windows (0: block)
@@ -214,14 +214,15 @@ class _Chains:
         chained = np.nonzero(self.head >= 0)[0]
         late = chained[pos[self.head[chained]] >= a]
         ecls = self.label[ends]
-        fresh, votes = self._fresh(inside)
         gifts = np.zeros(0, dtype=np.int64)  # (free rows of prepaid robots)
-        if self.prepaid is not None:
+        prepaid = self.prepaid
+        if prepaid is not None and any(prepaid[c] > int((ecls == c).sum()) for c in range(self.L)):
+            fresh, votes = self._fresh(inside)
             rank = np.full(len(late), np.inf)  # late chains first, then unused robots nearest to most tasks
             pool, score = np.concatenate([late, fresh]), np.concatenate([rank, votes.astype(float)])
             picks = []
             for c in range(self.L):
-                n = self.prepaid[c] - int((ecls == c).sum())
+                n = prepaid[c] - int((ecls == c).sum())
                 mine = np.nonzero((self.cls[pool] == c) & self.robot_ok[pool])[0]
                 if n > 0 and len(mine):
                     picks.append(pool[mine[np.argsort(-score[mine], kind="stable")[:n]]])

@@ -6,7 +6,9 @@ Three tables, every figure measured in this run, each comparison side by side on
 2. three robot classes: jitfleet's class-consistent lexicographic solver beside the exact MILP
    (scipy.optimize.milp / HiGHS), and the tasks the paper's literal rows would orphan;
 3. adding one task to a 500-task problem on a 150k-cell map: distance work per robot class with
-   cached distance fields.
+   cached distance fields;
+4. and tests/bench/bench_replan.py's: three classes at 2000 and 10,000 tasks (the windowed search beside
+   today's single one), and incremental replans on a Poisson stream of events.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from shared.generate import heterogeneous, random_tasks
 from shared.maps import OccupancyMap
 from shared.model import Robot, Task
 from shared.paths import FieldCache, GridPaths
+from tests.bench import bench_replan
 
 MILP_LIMIT_S = 120.0  # per MILP stage; a row says so when the limit was hit
 PAPER_MS = {10: 0.0481, 20: 0.1283, 50: 0.8929, 100: 4.9230, 200: 31.5588, 500: 408.9476}
@@ -242,8 +245,11 @@ def main(argv=None) -> int:
     out += table_gap_distribution(20 if args.quick else 100, log)
     out += ["", "### Adding one task with cached distance fields (per robot class)", ""]
     out += table_incremental(log)
+    out += [""]
+    more, missed = bench_replan.tables(args.quick, log)
+    out += more
     print("\n".join(out))
-    return 0
+    return 1 if missed else 0
 
 
 if __name__ == "__main__":
