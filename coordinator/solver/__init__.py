@@ -27,10 +27,23 @@ class, each class is solved exactly on its own tasks (one assignment), and the l
 - an exact descent (moves ranked by their priced change) and a seeded iterated local search, within
   a budget of class solves, so the plan is deterministic.
 
+Warehouse scale (`windows`): above WINDOWS_ABOVE tasks the same search runs on windows of tasks in
+delivery-time order, chained like the one-class rolling horizon: a window's rows are the chain ends
+before it (free rows: extending a chain costs no robot), the robots whose chains start in or after
+it, and unused robots only where the chains cannot do a task (the nearest ones); its columns are its
+tasks and the heads of the chains that reach past it, held to their class. Each class's robots for
+the tasks only it can do (the cover of those tasks) are prepaid, so early windows do not trade them
+for distance. Budgets are per window, so time grows linearly with the tasks.
+
+Incremental replans (`incremental.replan`): the previous plan's chains are taken onto the changed
+problem as far as its matrices allow, and only the windows around the change are re-solved, starting
+from the previous labels; a lost robot's chain goes whole to the nearest unused robot of its class.
+
 Modules, in import order: `params` (shared constants), `assignment` (one class's exact assignment,
 `ClassSolution`), `horizon` (rolling horizon), `classsolve` (`solve_class`, memoised per-class solves),
-`labelsearch`, `lagrangians`, `heterogeneous` (starts, search schedule, `coverage_bound`),
-`explanations`, `literal` (`literal_orphans`), `milp` (the exact integer program), `planner` (`solve`).
+`labelsearch`, `lagrangians`, `windows` (the windowed search and its chains), `heterogeneous` (starts,
+search schedule, `coverage_bound`), `explanations`, `literal` (`literal_orphans`), `milp` (the exact
+integer program), `planner` (`solve`), `incremental` (`replan`).
 """
 
 from coordinator.errors import SolveError

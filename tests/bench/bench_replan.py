@@ -32,7 +32,7 @@ from shared.costs import build_problem
 from shared.generate import heterogeneous, random_robots, random_tasks
 from shared.verify import verify
 
-BASELINE_LIMIT_S = 900.0  # the single search's time limit per instance (child process, CPU and wall)
+BASELINE_LIMIT_S = 600.0  # the single search's time limit per instance (child process, CPU and wall)
 REFRESH = FULL_REFRESH_EVERY
 
 
