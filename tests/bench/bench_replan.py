@@ -130,16 +130,17 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
         since += 1
         refresh = since >= REFRESH or grew(inc, problem, previous)
         rows.append((kind, cpu, wall, full_cpu, inc.robots_used - full.robots_used,
-                     len(inc.rejected) - len(full.rejected), drift, refresh))
+                     len(inc.rejected) - len(full.rejected), drift, refresh, inc.robots_used - previous.robots_used))
         previous, since = (full, 0) if refresh else (inc, since)
     return rows
 
 
 def table_stream(specs, log) -> tuple[list[str], list[str]]:
     lines = ["| open tasks | classes | event | events | replan CPU p50 / p99 (ms) | wall p50 / p99 (ms) | "
-             "full solve CPU p50 (ms) | robots replan vs full: fewer / same / more | more rejections | "
+             "full solve CPU p50 (ms) | robots replan vs full: fewer / same / more | more than the plan before | "
+             "more rejections | "
              "drift, same fleet: median / p90 / max | within 0.5 % |",
-             "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     missed = []
     for M, classes, events, mix, target in specs:
         log(f"  stream: {M} open tasks, {classes} class(es), {events} events ...")
@@ -157,12 +158,16 @@ def table_stream(specs, log) -> tuple[list[str], list[str]]:
                          f"{np.percentile(cpu, 99):.1f} | {np.percentile(wall, 50):.1f} / "
                          f"{np.percentile(wall, 99):.1f} | "
                          f"{np.median([r[3] for r in rs]):.0f} | {fewer} / {len(rs) - fewer - more} / {more} | "
+                         f"{sum(r[8] > 0 for r in rs)} | "
                          f"{sum(r[5] > 0 for r in rs)} | {ds} | {within} |")
             if kind == "arrival" and np.percentile(cpu, 99) > target:
                 missed.append(f"{M} open tasks, {classes} class(es): arrival p99 {np.percentile(cpu, 99):.1f} ms "
                               f"> {target:g} ms")
+            if kind == "arrival" and (more or (d > 0.5).any()):
+                missed.append(f"{M} open tasks, {classes} class(es): {more} arrival(s) with more robots than the "
+                              f"full solve, {int((d > 0.5).sum())} more than 0.5 % above its distance")
         refreshes = sum(r[7] for r in rows)
-        lines.append(f"| {M} | {classes} | all | {len(rows)} | | | | | | | {refreshes} refreshes |")
+        lines.append(f"| {M} | {classes} | all | {len(rows)} | | | | | | | | {refreshes} refreshes |")
     return lines, missed
 
 
@@ -184,7 +189,10 @@ def tables(quick: bool, log) -> tuple[list[str], list[str]]:
             f"plan of the next event is the replan, or the full solve on a refresh (every {REFRESH}th event, and "
             "after a replan that used more robots or rejected more than the plan before it, as the coordinator's "
             "rounds do). Arrivals are the next tasks of the stream; a cancellation removes an open task at "
-            "random, a lost robot is one with work. Targets: arrival p99 <= 50 ms at 400 heterogeneous tasks, "
+            "random, a lost robot is one with work. \"More than the plan before\": replans that used more robots "
+            "than the plan they started from (the coordinator checks those with a full solve at once). "
+            "Targets: arrival p99 <= 50 ms at 400 heterogeneous tasks, and every arrival's plan with the full "
+            "solve's fleet and within 0.5 % of its distance; "
             "<= 10 ms at 2000 tasks of one class.", ""]
     n = 20 if quick else 200
     mix = {"arrival": 0.6, "cancellation": 0.3, "robot lost": 0.1}
