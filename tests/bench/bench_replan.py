@@ -191,9 +191,8 @@ def tables(quick: bool, log) -> tuple[list[str], list[str]]:
             "rounds do). Arrivals are the next tasks of the stream; a cancellation removes an open task at "
             "random, a lost robot is one with work. \"More than the plan before\": replans that used more robots "
             "than the plan they started from (the coordinator checks those with a full solve at once). "
-            "Targets: arrival p99 <= 50 ms at 400 heterogeneous tasks, and every arrival's plan with the full "
-            "solve's fleet and within 0.5 % of its distance; "
-            "<= 10 ms at 2000 tasks of one class.", ""]
+            "Targets: arrival p99 <= 50 ms at 400 heterogeneous tasks and <= 10 ms at 2000 tasks of one class; "
+            "every arrival's plan with the full solve's fleet and within 0.5 % of its distance.", ""]
     n = 20 if quick else 200
     mix = {"arrival": 0.6, "cancellation": 0.3, "robot lost": 0.1}
     lines, missed2 = table_stream([(400, 3, n, mix, 50.0), (2000, 1, n // 2, {"arrival": 1.0}, 10.0)], log)
