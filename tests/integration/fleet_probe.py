@@ -127,7 +127,11 @@ def probe(endpoint: str, ns: str, secrets: Path, deadline_s: float = 240.0) -> d
         ws1 = world_status()
         out["map_version_after"] = ws1.map_version if ws1 else None
         out["closures_after"] = ws1.closures if ws1 else None
-        time.sleep(0.5)  # let any (wrongly) forwarded attack sample arrive before the watchers are read
+        # Before the watchers are read, r2's own commands sent after the last attack must have arrived: the
+        # router has then forwarded everything sent before them (a condition with a deadline, not a pause).
+        seen, settle = watch["cmd_r2"].count, time.monotonic() + 5.0
+        while watch["cmd_r2"].count < seen + 10 and time.monotonic() < settle:
+            time.sleep(0.05)  # polling the condition above (bounded by `settle`)
         out["watch"] = {n: {"count": w.count, "evil": [e.decode() for e in w.evil]} for n, w in watch.items()}
     finally:
         for w in watch.values():
