@@ -301,7 +301,7 @@ class Rounds:
         """Keep an undecided submission for the next round when agents that could serve it were missing."""
         if not missing or p.retries >= self.cfg.retry_limit:
             return False
-        if wall is not None and wall - p.wall >= self.cfg.submit_timeout:
+        if wall is not None and wall - p.wall > self.cfg.submit_timeout:  # as expire_pending: more than the timeout
             return False
         if not any(self.registry.may_serve(rid, p.task) for rid in missing):
             return False

@@ -147,6 +147,7 @@ class Topic(Enum):
     STATUS = "status"
     WORLD_REPLY = "world_reply"
     CONTROL = "control"
+    BAD = "bad"  # a sample a callback could not decode (key, reason as UTF-8): a bad message for the loop
 
 
 @dataclass(slots=True)
@@ -207,6 +208,7 @@ class Service:
         # Reports of robots not registered yet (an agent's journal replay may overtake its Register and its
         # liveliness token): kept, in order, until it registers; after UNREGISTERED_WAIT they are bad.
         self._early: dict[str, list[tuple[float, Sample]]] = {}
+        self._early_dropped: dict[str, int] = {}  # reports beyond EARLY_REPORTS (counted, not kept)
         self.row_seq = SeqGaps()  # rows lost on the bus, per agent (CostRows.seq)
         self._warm_q: queue.SimpleQueue[tuple[OccupancyMap, float] | None] = queue.SimpleQueue()
         self._warmed: set[tuple[int, int, float]] = set()
@@ -227,8 +229,9 @@ class Service:
     def _clock(self, sample: zenoh.Sample) -> None:
         try:
             m = decode(sample.payload.to_bytes(), ClockMsg)
-        except WireError:
-            return  # counted nowhere: the clock is a state topic, the next sample will do
+        except WireError as e:  # not used; a bad message for the loop (the next good sample will do)
+            self.inbox.put(Sample(Topic.BAD, str(sample.key_expr), str(e).encode()))
+            return
         if isinstance(self.clock, WorldClock):  # subscribed only with a world
             self.clock.update(m.t, m.speed)
 
@@ -334,45 +337,62 @@ class Service:
                 self.on_road_answer(item)
             elif isinstance(item, Sample):
                 self.on_sample(item)
-        except Exception:  # never crash on one bad item
+        except Exception as e:  # never crash on one bad item, and never leave a query unanswered
             log.exception("error handling %s", type(item).__name__)
+            q = item if isinstance(item, Query) else item.query if isinstance(item, RoadAnswer) else None
+            if q is not None:
+                self.reply(q, error=f"internal error handling the {q.topic.value} query: {type(e).__name__}: {e}")
 
-    def bad(self, what: str, robot: str | None = None) -> None:
+    def bad(self, what: str, robot: str | None = None, key: str | None = None, count: int = 1) -> None:
+        """A bad_message event; `key` is the key it came on (in the event's data and its detail), `count`
+        how many messages it stands for (reports of a robot that never registered are one event)."""
         log.warning("bad message: %s", what)
-        self.st.event(self.now(), EventKind.BAD_MESSAGE, robot, detail=what)
+        data: dict[str, Any] = {"key": key, "count": count} if key is not None else {}
+        if key is not None and key not in what:
+            what = f"on {key}: {what}"
+        self.st.event(self.now(), EventKind.BAD_MESSAGE, robot, detail=what, **data)
 
     def on_sample(self, item: Sample) -> None:
         if item.topic == Topic.WORLD_REPLY:
             log.info("world: %s", item.key)
+            return
+        if item.topic == Topic.BAD:
+            self.bad(item.data.decode("utf-8", "replace"), key=item.key)
             return
         types = {Topic.REGISTER: (Register,), Topic.REPORT: (AgentReport,), Topic.ROWS: (CostRows,)}
         if item.topic == Topic.MAP:
             try:
                 m = decode(item.data, MapChange)
             except WireError as e:
-                self.bad(f"on {item.key}: {e}")
+                self.bad(f"on {item.key}: {e}", key=item.key)
                 return
             err = self.st.on_map(m.version, m.closures, self.now())
             if err:
-                self.bad(err)
+                self.bad(err, key=item.key)
             self.want_fields()
             return
         try:
             msg: Register | AgentReport | CostRows = decode(item.data, *types[item.topic])
             rid = robot_from_key(item.key)
         except (WireError, ValueError) as e:
-            self.bad(f"on {item.key}: {e}")
+            self.bad(f"on {item.key}: {e}", key=item.key.removeprefix("early:"))
             return
         if msg.robot != rid:
-            self.bad(f"on {item.key}: message names robot {msg.robot!r}", rid)
+            self.bad(f"on {item.key}: message names robot {msg.robot!r}", rid, key=item.key.removeprefix("early:"))
             return
         if isinstance(msg, AgentReport) and self.st.needs_register(rid) and not item.key.startswith("early:"):
             # An agent whose Register we have not seen (it started first, we restarted, or its journal
             # replay overtook it): not a bad message yet. Keep the report for when it registers, ask
             # everyone to register; `expire_early` calls it bad if no Register comes.
+            if rid not in self._early and len(self._early) >= self.EARLY_ROBOTS:
+                self.bad(f"report from unknown robot {rid!r} (it never registered; already waiting for "
+                         f"{len(self._early)} unknown robots)", rid, key=item.key)
+                return
             early = self._early.setdefault(rid, [])
-            if len(early) < 256:
+            if len(early) < self.EARLY_REPORTS:
                 early.append((time.monotonic(), item))
+            else:  # not kept, but counted when they are called bad
+                self._early_dropped[rid] = self._early_dropped.get(rid, 0) + 1
             if time.monotonic() - self._hello_wall > 0.5:
                 self.hello()
             return
@@ -385,6 +405,7 @@ class Service:
             self._registered_wall[rid] = time.monotonic()
             err = self.st.on_register(msg, self.now())
             self.want_fields()
+            self._early_dropped.pop(rid, None)
             for _, kept in self._early.pop(rid, []):  # its reports that came first, in their order
                 self.on_sample(Sample(kept.topic, "early:" + kept.key, kept.data))
         elif isinstance(msg, AgentReport):
@@ -395,15 +416,19 @@ class Service:
                             self.row_seq.lost)
             err = self.st.add_rows(msg, time.monotonic())
         if err:
-            self.bad(err, rid)
+            self.bad(err, rid, key=item.key.removeprefix("early:"))
 
     UNREGISTERED_WAIT = 5.0  # wall seconds a report may wait for its robot's Register
+    EARLY_ROBOTS = 64  # unregistered robots whose reports are kept; more are bad at once
+    EARLY_REPORTS = 256  # reports kept per unregistered robot (more are counted, not kept)
 
     def expire_early(self, wall: float) -> None:
         """Reports kept for a Register that never came: bad messages now, naming the robot."""
         for rid in [r for r, items in self._early.items() if items and wall - items[0][0] > self.UNREGISTERED_WAIT]:
             items = self._early.pop(rid)
-            self.bad(f"{len(items)} report(s) from unknown robot {rid!r} (it never registered)", rid)
+            n = len(items) + self._early_dropped.pop(rid, 0)
+            self.bad(f"{n} report(s) from unknown robot {rid!r} (it never registered)", rid,
+                     key=items[0][1].key, count=n)
 
     def is_live(self, rid: str) -> bool:
         r = self.st.robots.get(rid)
@@ -428,7 +453,7 @@ class Service:
         try:
             msg = decode(q.payload(), SubmitTask)
         except WireError as e:
-            self.bad(f"submit: {e}")
+            self.bad(f"submit: {e}", key=self.keys.tasks)
             self.reply(q, error=f"malformed submission: {e}")
             return
         if not self.clock.synced():
@@ -445,7 +470,7 @@ class Service:
         try:
             req = decode(q.payload(), ControlRequest)
         except WireError as e:
-            self.bad(f"control: {e}")
+            self.bad(f"control: {e}", key=self.keys.control)
             self.reply(q, error=f"malformed control request: {e}")
             return
         now = self.now()
@@ -553,7 +578,7 @@ class Service:
             try:
                 decode(data, StatusQuery)
             except WireError as e:
-                self.bad(f"status: {e}")
+                self.bad(f"status: {e}", key=self.keys.status)
                 self.reply(q, error=f"malformed status query: {e}")
                 return
         st = self.st.status(self.now())

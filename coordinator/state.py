@@ -256,7 +256,7 @@ class CoordinatorState:
 
     def submit(self, msg: SubmitTask, now: float, wall: float, token: Any) -> SubmitReply | None:
         """Validate a submission; a reply now (invalid, duplicate), or None: it waits for the next plan."""
-        return self.book.submit(msg, now, wall, token, self.map)
+        return self.book.submit(msg, now, wall, token, self.map, self.round.pending if self.round else ())
 
     def expire_pending(self, wall: float) -> list[tuple[Any, SubmitReply]]:
         """Submissions that waited too long for a plan (no round could start) are answered 'busy'."""

@@ -7,6 +7,7 @@ the reporting robot's record (committed, loaded, chain, pose); the robots themse
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 from coordinator.outbox import Outbox
@@ -194,18 +195,22 @@ class TaskBook:
                 self.out.event(now, EventKind.TASK_REOPENED, rid, rec.task.id, f"robot {rid} failed before loading it")
 
     # --- intake ------------------------------------------------------------------------------------------
-    def new_task_id(self) -> str:
-        """A fresh id T<n> for a submission that named none."""
+    def new_task_id(self, in_flight: Iterable[Pending] = ()) -> str:
+        """A fresh id T<n> for a submission that named none (none of the book's, the waiting or `in_flight`)."""
+        taken = {p.task.id for p in in_flight}
         while True:
             self._task_seq += 1
             tid = f"T{self._task_seq}"
-            if tid not in self.tasks and all(p.task.id != tid for p in self.pending):
+            if tid not in self.tasks and tid not in taken and all(p.task.id != tid for p in self.pending):
                 return tid
 
     def submit(self, msg: SubmitTask, now: float, wall: float, token: Any,
-               omap: OccupancyMap | None) -> SubmitReply | None:
-        """Validate a submission; a reply now (invalid, duplicate, unreachable on `omap`), or None: it waits."""
-        tid = msg.id or self.new_task_id()
+               omap: OccupancyMap | None, in_flight: Iterable[Pending] = ()) -> SubmitReply | None:
+        """Validate a submission; a reply now (invalid, duplicate, unreachable on `omap`), or None: it waits.
+        `in_flight` are the submissions of the planning round in flight (taken out of `pending`): an id of
+        theirs is a duplicate too (it reached the next round's task table twice, which refuses it)."""
+        in_flight = list(in_flight)
+        tid = msg.id or self.new_task_id(in_flight)
         t_abs = now + msg.delivery_time if msg.relative else msg.delivery_time
         fields = {"id": tid, "pickup": list(msg.pickup), "delivery": list(msg.delivery), "delivery_time": t_abs,
                   "load_time": msg.load_time, "unload_time": msg.unload_time, "skills": list(msg.skills)}
@@ -226,7 +231,7 @@ class TaskBook:
         if task.delivery_time - now > self.cfg.horizon:
             return SubmitReply(False, tid, f"delivery time {task.delivery_time:g} s is {task.delivery_time - now:g} s "
                                f"ahead, beyond the planning horizon of {self.cfg.horizon:g} s", ReplyCode.INVALID)
-        if old is not None or any(p.task.id == tid for p in self.pending):
+        if old is not None or any(p.task.id == tid for p in [*self.pending, *in_flight]):
             if old is not None and old.task == task:
                 return self.reply_for(old)  # an identical retry: the same answer again
             state = old.state.value if old is not None else "pending"
