@@ -59,6 +59,7 @@ from shared.msgs_fleet import (
     PlanRequest,
     Register,
     ReportKind,
+    StatusQuery,
     chain_from_links,
 )
 from shared.msgs_world import (
@@ -74,7 +75,7 @@ from shared.msgs_world import (
 from shared.msgs_world import WorldClock as ClockMsg
 from shared.paths import oracle_for, warm_fields
 from shared.spec import FleetSpec, RobotSpec
-from shared.wire import decode, encode
+from shared.wire import ErrorReply, decode, encode
 
 log = logging.getLogger("jitfleet.agent")
 
@@ -318,6 +319,7 @@ class Agent:
         self.respawning = False
         self.coordinator: str | None = None  # the coordinator followed (module docstring)
         self.ignored = 0  # plan requests and assignments from another coordinator
+        self.bad: dict[str, int] = {}  # key -> messages on it this agent could not use (AgentStatus.bad_messages)
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -332,7 +334,13 @@ class Agent:
 
     # --- callbacks: decode and enqueue only -------------------------------------------------------
     def _put_bad(self, bad: Bad) -> None:
-        self.q.put(("bad", f"{bad.key}: {bad.reason}"))
+        self.q.put(("bad", (bad.key, bad.reason)))
+
+    def count_bad(self, key: str, why: str) -> None:
+        """A message on `key` this agent could not use: counted per key, logged at the first and every 100th."""
+        n = self.bad[key] = self.bad.get(key, 0) + 1
+        if n % 100 == 1:
+            log.warning("bad message on %s: %s (%d on that key so far)", key, why, n)
 
     def _cb(self, tag: str, *types: type) -> Any:
         """A decode-and-enqueue callback: (tag, message) into the loop's queue, or ("bad", why)."""
@@ -343,7 +351,7 @@ class Agent:
         try:
             msg = decode(sample.payload.to_bytes(), WorldPoses)
         except WireError as e:
-            self.q.put(("bad", f"poses: {e}"))
+            self.q.put(("bad", (str(sample.key_expr), str(e))))
             return
         with self._poses_lock:
             self._poses = msg
@@ -355,7 +363,7 @@ class Agent:
         try:
             m = decode(sample.payload.to_bytes(), ClockMsg)
         except WireError as e:
-            self.q.put(("bad", f"clock: {e}"))
+            self.q.put(("bad", (str(sample.key_expr), str(e))))
             return
         if isinstance(self.clock, WorldClock):  # subscribed only with a world
             self.clock.update(m.t, m.speed)
@@ -592,6 +600,8 @@ class Agent:
         if sender == self.coordinator:
             return True
         self.ignored += 1
+        self.count_bad(self.keys.assignment if what == "assignment" else self.keys.plan_request,
+                       f"a {what} from coordinator {sender!r}, not from {self.coordinator!r}")
         if self.ignored % 100 == 1:
             log.warning("ignored a %s from coordinator %r: this agent follows %r (%d ignored so far)", what,
                         sender, self.coordinator, self.ignored)
@@ -619,6 +629,10 @@ class Agent:
     def on_assignment(self, asg) -> None:
         if not self.from_coordinator(asg, "assignment"):
             return
+        if asg.plan_id <= self.executor.plan_id:
+            self.count_bad(self.keys.assignment,
+                           f"assignment {asg.plan_id}: not newer than plan {self.executor.plan_id}")
+            return  # a stale plan epoch (a replay, or overtaken): fenced, changes nothing
         chain, elsewhere = chain_for(self.spec.id, asg)
         for t in chain:
             self.due[t.id] = float(t.delivery_time)
@@ -630,12 +644,12 @@ class Agent:
             self.report("state", None, f"plan {asg.plan_id}: chain {self.executor.chain_ids()}")
 
     def on_map(self, m) -> None:
-        if m.version == self.map.version:
-            return
+        if m.version <= self.map.version:
+            return  # the same or an older map (a replay, or overtaken): never undo newer closures
         try:
             rects = [Rect.from_list(c) for c in m.closures]
         except ValidationError as e:
-            log.warning("bad map change: %s", e)
+            self.count_bad(self.keys.world_map, f"map change {m.version}: {e}")
             return
         self.map = self.base_map.with_closures(rects, m.version)
         self.oracle = oracle_for(self.map, self.spec.radius)
@@ -644,11 +658,23 @@ class Agent:
         self.report("state", None, f"map version {m.version}: {len(rects)} closure(s)")
 
     def on_status(self, q) -> None:
+        payload = q.payload
+        data = payload.to_bytes() if payload is not None else b""
+        if data:  # the CLI and the dashboard send nothing; anything else must be a StatusQuery
+            try:
+                decode(data, StatusQuery)
+            except WireError as e:
+                self.count_bad(self.keys.agent_status(self.spec.id), str(e))
+                try:
+                    q.reply_err(encode(ErrorReply(f"malformed status query: {e}")))
+                finally:
+                    q.drop()
+                return
         ex = self.executor
         st = AgentStatus(self.spec.id, self.mode(), ex.phase.value, self.clock.now(), self.pose,
                          ex.committed.id if ex.committed else None, ex.loaded, ex.chain_ids(), ex.plan_id,
                          self.map.version, self.cfg.world, os.getpid(), len(ex.delivered), self.plans_seen,
-                         self.rows_sent, self.coordinator or "", self.ignored)
+                         self.rows_sent, self.coordinator or "", self.ignored, dict(self.bad))
         try:
             q.reply(self.keys.agent_status(self.spec.id), encode(st))
         finally:
@@ -665,6 +691,9 @@ class Agent:
         cmd = self.executor.step(self.pose, self.velocity, self.neighbours, t)
         self.last_cmd_t = t
         self.last_cmd = (float(cmd[0]), float(cmd[1]))
+        if not all(math.isfinite(v) for v in self.last_cmd):  # never a command the world refuses
+            log.warning("the executor gave a non-finite command %s at t=%.2f: stopping instead", self.last_cmd, t)
+            self.last_cmd = (0.0, 0.0)
         if self.pub_cmd is not None:
             self.pub_cmd.put(encode(VelocityCmd(self.spec.id, *self.last_cmd, t, self.poses_seq)))
         else:
@@ -725,9 +754,12 @@ class Agent:
             except queue.Empty:
                 tag, item = None, None
             if tag == "poses":
-                self.on_poses()
+                try:
+                    self.on_poses()
+                except Exception:  # forged or broken poses must not kill the robot
+                    log.exception("error handling poses")
             elif tag == "bad":
-                log.warning("bad message: %s", item)
+                self.count_bad(*item)
             elif tag is not None:
                 try:
                     handlers[tag](item)

@@ -559,6 +559,7 @@ class AgentStatus:
     rows_sent: int = 0
     coordinator: str = ""  # the coordinator it follows (the id of the last Hello; "" before any)
     ignored: int = 0  # plan requests and assignments it ignored because another coordinator sent them
+    bad_messages: dict[str, int] = field(default_factory=dict)  # key -> messages on it the agent could not use
 
     def __post_init__(self) -> None:
         self.mode = _enum(Mode, self.mode, "mode")

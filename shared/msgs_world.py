@@ -21,9 +21,22 @@ removed are no longer waited for. While any WorldHold is in force the world does
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from shared.wire import message
+
+
+def _finite(what: str, *values: float) -> None:
+    """ValueError (a WireError on decode) unless every value is a finite number."""
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{what} must be finite, got {', '.join(repr(v) for v in values)}")
+
+
+def _positive(what: str, *values: float) -> None:
+    """ValueError unless every value is finite and > 0."""
+    if not all(math.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"{what} must be finite and > 0, got {', '.join(repr(v) for v in values)}")
 
 
 @message("world.cmd")
@@ -36,6 +49,9 @@ class VelocityCmd:
     vy: float
     t: float = 0.0  # the world time the command was computed for (informational)
     step: int = -1  # the WorldPoses.seq this command answers; -1: none (not a lockstep participant)
+
+    def __post_init__(self) -> None:
+        _finite("velocity command vx, vy, t", self.vx, self.vy, self.t)
 
 
 @message("world.robot_state")
@@ -51,6 +67,10 @@ class RobotState:
     radius: float
     failed: bool = False
 
+    def __post_init__(self) -> None:
+        _finite(f"robot {self.id} x, y, vx, vy", self.x, self.y, self.vx, self.vy)
+        _positive(f"robot {self.id} radius", self.radius)
+
 
 @message("world.poses")
 @dataclass(slots=True)
@@ -62,6 +82,9 @@ class WorldPoses:
     seq: int = 0  # numbers the poses messages; in lockstep each robot answers with VelocityCmd(step=seq)
     lockstep: bool = False  # the world waits for an answer to this message before it advances
 
+    def __post_init__(self) -> None:
+        _finite("poses t", self.t)
+
 
 @message("world.clock")
 @dataclass(slots=True)
@@ -72,6 +95,11 @@ class WorldClock:
     speed: float  # measured world seconds per wall second (what shared.clock.WorldClock extrapolates with);
     #               0.0 in lockstep: world time moves only from one sample to the next, never in between
     target: float = 1.0  # the configured time-scale factor; 0.0 = as fast as possible
+
+    def __post_init__(self) -> None:
+        _finite("clock t, speed, target", self.t, self.speed, self.target)
+        if self.speed < 0 or self.target < 0:
+            raise ValueError(f"clock speed and target must be >= 0, got {self.speed!r}, {self.target!r}")
 
 
 @message("world.contact")
@@ -132,6 +160,8 @@ class WorldStatus:
     closure_ids: list[str] = field(default_factory=list)  # the road id of each of `closures`
     # robot (the key's) -> velocity commands refused because the message named another robot
     refused_cmds: dict[str, int] = field(default_factory=dict)
+    # key -> messages on it the world could not use (undecodable, naming no body, another robot's): counted
+    bad_messages: dict[str, int] = field(default_factory=dict)
 
 
 @message("world.hold")
@@ -150,6 +180,11 @@ class WorldHold:
     until: float
     lease: float = 5.0
 
+    def __post_init__(self) -> None:
+        if math.isnan(self.until):
+            raise ValueError("hold until must be a time or +-inf, got nan")
+        _positive("hold lease", self.lease)
+
 
 @message("world.spawn")
 @dataclass(slots=True)
@@ -163,6 +198,11 @@ class SpawnRobot:
     max_speed: float = 1.0
     max_accel: float = 1.0
     mass: float = 50.0
+
+    def __post_init__(self) -> None:
+        _finite(f"spawn {self.id} x, y", self.x, self.y)
+        _positive(f"spawn {self.id} radius, max_speed, max_accel, mass", self.radius, self.max_speed,
+                  self.max_accel, self.mass)
 
 
 @message("world.fail")

@@ -49,13 +49,14 @@ from shared.msgs_world import (
     RemoveRobot,
     RobotState,
     SpawnRobot,
+    StatusRequest,
     VelocityCmd,
     WorldClock,
     WorldHold,
     WorldPoses,
     WorldStatus,
 )
-from shared.wire import decode, encode
+from shared.wire import ErrorReply, decode, encode
 from sim2d.errors import WorldError
 from sim2d.lockstep import Barrier, Holds
 from sim2d.world import RobotSpec, World
@@ -171,13 +172,20 @@ class Service:
         self.seq = 0
         self.held: list[str] = []
         self.refused_cmds: dict[str, int] = {}  # key's robot -> commands naming another robot
+        self.bad: dict[str, int] = {}  # key -> messages on it that could not be used (WorldStatus.bad_messages)
+
+    def count_bad(self, key: str, why: str) -> None:
+        """A message on `key` the world could not use: counted per key, logged at the first and every 100th."""
+        n = self.bad[key] = self.bad.get(key, 0) + 1
+        if n % 100 == 1:
+            log.warning("ignored a bad message on %s: %s (%d on that key so far)", key, why, n)
 
     def status(self) -> WorldStatus:
         w, b = self.world, self.barrier
         st = WorldStatus(w.time, self.speed, robot_states(w), w.counts["robot-robot"], w.counts["robot-wall"],
                          w.counts["robot-failed"], w.map_version, [r.to_list() for r in w.closures],
                          self.measured, lockstep=b is not None, seq=self.seq, closure_ids=list(w.closure_ids()),
-                         refused_cmds=dict(self.refused_cmds))
+                         refused_cmds=dict(self.refused_cmds), bad_messages=dict(self.bad))
         if b is not None:
             st.waited, st.stale, st.missed, st.dropped = b.waited(), b.stale(), dict(b.missed), dict(b.dropped)
             st.held_by, st.lockstep_wait_s = list(self.held), round(b.timed_out_s, 3)
@@ -209,20 +217,27 @@ class Service:
                 return ControlReply(False, f"unsupported request {type(msg).__name__}", w.time)
         except (WorldError, ValueError, ValidationError) as e:
             return ControlReply(False, str(e), w.time, map_version=w.map_version)
+        except Exception as e:  # the physics refused it (a request no check above foresaw): refused, not a crash
+            log.exception("control request %s failed", type(msg).__name__)
+            return ControlReply(False, f"the world could not do it: {type(e).__name__}: {e}", w.time,
+                                map_version=w.map_version)
         return ControlReply(True, "", w.time, map_version=w.map_version)
 
-    def command(self, rid: str, msg: VelocityCmd) -> None:
+    def command(self, rid: str, msg: VelocityCmd, key: str = "") -> None:
         """`msg` arrived on robot `rid`'s command key. A command naming another robot is refused (counted,
         logged at the first and every 100th): the router's access control lets only `rid` publish on its key,
         so a mismatch is a bug or a forgery by `rid` itself, never a reason to drive anyone."""
         if msg.robot != rid:
             n = self.refused_cmds[rid] = self.refused_cmds.get(rid, 0) + 1
+            self.count_bad(key or rid, f"a velocity command naming robot {msg.robot!r}")
             if n % 100 == 1:
                 log.warning("refused a velocity command on %s's key naming robot %r (%d refused so far)",
                             rid, msg.robot, n)
             return
         r = self.world.robots.get(rid)
-        if r is not None:
+        if r is None:
+            self.count_bad(key or rid, f"a velocity command for {rid}, which has no body")
+        else:
             if not r.failed:
                 self.world.set_velocity(rid, msg.vx, msg.vy)
             self.last_cmd[rid] = time.monotonic()
@@ -282,7 +297,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
     inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
 
     def put(item: Any) -> None:  # zenoh threads: enqueue only
-        inbox.put(("bad", f"{item.key}: {item.reason}") if isinstance(item, Bad) else item)
+        inbox.put(("bad", item.key, item.reason) if isinstance(item, Bad) else item)
 
     def on_alive(sample: zenoh.Sample) -> None:
         try:
@@ -300,7 +315,8 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
         pub_contacts = declare_publisher(session, keys.world_contacts, Role.EVENT)
         pub_map = declare_publisher(session, keys.world_map, Role.PLAN)  # closures: never dropped
         node.keep(pub_poses, pub_clock, pub_contacts, pub_map)
-        node.subscribe(keys.world_cmd_all, put, VelocityCmd, wrap=lambda key, m: ("cmd", robot_from_key(key), m))
+        node.subscribe(keys.world_cmd_all, put, VelocityCmd,
+                       wrap=lambda key, m: ("cmd", robot_from_key(key), m, key))
         node.keep(session.declare_queryable(keys.world_status, lambda q: inbox.put(("status", q))),
                   session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))),
                   session.declare_queryable(keys.world_body_all, lambda q: inbox.put(("body", q))))
@@ -322,11 +338,33 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                 pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures], list(ev.ids))))
 
         def handle(item) -> None:
+            try:
+                handle_one(item)
+            except Exception as e:  # one message must not stop the world; a query still gets its answer
+                log.exception("error handling %s", item[0])
+                if item[0] in ("status", "control", "body"):
+                    try:
+                        item[1].reply_err(encode(ErrorReply(f"internal error in the world: {type(e).__name__}: {e}")))
+                    except Exception:  # answered already, or the asker is gone
+                        pass
+                    finally:
+                        item[1].drop()
+
+        def handle_one(item) -> None:
             kind = item[0]
             if kind == "cmd":
-                service.command(item[1], item[2])
+                service.command(item[1], item[2], item[3])
             elif kind == "status":
                 with item[1] as q:
+                    payload = q.payload
+                    data = payload.to_bytes() if payload is not None else b""
+                    try:
+                        if data:
+                            decode(data, StatusRequest)
+                    except WireError as e:
+                        service.count_bad(keys.world_status, str(e))
+                        q.reply_err(encode(ErrorReply(f"bad status request: {e}")))
+                        return
                     q.reply(keys.world_status, encode(service.status()))
             elif kind == "control":
                 with item[1] as q:
@@ -335,6 +373,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                         msg = decode(payload.to_bytes() if payload is not None else b"", *CONTROL_TYPES)
                         reply = service.control(msg)
                     except WireError as e:
+                        service.count_bad(keys.world_control, str(e))
                         reply = ControlReply(False, f"bad control request: {e}", world.time)
                     q.reply(keys.world_control, encode(reply))
                     for ev in world.drain_map_events():
@@ -350,7 +389,10 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                         reply = (service.control(msg) if msg.id == rid else
                                  ControlReply(False, f"{keys.world_body(rid)} is for {rid}'s body, not {msg.id}'s",
                                               world.time))
+                        if msg.id != rid:
+                            service.count_bad(keys.world_body(rid), reply.reason)
                     except WireError as e:
+                        service.count_bad(keys.world_body(rid), str(e))
                         reply = ControlReply(False, f"bad body request: {e}", world.time)
                     q.reply(keys.world_body(rid), encode(reply))
             elif kind == "hold":
@@ -358,7 +400,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
             elif kind == "alive":
                 service.alive(item[1], item[2])
             elif kind == "bad":
-                log.warning("ignored a bad message: %s", item[1])
+                service.count_bad(item[1], item[2])
 
         publish_state()
         if lockstep:
