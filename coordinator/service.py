@@ -366,6 +366,9 @@ class Service:
             except WireError as e:
                 self.bad(f"on {item.key}: {e}", key=item.key)
                 return
+            if m.version < self.st.map_version:  # an older map (a replay): ignored, and said so
+                self.bad(f"stale map version {m.version} (this coordinator has {self.st.map_version})", key=item.key)
+                return
             err = self.st.on_map(m.version, m.closures, self.now())
             if err:
                 self.bad(err, key=item.key)

@@ -644,8 +644,11 @@ class Agent:
             self.report("state", None, f"plan {asg.plan_id}: chain {self.executor.chain_ids()}")
 
     def on_map(self, m) -> None:
-        if m.version <= self.map.version:
-            return  # the same or an older map (a replay, or overtaken): never undo newer closures
+        if m.version < self.map.version:  # an older map (a replay, or overtaken): never undo newer closures
+            self.count_bad(self.keys.world_map, f"stale map version {m.version} (this agent has {self.map.version})")
+            return
+        if m.version == self.map.version:
+            return
         try:
             rects = [Rect.from_list(c) for c in m.closures]
         except ValidationError as e:

@@ -20,6 +20,7 @@ whose links contradict the agent's commitment is answered with a `conflict` repo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import Enum, StrEnum
@@ -97,6 +98,12 @@ class ReplyCode(StrEnum):
     AGENT_FAILED = "agent_failed"  # accepted, then its agent reported that it failed
     OVERDUE = "overdue"  # accepted, and no delivery report came by its delivery time plus grace
     CANCELLED = "cancelled"  # accepted, then cancelled by an operator before its pick-up
+
+
+def _finite(what: str, *values: float) -> None:
+    """ValueError (a WireError on decode) unless every value is a finite number."""
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{what} must be finite, got {', '.join(repr(v) for v in values)}")
 
 
 def _enum(cls: type[Enum], v: Any, what: str) -> Any:
@@ -227,6 +234,9 @@ class Hello:
     coordinator: str
     t: float
 
+    def __post_init__(self) -> None:
+        _finite("hello t", self.t)
+
 
 @message("availability")
 @dataclass(slots=True)
@@ -240,6 +250,7 @@ class Availability:
 
     def __post_init__(self) -> None:
         self.mode = _enum(Mode, self.mode, "mode")
+        _finite("availability pose and time", *self.pose, self.time)
 
 
 @message("plan_request")
@@ -259,6 +270,10 @@ class PlanRequest:
     coordinator: str = ""  # the sending coordinator's id (its Hello's): agents answer only their coordinator
 
     def __post_init__(self) -> None:
+        _finite("plan request t_ref, deadline_s, speed_factor", self.t_ref, self.deadline_s, self.speed_factor)
+        if not (self.deadline_s > 0 and 0 < self.speed_factor <= 1):
+            raise ValueError(f"plan request deadline_s must be > 0 and speed_factor in (0, 1], got "
+                             f"{self.deadline_s!r}, {self.speed_factor!r}")
         self.tasks = _table(self.tasks)
         m = len(self.tasks)
         for rid, ks in self.shards.items():
@@ -307,6 +322,8 @@ class CostRows:
                 raise ValueError(f"{name} holds a negative cost")
         if not (self.kappa > 0 and np.isfinite(self.kappa)):
             raise ValueError(f"kappa must be finite and > 0, got {self.kappa}")
+        if not (math.isfinite(self.compute_ms) and self.compute_ms >= 0):
+            raise ValueError(f"compute_ms must be finite and >= 0, got {self.compute_ms}")
 
 
 @message("assignment")
@@ -332,6 +349,7 @@ class Assignment:
     coordinator: str = ""  # the publishing coordinator's id (its Hello's): agents obey only their coordinator
 
     def __post_init__(self) -> None:
+        _finite("assignment t_ref", self.t_ref)
         self.tasks = _table(self.tasks)
 
 
@@ -365,6 +383,11 @@ class AgentReport:
 
     def __post_init__(self) -> None:
         self.kind = _enum(ReportKind, self.kind, "report kind")
+        _finite("report t and pose", self.t, *self.pose)
+        if self.t < 0:
+            raise ValueError(f"report t must be >= 0 (world or Unix time), got {self.t!r}")
+        if self.due is not None:
+            _finite("report due", self.due)
 
 
 @message("submit")
