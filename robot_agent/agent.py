@@ -320,6 +320,7 @@ class Agent:
         self.coordinator: str | None = None  # the coordinator followed (module docstring)
         self.ignored = 0  # plan requests and assignments from another coordinator
         self.bad: dict[str, int] = {}  # key -> messages on it this agent could not use (AgentStatus.bad_messages)
+        self._bad_lock = threading.Lock()
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -336,9 +337,14 @@ class Agent:
     def _put_bad(self, bad: Bad) -> None:
         self.q.put(("bad", (bad.key, bad.reason)))
 
+    def bad_counts(self) -> dict[str, int]:
+        with self._bad_lock:
+            return dict(self.bad)
+
     def count_bad(self, key: str, why: str) -> None:
         """A message on `key` this agent could not use: counted per key, logged at the first and every 100th."""
-        n = self.bad[key] = self.bad.get(key, 0) + 1
+        with self._bad_lock:  # the loop and the costing thread both count
+            n = self.bad[key] = self.bad.get(key, 0) + 1
         if n % 100 == 1:
             log.warning("bad message on %s: %s (%d on that key so far)", key, why, n)
 
@@ -394,9 +400,12 @@ class Agent:
                 continue
             while True:
                 try:
-                    req = self.plan_q.get_nowait()
+                    newer = self.plan_q.get_nowait()
                 except queue.Empty:
                     break
+                if req.coordinator != self.coordinator:  # superseded, and not ours anyway: counted
+                    self.from_coordinator(req, "plan request")
+                req = newer
             try:
                 self.on_plan(req)
             except Exception:  # one bad request must not stop the costing
@@ -677,7 +686,7 @@ class Agent:
         st = AgentStatus(self.spec.id, self.mode(), ex.phase.value, self.clock.now(), self.pose,
                          ex.committed.id if ex.committed else None, ex.loaded, ex.chain_ids(), ex.plan_id,
                          self.map.version, self.cfg.world, os.getpid(), len(ex.delivered), self.plans_seen,
-                         self.rows_sent, self.coordinator or "", self.ignored, dict(self.bad))
+                         self.rows_sent, self.coordinator or "", self.ignored, self.bad_counts())
         try:
             q.reply(self.keys.agent_status(self.spec.id), encode(st))
         finally:

@@ -125,6 +125,13 @@ class MapChange:
     closures: list[list[float]] = field(default_factory=list)  # each [x0, y0, x1, y1]
     ids: list[str] = field(default_factory=list)  # the road id of each closure (OpenRoad takes it)
 
+    def __post_init__(self) -> None:
+        _finite("map change t", self.t)
+        for c in self.closures:
+            if len(c) != 4:
+                raise ValueError(f"a closure is [x0, y0, x1, y1], got {c!r}")
+            _finite("a closure's corners", *c)
+
 
 @message("world.status_request")
 @dataclass(slots=True)

@@ -201,7 +201,7 @@ TARGETS: dict[str, Target] = {t.member: t for t in [
            ("garbage", "truncated", "mistyped", "oversized", "nonfinite", "stale_epoch", "replay"),
            "negative, unknown ids: a map change's only number that matters is its version (stale epochs); its "
            "mistyped/NaN variants carry a far future version, so only the decoder stands between them and the map",
-           specials={"stale_epoch": lambda ctx, k: st.integers(-10, ctx.map_version).map(
+           specials={"stale_epoch": lambda ctx, k: st.integers(-10, ctx.map_version - 1).map(
                lambda v: MapChange(ctx.t, v, [[1.0, 1.0, 39.0, 19.0]], ["stale"]))}),
     # --- the agents' subscriptions --------------------------------------------------------------------
     Target("world_poses", "put", ("agents",), (WorldPoses,), _one("world_poses"),
@@ -354,7 +354,7 @@ def strategies(target: Target, ctx: Ctx, key: str) -> dict[str, Any]:
     good = encode(tmpl)
     body = plain(tmpl)
     leaves = [(p, v) for p, v in _leaves(body) if p]
-    floats = [p for p, v in leaves if isinstance(v, float) and not p.split(".")[-1] in ("data",)]
+    floats = [p for p, v in leaves if isinstance(v, float) and p.split(".")[-1] not in ("data",)]
     out: dict[str, Any] = {}
     junk = st.recursive(st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=20),
                         lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=5), c, max_size=4),
@@ -514,7 +514,7 @@ class Barrage:
     """Sends the drawn messages over the harness's session and counts what comes back."""
 
     def __init__(self, session: zenoh.Session, ctx: Ctx, rate: float = 0.0, query_timeout: float = 10.0,
-                 window: int = 16) -> None:
+                 window: int = 64) -> None:
         self.s = session
         self.ctx = ctx
         self.rate = rate  # messages per second in all (0: as fast as the bus takes them)
@@ -608,10 +608,12 @@ class Barrage:
             self.sent_total += 1
 
 
-def build_plan(ctx: Ctx, per_key: int, seed_value: int, only: list[str] | None = None
+def build_plan(ctx: Ctx, per_key: int, seed_value: int, only: list[str] | None = None, distinct: int = 0
                ) -> tuple[list[tuple[Target, str, str, Any]], dict[str, int]]:
     """Every put/query target's `per_key` messages (spread over its concrete keys and its categories),
-    interleaved across keys; and the token counts per liveliness target."""
+    interleaved across keys; and the token counts per liveliness target. `distinct` > 0 caps the hypothesis
+    draws per concrete key (drawing costs ~1-8 ms a message on a loaded machine): they are sent round and
+    round to make `per_key`."""
     per_target: list[list[tuple[Target, str, str, Any]]] = []
     tokens: dict[str, int] = {}
     for i, (name, target) in enumerate(sorted(TARGETS.items())):
@@ -628,7 +630,10 @@ def build_plan(ctx: Ctx, per_key: int, seed_value: int, only: list[str] | None =
             if n == 0 or not strats:
                 continue
             cats = sorted(strats)
-            drawn = draw(st.one_of(*[strats[c] for c in cats]), n, seed_value + 1000 * i + j)
+            drawn = draw(st.one_of(*[strats[c] for c in cats]), min(n, distinct) if distinct else n,
+                         seed_value + 1000 * i + j)
+            while drawn and len(drawn) < n:
+                drawn.extend(drawn[: n - len(drawn)])
             rows += [(target, key, c, p) for c, p in drawn]
         per_target.append(rows)
     plan: list[tuple[Target, str, str, Any]] = []

@@ -54,7 +54,8 @@ def start_fleet(fleet, tmp_path):
     return record
 
 
-def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, rate: float = 0.0, settle: float = 60.0):
+def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, rate: float = 0.0, settle: float = 60.0,
+                distinct: int = 0):
     """Warm up (capture the fleet's own traffic), then send every target's messages; returns the Barrage
     and the receivers' counts per key once each reaches what was expected (or `settle` s passed)."""
     ctx = fuzz.Ctx(fleet.keys, list(ROBOTS))
@@ -69,7 +70,7 @@ def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, rate: float 
     for c in caps:
         c.undeclare()
     events = fuzz.BadEvents(fleet.session, fleet.keys)
-    plan, tokens = fuzz.build_plan(ctx, per_key, seed_value)
+    plan, tokens = fuzz.build_plan(ctx, per_key, seed_value, distinct=distinct)
     b = fuzz.Barrage(fleet.session, ctx, rate=rate)
     b.run(plan, big_cap)
     for name, n in tokens.items():
