@@ -164,6 +164,10 @@ class CoordinatorState:
     def on_alive(self, rid: str, alive: bool, now: float) -> None:
         """Liveliness: PUT (alive) or DELETE (lost -> failure handling)."""
         if self.registry.on_alive(rid, alive, now):
+            r = self.registry.robots[rid]
+            if r.spec is None and r.committed is None and r.loaded is None:
+                r.live = False  # a token that never registered and holds nothing: gone, nothing to fail
+                return
             self.robot_unreachable(rid, now, "its liveliness token vanished")
 
     def robot_unreachable(self, rid: str, now: float, why: str) -> None:

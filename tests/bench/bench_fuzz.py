@@ -8,8 +8,8 @@ coordinator and three agents, started as real processes by the integration harne
 delivery check; generation and categories in tests/integration/fuzz.py. `--per-key` messages per key
 (spread over its concrete keys: r1..r3 and a ghost for per-robot keys), `--rate` messages/s in all
 (0: as fast as the bus takes them; puts use congestion control BLOCK, queries keep 64 in flight),
-`--big` payloads over the decoder's bounds per concrete key that are real (a 1 MiB+1 string, a 32 MiB+1
-payload; the other oversized ones are msgpack headers claiming more than the bounds).
+`--big` payloads over the decoder's bounds per key that are real (a 1 MiB+1 string; and 32 MiB+1
+payloads, --big times the number of keys in all), the other oversized ones msgpack headers claiming more.
 
 Prints one markdown table, a row per key: messages sent by category, how many were bad by construction
 (and still decoded anyway), what the receivers counted (coordinator: its bad_message events for the key,
@@ -31,6 +31,7 @@ from tests.integration import fuzz
 from tests.integration.conftest import FleetHarness
 from tests.integration.test_fuzz import deliver_after, problems, run_barrage, start_fleet
 
+ROBOTS = ("r1", "r2", "r3")
 SHORT = {"garbage": "garb", "truncated": "trunc", "mistyped": "type", "oversized": "big", "nonfinite": "nan",
          "negative": "neg", "unknown_id": "id", "stale_epoch": "stale", "replay": "replay"}
 
@@ -59,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-key", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=1515)
     ap.add_argument("--rate", type=float, default=0.0, help="messages per second in all (0: unlimited)")
-    ap.add_argument("--big", type=int, default=1, help="real oversized payloads per concrete key and kind")
+    ap.add_argument("--big", type=int, default=2,
+                    help="real oversized payloads per key: strings over MAX_STR_LEN, and as many over "
+                         "MAX_MESSAGE_BYTES times the number of keys in all")
     ap.add_argument("--distinct", type=int, default=1000,
                     help="hypothesis draws per concrete key, sent round and round to make --per-key (0: all drawn)")
     a = ap.parse_args(sys.argv[1:] if argv is None else argv)
@@ -71,9 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     b = None
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            record = start_fleet(h, Path(tmp))
+            record = start_fleet(h, Path(tmp), ROBOTS)
             tg = time.perf_counter()
-            b, _, events = run_barrage(h, a.per_key, a.seed, a.big, rate=a.rate, settle=120.0, distinct=a.distinct)
+            b, _, events = run_barrage(h, a.per_key, a.seed, a.big, a.big * len(fuzz.TARGETS), rate=a.rate,
+                                       settle=120.0, distinct=a.distinct, robots=ROBOTS)
             barrage_s = time.perf_counter() - tg
             crashed = [c.name for c in h.children if not c.alive()]
             bad = problems(b)
@@ -94,18 +98,18 @@ def main(argv: list[str] | None = None) -> int:
              f"at most {a.distinct} distinct draws per concrete key, sent round and round")
     put_keys = sum(1 for ks in b.stats.values() if ks.kind != "token")
     print(f"## Fuzzing every handler (`python -m tests.bench.bench_fuzz --per-key {a.per_key}`), issue 11\n")
-    print(f"A router, a lockstep world (speed 10), the coordinator and 3 agents as real processes; {put_keys} "
-          f"keys with payloads and 2 liveliness keys, {b.sent_total} messages in all, hypothesis seed {a.seed}, "
-          f"{drawn}. "
-          f"Sent in {b.wall:.0f} s ({b.sent_total / max(b.wall, 1e-9):.0f} messages/s{how}); the barrage with "
-          f"drawing and counting took {barrage_s:.0f} s. "
-          "Categories: garb(age), trunc(ated), (mis)type(d), big (oversized: headers claiming more than the "
-          f"decoder's bounds, and {a.big} real 1 MiB+1 string and 32 MiB+1 payload per concrete key), nan (NaN/inf), "
-          "neg(ative), (unknown) id, stale (epoch), replay (the fleet's own messages, captured, sent again out of "
-          "order: may be accepted). 'Counted by receivers' is what each receiver says it refused on the key: the "
-          "coordinator's bad_message events (their `count` summed: it aggregates the reports of a robot that never "
-          "registered into one event), the least any agent counted (AgentStatus.bad_messages), the world's "
-          "WorldStatus.bad_messages; it includes refused replays (stale plans, a map older than the agent's).\n")
+    print(" ".join([
+        f"A router, a lockstep world (speed 10), the coordinator and 3 agents as real processes; {put_keys} keys",
+        f"with payloads and 2 liveliness keys, {b.sent_total} messages in all, hypothesis seed {a.seed}, {drawn}.",
+        f"Sent in {b.wall:.0f} s ({b.sent_total / max(b.wall, 1e-9):.0f} messages/s{how}); the barrage with drawing",
+        f"and counting took {barrage_s:.0f} s. Categories: garb(age), trunc(ated), (mis)type(d), big (oversized:",
+        f"headers claiming more than the decoder's bounds; {b.big_sent} were real: {a.big} 1 MiB+1 strings per key",
+        "and 32 MiB+1 payloads), nan (NaN/inf), neg(ative), (unknown) id, stale (epoch), replay (the fleet's own",
+        "messages, captured, sent again out of order: may be accepted). 'Counted by receivers' is what each",
+        "receiver says it refused on the key: the coordinator's bad_message events (their `count` summed: it",
+        "aggregates the reports of a robot that never registered into one event), the least any agent counted",
+        "(AgentStatus.bad_messages), the world's WorldStatus.bad_messages; it includes refused replays (stale",
+        "plans, a map older than the agent's).\n"]))
     print("\n".join(table(b)))
     print()
     print(f"Crashes: {len(crashed)}{' (' + ', '.join(crashed) + ')' if crashed else ''}. Unanswered queries: "

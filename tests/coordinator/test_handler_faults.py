@@ -155,3 +155,16 @@ def test_submit_timeout_boundary_deferral_and_expiry_agree():
     st2.submit(submit((11, 0), (12, 0), 3.0, tid="t2"), 0.0, 0.0, "tok2")
     _, res2 = run_round(st2, [A, B], wall=0.5 + 1e-6, answer={"A"})
     assert res2.deferred == [] and not replies(res2)["t2"].accepted and st2.pending == []
+
+
+def test_a_token_that_never_registered_vanishes_without_failures():
+    st = make(A)
+    st.on_alive("ghost", True, 1.0)
+    st.on_alive("ghost", False, 2.0)
+    assert st.check_unreachable(1e6) == []
+    kinds = [e.kind for e in st.drain_events() if e.robot == "ghost"]
+    assert "robot_unreachable" not in kinds and "robot_failed" not in kinds, kinds
+    assert not st.robots["ghost"].live
+    # a registered robot's token that vanishes is still unreachable (not failed at once)
+    st.on_alive("A", False, 3.0)
+    assert st.robots["A"].unreachable_since == 3.0

@@ -469,15 +469,18 @@ class KeyStats:
         return sum(self.sent.values())
 
 
-def materialise(payload: Any, target: Target, ctx: Ctx, key: str, big: dict[str, int], big_cap: int) -> bytes:
-    """The bytes of a drawn payload; the expensive oversized ones at most `big_cap` each per key."""
+def materialise(payload: Any, target: Target, ctx: Ctx, key: str, big: dict[Any, int], big_cap: int,
+                huge_cap: int) -> bytes:
+    """The bytes of a drawn payload; the expensive oversized ones at most `big_cap` strings over MAX_STR_LEN
+    per key member and `huge_cap` payloads over MAX_MESSAGE_BYTES in all (`big` counts them)."""
     if isinstance(payload, bytes):
         return payload
     tmpl = target.template(ctx, key)
     body = plain(tmpl)
-    n = big.get(payload, 0)
-    big[payload] = n + 1
-    if n >= big_cap:
+    which = (target.member, payload) if payload == "BIGSTR" else payload
+    n = big.get(which, 0)
+    big[which] = n + 1
+    if n >= (big_cap if payload == "BIGSTR" else huge_cap):
         return b"\xdb" + (MAX_STR_LEN + 1).to_bytes(4, "big")  # a header's claim instead
     if payload == "BIGSTR":
         strs = [p for p, v in _leaves(body) if isinstance(v, str) and p] or []
@@ -525,6 +528,7 @@ class Barrage:
         self._inflight = 0
         self._done = threading.Condition(self._lock)
         self.sent_total = 0
+        self.big_sent = 0  # real payloads over MAX_STR_LEN (the oversized ones that are not a header's claim)
         self.wall = 0.0
 
     def _query(self, target: Target, ks: KeyStats, key: str, payload: bytes, bad: bool, cat: str) -> None:
@@ -561,12 +565,14 @@ class Barrage:
         self.s.get(key, handler=zenoh.handlers.Callback(on_reply, on_done), payload=payload,
                    timeout=self.query_timeout, consolidation=zenoh.ConsolidationMode.NONE)
 
-    def run(self, plan: list[tuple[Target, str, str, Any]], big_cap: int) -> None:
+    def run(self, plan: list[tuple[Target, str, str, Any]], big_cap: int, huge_cap: int) -> None:
         """Send every (target, key, category, payload) in order; waits for every query's end."""
         t0 = time.monotonic()
-        big: dict[tuple[str, str], dict[str, int]] = {}
+        big: dict[Any, int] = {}
         for target, key, cat, payload in plan:
-            data = materialise(payload, target, self.ctx, key, big.setdefault((target.member, key), {}), big_cap)
+            data = materialise(payload, target, self.ctx, key, big, big_cap, huge_cap)
+            if len(data) > MAX_STR_LEN:
+                self.big_sent += 1
             ks = self.stats.setdefault(target.member, KeyStats(target.member, target.kind, target.receivers))
             ks.keys.add(key)
             ks.sent[cat] = ks.sent.get(cat, 0) + 1
@@ -589,9 +595,6 @@ class Barrage:
             while self._inflight and time.monotonic() < end:
                 self._done.wait(0.2)
             left = self._inflight
-        for ks in self.stats.values():
-            if ks.kind == "query":
-                ks.unanswered += 0
         self.unfinished = left
         self.wall = time.monotonic() - t0
 
@@ -746,7 +749,8 @@ def capture_queries(ctx: Ctx, submitted: list[SubmitTask]) -> None:
     ctx.captured[ctx.keys.tasks] = [encode(t) for t in submitted]
     ctx.captured[ctx.keys.status] = [encode(StatusQuery(True)), encode(StatusQuery(False)), b""]
     ctx.captured[ctx.keys.world_status] = [encode(StatusRequest()), b""]
-    ctx.captured[ctx.keys.control] = [encode(ControlRequest("cancel", t.id or "", [])) for t in submitted]
+    # (never an operator's real control again: a cancel of a fleet task is a cancel, not a replay)
+    ctx.captured[ctx.keys.control] = [encode(ControlRequest("cancel", "no-such-task", []))]
     ctx.captured[ctx.keys.world_control] = [encode(FailRobot("no-such-robot"))]
     for r in ctx.robots:
         ctx.captured[ctx.keys.agent_status(r)] = [encode(StatusQuery(True)), b""]

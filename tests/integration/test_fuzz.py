@@ -25,7 +25,7 @@ MAP = OccupancyMap.load(default_map_path())
 PICK = MAP.station_points("pickup")
 PACK = MAP.station_points("packing")
 CHG = MAP.station_points("charging")
-ROBOTS = ("r1", "r2", "r3")
+ROBOTS = ("r1", "r2")  # the CI version: two agents (the bench runs three)
 
 
 def test_every_key_has_a_fuzz_strategy_or_a_reason():
@@ -42,23 +42,23 @@ def test_a_new_key_without_a_strategy_is_caught(monkeypatch):
     assert fuzz.uncovered() == ["new_topic"]
 
 
-def start_fleet(fleet, tmp_path):
+def start_fleet(fleet, tmp_path, robots=ROBOTS):
     record = tmp_path / "poses.jsonl"
     fleet.start_router()
     fleet.start_world("10", "--lockstep", "--record", str(record))  # lockstep: it also watches holds, tokens
     fleet.start_coordinator()
-    for rid, c in zip(ROBOTS, (CHG["C01"], CHG["C09"], CHG["C17"])):
+    for rid, c in zip(robots, (CHG["C01"], CHG["C09"], CHG["C17"])):
         fleet.start_agent(rid, c, charger=f"{c[0]},{c[1]}")
     fleet.wait_for(lambda: (st := fleet.status()) is not None and all(
-        (r := st.robots.get(rid)) is not None and r.live and r.speed for rid in ROBOTS), 60, "all agents registered")
+        (r := st.robots.get(rid)) is not None and r.live and r.speed for rid in robots), 60, "all agents registered")
     return record
 
 
-def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, rate: float = 0.0, settle: float = 60.0,
-                distinct: int = 0):
+def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, huge_cap: int, rate: float = 0.0,
+                settle: float = 60.0, distinct: int = 0, robots=ROBOTS):
     """Warm up (capture the fleet's own traffic), then send every target's messages; returns the Barrage
     and the receivers' counts per key once each reaches what was expected (or `settle` s passed)."""
-    ctx = fuzz.Ctx(fleet.keys, list(ROBOTS))
+    ctx = fuzz.Ctx(fleet.keys, list(robots))
     caps = fuzz.capture(fleet.session, ctx)
     warm = [SubmitTask(PICK["P00"], PACK["K0"], 60.0, True, 2.0, 2.0, [], "warm1"),
             SubmitTask(PICK["P14"], PACK["K4"], 70.0, True, 2.0, 2.0, [], "warm2")]
@@ -72,7 +72,7 @@ def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, rate: float 
     events = fuzz.BadEvents(fleet.session, fleet.keys)
     plan, tokens = fuzz.build_plan(ctx, per_key, seed_value, distinct=distinct)
     b = fuzz.Barrage(fleet.session, ctx, rate=rate)
-    b.run(plan, big_cap)
+    b.run(plan, big_cap, huge_cap)
     for name, n in tokens.items():
         b.tokens(fuzz.TARGETS[name], n)
 
@@ -94,7 +94,7 @@ def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, rate: float 
 
 
 def deliver_after(fleet, record, tid: str) -> None:
-    rep = fleet.wait_for(lambda: (r := fleet.submit(SubmitTask(PICK["P21"], PACK["K1"], 90.0, True, 2.0, 2.0, [],
+    rep = fleet.wait_for(lambda: (r := fleet.submit(SubmitTask(PICK["P21"], PACK["K1"], 60.0, True, 2.0, 2.0, [],
                                                               tid))).accepted and r, 60, "a task accepted after")
     done = fleet.wait_for(lambda: (s := fleet.status()) and s.tasks[tid].state in TERMINAL and s, 150,
                           "the task after the barrage decided")
@@ -122,14 +122,14 @@ def problems(b: fuzz.Barrage) -> list[str]:
 
 def test_fuzz_every_handler_over_a_real_bus(fleet, tmp_path):
     record = start_fleet(fleet, tmp_path)
-    b, ctx, events = run_barrage(fleet, per_key=20, seed_value=1515, big_cap=1)
+    b, ctx, events = run_barrage(fleet, per_key=20, seed_value=1515, big_cap=1, huge_cap=2)
     alive = {c.name: c.alive() for c in fleet.children}
     assert all(alive.values()), f"crashed: {[n for n, a in alive.items() if not a]}\n{fleet.output(60)}"
     assert b.unfinished == 0
     assert {name for name, t in fuzz.TARGETS.items()} == set(b.stats), "a target sent nothing"
     every = {c for ks in b.stats.values() for c in ks.sent}
     assert every == set(fuzz.CATEGORIES), every
-    assert 300 <= b.sent_total <= 600, b.sent_total
+    assert 300 <= b.sent_total <= 600 and b.big_sent >= 3, (b.sent_total, b.big_sent)
     assert events.without_key == 0, "bad_message events that do not name their key"
     bad = problems(b)
     assert not bad, "\n".join(bad) + "\n" + fleet.output(30)
