@@ -25,6 +25,7 @@ MAP = OccupancyMap.load(default_map_path())
 PICK = MAP.station_points("pickup")
 PACK = MAP.station_points("packing")
 CHG = MAP.station_points("charging")
+WARM = ("warm1", "warm2")  # carried while the barrage runs
 ROBOTS = ("r1", "r2")  # the CI version: two agents (the bench runs three)
 
 
@@ -62,6 +63,7 @@ def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, huge_cap: in
     caps = fuzz.capture(fleet.session, ctx)
     warm = [SubmitTask(PICK["P00"], PACK["K0"], 60.0, True, 2.0, 2.0, [], "warm1"),
             SubmitTask(PICK["P14"], PACK["K4"], 70.0, True, 2.0, 2.0, [], "warm2")]
+    assert [t.id for t in warm] == list(WARM)
     for t in warm:
         assert fleet.submit(t).accepted
     fleet.wait_for(lambda: ctx.captured.get(fleet.keys.assignment) and ctx.captured.get(fleet.keys.agent_report("r1"))
@@ -94,8 +96,21 @@ def run_barrage(fleet, per_key: int, seed_value: int, big_cap: int, huge_cap: in
 
 
 def deliver_after(fleet, record, tid: str) -> None:
-    rep = fleet.wait_for(lambda: (r := fleet.submit(SubmitTask(PICK["P21"], PACK["K1"], 60.0, True, 2.0, 2.0, [],
-                                                              tid))).accepted and r, 60, "a task accepted after")
+    """The tasks carried during the barrage delivered, then a new one accepted and delivered, and the world's
+    pose record puts its robot at the delivery point at its delivery time."""
+    warm = fleet.wait_for(lambda: (s := fleet.status()) and all(s.tasks[w].state in TERMINAL for w in WARM) and s,
+                          150, "the tasks carried during the barrage decided")
+    assert all(warm.tasks[w].state == "delivered" for w in WARM), {w: warm.tasks[w] for w in WARM}
+    tries: list = []
+
+    def submit():
+        r = fleet.submit(SubmitTask(PICK["P21"], PACK["K1"], 80.0, True, 2.0, 2.0, [], f"{tid}-{len(tries)}"))
+        tries.append(r)
+        return r.accepted and r
+
+    rep = fleet.wait_for(submit, 60, "a task accepted after", poll=1.0)
+    assert len(tries) == 1, f"refused at first: {tries[0]}"  # (a refusal names its reason: shown)
+    tid = rep.task
     done = fleet.wait_for(lambda: (s := fleet.status()) and s.tasks[tid].state in TERMINAL and s, 150,
                           "the task after the barrage decided")
     rec = done.tasks[tid]
