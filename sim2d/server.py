@@ -345,10 +345,9 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                 if item[0] in ("status", "control", "body"):
                     try:
                         item[1].reply_err(encode(ErrorReply(f"internal error in the world: {type(e).__name__}: {e}")))
-                    except Exception:  # answered already, or the asker is gone
-                        pass
-                    finally:
                         item[1].drop()
+                    except Exception:  # answered and dropped already, or the asker is gone
+                        pass
 
         def handle_one(item) -> None:
             kind = item[0]
