@@ -15,10 +15,19 @@ when a session opens, so a launcher or a benchmark can run both side by side):
     DATA too, so DATA carries no DROP traffic at all (zenoh#2584: a BLOCK message holds the priority's
     pipeline lock while it waits, and stalls DROP traffic of the same priority);
   - the event stream and contacts, for observers, at DATA_LOW, DROP: a slow observer never holds the fleet.
+  Every session, router included, turns Zenoh's shared memory off (`SESSION_CONFIG`): Zenoh 1.10 enables it
+  by default with a "transport optimization" that moves every put, query and reply of 3072 bytes or more
+  into shared memory, creating the process's 16 MB pool (mlocked, every page zeroed) at its first such
+  message, and making every receiver map the new segment. Cost rows cross 3072 bytes at about 60 open
+  tasks: the twenty agents then create their pools in the same round, both cores are busy zeroing pages
+  for 0.3-2 s and the round misses its row deadline. That was the intermittent stall of issue 14, once
+  per process lifetime (tests/bench/README.md, "Fleet replan latency"); our messages are a few kB, which
+  a copy moves in microseconds, and a fleet's processes need not share a host.
   Each client process also runs Zenoh on fewer runtime threads (`RUNTIME`, through `ZENOH_RUNTIME`, unless
   that variable is already set): about six per session by default, 130 on a 20-agent fleet on 2 cores. The
   router, the hub every message crosses, keeps Zenoh's default pools.
-- `legacy`: Zenoh's defaults everywhere (DATA, DROP, not express, six runtime threads), as before issue 14;
+- `legacy`: Zenoh's defaults everywhere (DATA, DROP, not express, six runtime threads, shared memory on),
+  as before issue 14;
   kept so that `tests/bench/bench_fleet.py --bus legacy,tuned` compares both in one run.
 
 Subscriber callbacks never block Zenoh's threads: they decode and put into an unbounded queue, and the
@@ -27,6 +36,7 @@ agents' poses callback keeps only the newest sample (shared/bus/node.py, robot_a
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -77,6 +87,13 @@ TUNED: dict[Role, QoS] = {
 LEGACY: dict[Role, QoS] = {role: QoS(_P.DATA, _C.DROP) for role in Role}
 
 
+# Zenoh config keys each profile sets on every session (client and router), over a secured fleet's file too.
+SESSION_CONFIG: dict[str, dict[str, object]] = {
+    "tuned": {"transport/shared_memory/enabled": False},
+    "legacy": {},
+}
+
+
 def profile() -> str:
     """The bus profile of this process: `JF_BUS_PROFILE`, `tuned` by default.
 
@@ -95,6 +112,13 @@ def table(name: str | None = None) -> dict[Role, QoS]:
 def qos(role: Role, name: str | None = None) -> QoS:
     """The QoS of `role` in profile `name` (default: this process's profile)."""
     return table(name)[role]
+
+
+def apply_session_config(c: zenoh.Config, name: str | None = None) -> zenoh.Config:
+    """`c` with profile `name`'s session settings (`SESSION_CONFIG`; default: this process's profile)."""
+    for key, value in SESSION_CONFIG[name or profile()].items():
+        c.insert_json5(key, json.dumps(value))
+    return c
 
 
 def declare_publisher(session: zenoh.Session, key: str, role: Role) -> zenoh.Publisher:

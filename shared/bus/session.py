@@ -22,7 +22,7 @@ from pathlib import Path
 import zenoh
 
 from shared.bus.errors import BusError
-from shared.bus.qos import runtime_env
+from shared.bus.qos import apply_session_config, runtime_env
 from shared.keys import DEFAULT_NS
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -81,8 +81,9 @@ def load_fragment(path: str | Path) -> zenoh.Config:
 
 def client_config(endpoint: str = DEFAULT_ENDPOINT, lease_ms: int | None = None,
                   connect_timeout_ms: int = 10000, auth: str | None = None) -> zenoh.Config:
-    """A client session's config: connect to `endpoint`, no scouting, an optional lease (ms), and the
-    credentials of the auth file `auth` (a client fragment, see `load_fragment`) when given."""
+    """A client session's config: connect to `endpoint`, no scouting, an optional lease (ms), the
+    credentials of the auth file `auth` (a client fragment, see `load_fragment`) when given, and the bus
+    profile's session settings (shared/bus/qos.py: shared memory off in `tuned`)."""
     c = load_fragment(auth) if auth else zenoh.Config()
     c.insert_json5("mode", json.dumps("client"))
     c.insert_json5("connect/endpoints", json.dumps([endpoint]))
@@ -90,20 +91,21 @@ def client_config(endpoint: str = DEFAULT_ENDPOINT, lease_ms: int | None = None,
     c.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
     if lease_ms is not None:
         c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
-    return c
+    return apply_session_config(c)
 
 
 def router_config(endpoint: str | None = DEFAULT_ENDPOINT, config: str | None = None) -> zenoh.Config:
     """A router session's config: listen on `endpoint` (always give one: the default binds every address).
 
     `config` is a router config file (a secured fleet's `DIR/router.json5`: credentials dictionary, access
-    control, TLS); `endpoint` None keeps the file's listen endpoints."""
+    control, TLS); `endpoint` None keeps the file's listen endpoints. The bus profile's session settings
+    apply on top (shared/bus/qos.py)."""
     c = load_fragment(config) if config else zenoh.Config()
     c.insert_json5("mode", json.dumps("router"))
     if endpoint is not None or not config:
         c.insert_json5("listen/endpoints", json.dumps([endpoint or DEFAULT_ENDPOINT]))
     c.insert_json5("scouting/multicast/enabled", "false")
-    return c
+    return apply_session_config(c)
 
 
 def open_session(bus: BusConfig) -> zenoh.Session:

@@ -74,3 +74,53 @@ def test_tuned_client_runs_fewer_zenoh_threads(router):
         finally:
             c.stop(grace=5.0)
     assert counts["tuned"] < counts["legacy"], counts
+
+
+# Opens two clients of the router in a fresh process, sends one 8 kB message from one to the other, and prints
+# how many shared-memory segments (/dev/shm/*.zenoh) the process maps before and after it.
+_SHM_PROBE = """
+import queue, sys, zenoh
+from shared.bus.session import client_config
+def segments():
+    return sum(1 for line in open("/proc/self/maps") if "/dev/shm/" in line and ".zenoh" in line)
+got = queue.Queue()
+with zenoh.open(client_config(sys.argv[1])) as a, zenoh.open(client_config(sys.argv[1])) as b:
+    sub = b.declare_subscriber("shm/probe", lambda s: got.put(len(s.payload)))
+    before = segments()
+    for _ in range(200):  # until the subscription has reached the router: a deadline, not a sleep
+        a.put("shm/probe", bytes(8000))
+        try:
+            n = got.get(timeout=0.1)
+            break
+        except queue.Empty:
+            continue
+    else:
+        sys.exit("no sample")
+    print("READY", n, before, segments(), flush=True)
+    sub.undeclare()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")
+@pytest.mark.parametrize("profile", ["tuned", "legacy"])
+def test_tuned_sends_large_messages_without_shared_memory(profile):
+    # Zenoh 1.10's default moves every message of 3072 bytes or more into a 16 MB shared-memory pool made at
+    # the first such message: the issue-14 stall when twenty agents' cost rows crossed that size together.
+    env = {qos.PROFILE_ENV: profile}
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    r = Child("router", python_module("deploy.router", "--listen", ep), env=env)
+    c = None
+    try:
+        r.wait_ready(30)
+        c = Child(f"probe-{profile}", [sys.executable, "-c", _SHM_PROBE, ep], env=env)
+        line = c.wait_ready(60)
+        _, size, before, after = line.split()[-4:]
+    finally:
+        if c is not None:
+            c.stop(grace=5.0)
+        r.stop(grace=5.0)
+    assert int(size) == 8000
+    if profile == "tuned":
+        assert int(after) == int(before) == 0, line
+    else:  # Zenoh's default, kept by `legacy`: the test would see a tuned profile that lost the setting
+        assert int(after) > int(before), line

@@ -85,3 +85,20 @@ def test_seq_gaps_restart_duplicate_and_unnumbered_are_not_losses():
     assert g.see("a", 2) == 0
     assert g.see("a", 0) == 0  # an old agent that does not number its rows
     assert g.lost == 0
+
+
+def _shm(c: zenoh.Config) -> bool:
+    import json
+    return bool(json.loads(c.get_json("transport/shared_memory/enabled")))
+
+
+def test_tuned_turns_shared_memory_off_on_every_session_and_legacy_keeps_zenohs_default(monkeypatch, tmp_path):
+    from shared.bus.session import client_config, router_config
+
+    fragment = tmp_path / "router.json5"
+    fragment.write_text("{}")
+    monkeypatch.setenv(qos.PROFILE_ENV, "tuned")
+    assert not _shm(client_config()) and not _shm(router_config()) and not _shm(router_config(config=str(fragment)))
+    monkeypatch.setenv(qos.PROFILE_ENV, "legacy")
+    assert _shm(client_config()) and _shm(router_config()) and _shm(zenoh.Config())
+    assert set(qos.SESSION_CONFIG) == set(qos.PROFILES)
