@@ -1,7 +1,7 @@
 """Fleet benchmark (issue 4): replan latency with real processes, and failure detection after kill -9.
 
     .venv/bin/python -m tests.bench.bench_fleet [--agents 20] [--large 50] [--tasks 50,200] [--samples 15]
-        [--runs 5] [--bus legacy,tuned]
+        [--runs 5] [--bus legacy,tuned] [--diag FILE]
 
 For each agent count N a router, a coordinator (--no-world: wall clock) and N agent processes
 (--no-world: kinematic bodies, no sim2d) run on loopback. Tasks far in the future are submitted until
@@ -15,6 +15,10 @@ agent publishes a `state` report when it applies an assignment). Split:
   total   = trigger sent -> the last agent holds its chain
 A sample whose plan request or chains do not all arrive within 10 s is not dropped silently: it is
 counted in the `lost` column (and would be a latency of more than 10 s).
+`--diag FILE` writes one JSON line per sample: the machine's TCP counters that moved during it (zero-window
+advertisements, tail-loss probes, delayed ACKs, ...), CPU and run-queue wait per process group and per
+thread name (Zenoh's rx-/tx-/app- pools; /proc/<pid>/task/*/schedstat), the rows' arrival times, and an
+`ss -tmnio` of the router's sockets for a sample still open after 200 ms (how issue 14's stall was found).
 Failure detection: `kill -9` of one agent -> the coordinator's `robot_failed` event (and SIGSTOP -> the
 same event once the agent's 1 s lease runs out). Prints a markdown table.
 """
@@ -137,6 +141,59 @@ class Bus:
         self.s.close()
 
 
+# the TCP counters that tell a stall in the kernel from one in a process: retransmissions and tail-loss
+# probes, zero-window advertisements (a receiver that does not read), receive-queue pruning and drops, and
+# delayed ACKs
+TCP_KEYS = ("RetransSegs", "TCPTimeouts", "TCPLossProbes", "TCPToZeroWindowAdv", "TCPFromZeroWindowAdv",
+            "TCPWantZeroWindowAdv", "TCPZeroWindowDrop", "DelayedACKs", "TCPRcvQDrop", "PruneCalled",
+            "TCPBacklogDrop", "TCPSpuriousRtxHostQueues", "TCPLossProbeRecovery", "TCPDSACKRecv")
+
+
+def tcp_delta(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
+    """The counters that moved from `a` to `b`."""
+    return {k: b[k] - a.get(k, 0) for k in b if b[k] != a.get(k, 0)}
+
+
+def ss_snapshot(port: int) -> str:
+    """`ss -tmni` of the sockets to and from the router's port (Linux; empty elsewhere)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["ss", "-tmnio", "state", "established", f"( sport = :{port} or dport = :{port} )"],
+                              capture_output=True, text=True, timeout=5).stdout
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def sched(pids: dict[str, list[int]], threads: bool = True) -> dict[str, tuple[float, float]]:
+    """Per group of processes: (CPU seconds run, seconds waited runnable on a run queue) so far, summed over
+    their threads (/proc/<pid>/task/*/schedstat; Linux), also per group and thread name ("agents:rx-") with
+    `threads`, and the machine's busy and idle CPU seconds ("machine")."""
+    out: dict[str, tuple[float, float]] = {}
+    for name, ps in pids.items():
+        run = wait = 0.0
+        for pid in ps:
+            try:
+                for t in os.listdir(f"/proc/{pid}/task"):
+                    a, b, _ = open(f"/proc/{pid}/task/{t}/schedstat").read().split()
+                    run += int(a) / 1e9
+                    wait += int(b) / 1e9
+                    if threads:  # and per thread name (Zenoh's pools are app-N, rx-N, tx-N, ...)
+                        comm = open(f"/proc/{pid}/task/{t}/comm").read().strip()
+                        comm = comm.rstrip("0123456789")
+                        r0, w0 = out.get(f"{name}:{comm}", (0.0, 0.0))
+                        out[f"{name}:{comm}"] = (r0 + int(a) / 1e9, w0 + int(b) / 1e9)
+            except (OSError, ValueError):
+                continue
+        out[name] = (run, wait)
+    try:
+        f = [int(x) / os.sysconf("SC_CLK_TCK") for x in open("/proc/stat").readline().split()[1:]]
+        out["machine"] = (sum(f) - f[3] - f[4], f[3] + f[4])  # (busy, idle + iowait)
+    except (OSError, ValueError):
+        pass
+    return out
+
+
 def tcp_counters() -> dict[str, int]:
     """The machine's TCP retransmission counters (Linux /proc/net; empty elsewhere). Machine-wide: other
     jobs on the machine add to them, so they are a hint, not a count of this bench's own segments."""
@@ -146,7 +203,7 @@ def tcp_counters() -> dict[str, int]:
             lines = open(f).read().splitlines()
             for a, b in zip(lines[::2], lines[1::2]):
                 for k, v in zip(a.split()[1:], b.split()[1:]):
-                    if k in ("RetransSegs", "TCPTimeouts"):
+                    if k in TCP_KEYS:
                         out[k] = int(v)
     except OSError:
         pass
@@ -176,7 +233,7 @@ def open_count(st) -> int:
 
 def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, out: list, det: list,
                echo: bool = False, profile: str = "tuned", run: int = 0, secure=None,
-               attach=None) -> None:
+               attach=None, diag: str | None = None) -> None:
     """One fleet of `n_agents`: replan samples per open-task count into `out`, failure detection into `det`.
 
     `secure`: None for an open bus, else a callable (endpoint, ns, robot ids) -> (endpoint, router argv
@@ -191,7 +248,8 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
     env = {"JF_BUS_PROFILE": profile}
     attached = contextlib.ExitStack()
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
     ns = f"bench{n_agents}"
     router_args: list[str] = []
     auth = (lambda user: [])
@@ -204,7 +262,15 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
         procs.append(Child("router", python_module("deploy.router", "--listen", ep, *router_args), env=env,
                            echo=echo))
         procs[-1].wait_ready(20)
-        bus = Bus(ep, ns, bus_auth)
+        saved = os.environ.get("JF_BUS_PROFILE")
+        os.environ["JF_BUS_PROFILE"] = profile  # the bench's own client runs the same profile as the fleet
+        try:
+            bus = Bus(ep, ns, bus_auth)
+        finally:
+            if saved is None:
+                os.environ.pop("JF_BUS_PROFILE", None)
+            else:
+                os.environ["JF_BUS_PROFILE"] = saved
         procs.append(Child("coordinator", python_module("coordinator.service", "--connect", ep, "--ns", ns,
                                                         *auth("coordinator"),
                                                         "--no-world", "--ledger", ":memory:",
@@ -230,6 +296,8 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
             raise RuntimeError("agents did not all register")
         if attach is not None:
             attached.enter_context(attach(ep, ns))
+        groups = {"router": [procs[0].pid], "coordinator": [coord_pid], "agents": [a.pid for a in agents],
+                  "bench": [os.getpid()]}
         t0 = time.time()
         seq = 0
         horizon = t0 + 120.0
@@ -255,15 +323,27 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
             m_open = open_count(st)
             totals, rows, solves, pubs, reqs, lost, worst = [], [], [], [], [], 0, None
             missing_rows = 0
+            slow_tcp: list[dict[str, int]] = []  # TCP counter deltas during samples over 150 ms, and the others
+            fast_tcp: list[dict[str, int]] = []
             with bus.lock:
                 rounds0, seq_lost0, rb0, rm0 = len(bus.plan_events), bus.row_seq.lost, bus.row_bytes, bus.row_msgs
             tcp0, cpu0, wall0 = tcp_counters(), cpu_seconds(coord_pid), time.monotonic()
+            load0 = os.getloadavg()[0]
             for _ in range(samples):
                 seq += 1
                 horizon += rng.uniform(8.0, 14.0)
                 msg = make_task(rng, omap, horizon, f"s{seq}")
                 with bus.cv:
                     before = max(bus.requests, default=0)
+                tcp_s = tcp_counters()
+                sch_s = sched(groups) if diag is not None else {}
+                snap: list[str] = []
+                done = threading.Event()
+                if diag is not None:  # an `ss` snapshot of the router's sockets if the sample is still open at 200 ms
+                    def _snap():
+                        if not done.wait(0.2):
+                            snap.append(ss_snapshot(port))
+                    threading.Thread(target=_snap, daemon=True).start()
                 t_trig = time.monotonic()
                 th = threading.Thread(target=bus.submit, args=(msg, 30.0), daemon=True)
                 th.start()
@@ -294,6 +374,22 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                     slow = max(rws.items(), key=lambda kv: kv[1][0], default=None)
                     slow = (slow[0], (slow[1][0] - bus.requests[got]) * 1e3, slow[1][1]) if slow else None
                 totals.append((last - t_trig) * 1e3)
+                done.set()
+                tcp_d = tcp_delta(tcp_s, tcp_counters())
+                sch_e = sched(groups) if diag is not None else {}
+                sch_d = {k: (round(sch_e[k][0] - v[0], 3), round(sch_e[k][1] - v[1], 3)) for k, v in sch_s.items()
+                         if k in sch_e}
+                (slow_tcp if totals[-1] > 150 else fast_tcp).append(tcp_d)
+                if diag is not None:
+                    import json
+                    with open(diag, "a") as f:
+                        f.write(json.dumps({"profile": profile, "run": run, "open": m_open, "sample": len(totals) - 1,
+                                            "total_ms": round(totals[-1], 1), "tcp": tcp_d,
+                                            "rows_ms": ev.get("rows_ms"), "missing": ev.get("missing"),
+                                            "slow_rows": slow, "plan": got, "t_trig": t_trig,
+                                            "t_req": bus.requests.get(got), "sched": sch_d,
+                                            "rows_at": {r: v[0] for r, v in bus.rows.get(got, {}).items()},
+                                            "ss": snap[0] if snap else ""}) + "\n")
                 if worst is None or totals[-1] > worst[0]:
                     worst = (totals[-1], reqs[-1], float(ev.get("rows_ms", float("nan"))), (last - asg_t) * 1e3,
                              ev.get("missing"), len(totals) - 1, got - pid, slow)
@@ -315,9 +411,11 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                         "coord_cpu_share": (cpu1 - cpu0) / max(wall1 - wall0, 1e-9),
                         "row_bytes_round": rbytes / max(n_rounds, 1),
                         "request_bytes": sum(req_bytes) / max(len(req_bytes), 1), "wall_s": wall1 - wall0,
-                        "row_msgs_round": rmsgs / max(n_rounds, 1)})
+                        "row_msgs_round": rmsgs / max(n_rounds, 1), "slow_tcp": slow_tcp, "fast_tcp": fast_tcp,
+                        "load": (load0, os.getloadavg()[0])})
             print(f"  [{profile} run {run}] N={n_agents} open={m_open}: {len(totals)} samples, p50 "
-                  f"{pct(totals, 50):.0f} ms, p99 {pct(totals, 99):.0f} ms, {lost} lost, {missing_rows} rows missing "
+                  f"{pct(totals, 50):.0f} ms, p99 {pct(totals, 99):.0f} ms, load {load0:.1f}-{os.getloadavg()[0]:.1f}, "
+                  f"{lost} lost, {missing_rows} rows missing "
                   f"at the deadline, {seq_lost} rows lost on the bus, coordinator {out[-1]['cpu_round_ms']:.1f} ms "
                   f"CPU/round, tcp {out[-1]['retrans']}", file=sys.stderr, flush=True)
             if worst is not None:
@@ -326,6 +424,9 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                       f"before it {worst[6]}; last rows (robot, request->rows ms, its compute ms) {worst[7]}",
                       file=sys.stderr,
                       flush=True)
+            if slow_tcp:
+                print(f"    TCP counters per sample over 150 ms: {_mean_counters(slow_tcp)}; per other sample: "
+                      f"{_mean_counters(fast_tcp)}", file=sys.stderr, flush=True)
         # failure detection: kill -9 one agent, SIGSTOP another
         victim = agents[0]
         t_kill = time.monotonic()
@@ -344,6 +445,16 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
             bus.close()
         for p in reversed(procs):
             p.stop(grace=5.0)
+
+
+def _mean_counters(ds: list[dict[str, int]]) -> dict[str, float]:
+    keys = sorted({k for d in ds for k in d})
+    return {k: round(sum(d.get(k, 0) for d in ds) / max(len(ds), 1), 1) for k in keys}
+
+
+def _loads(rs) -> str:
+    """The 1-minute load average at the start and the end of each run's samples."""
+    return ", ".join(f"{a:.0f}-{b:.0f}" for a, b in (r["load"] for r in rs))
 
 
 def _runs_p99(rs) -> str:
@@ -423,6 +534,10 @@ def main(argv=None) -> int:
                          "default legacy,tuned)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--echo", action="store_true")
+    ap.add_argument("--diag", metavar="FILE", default=None,
+                    help="append one JSON line per sample to FILE: its TCP counter deltas (/proc/net/netstat, "
+                         "machine-wide), CPU and run-queue wait per process and Zenoh thread pool, and, for a "
+                         "sample still open after 200 ms, `ss -tmnio` of the router's sockets")
     a = ap.parse_args(argv)
     profiles = [p.strip() for p in a.bus.split(",") if p.strip()]
     bad = [p for p in profiles if p not in PROFILES]
@@ -435,7 +550,8 @@ def main(argv=None) -> int:
     for n in [int(x) for x in a.agents.split(",") if x]:
         for run in range(a.runs):
             for prof in profiles:  # interleaved: both profiles see the same machine load, run by run
-                run_config(n, tasks, a.samples, random.Random(a.seed), omap, out, det, a.echo, prof, run)
+                run_config(n, tasks, a.samples, random.Random(a.seed), omap, out, det, a.echo, prof, run,
+                           diag=a.diag)
     for n in [int(x) for x in a.large.split(",") if x]:  # fleet size: the last profile, once
         run_config(n, tasks, a.samples, random.Random(a.seed), omap, out, det, a.echo, profiles[-1], 0)
     print(f"\n### Fleet replan latency (trigger -> every agent holds its new chain), {os.cpu_count()} CPUs\n")
@@ -448,8 +564,9 @@ def main(argv=None) -> int:
           "retransmits are machine-wide (/proc/net/snmp), other jobs included.\n")
     print("| agents | open tasks | bus | runs | samples | lost samples | rows missing | rows lost on the bus | "
           "total p50 ms | total p90 ms | total p99 ms | p99 of each run ms | request p50 ms | rows p50 ms | "
-          "solve p50 ms | publish->held p50 ms | coordinator CPU ms/round | TCP retransmits |")
-    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+          "solve p50 ms | publish->held p50 ms | coordinator CPU ms/round | TCP retransmits | "
+          "load average of each run |")
+    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---|")
     keys = sorted({(r["agents"], r["open"], r["profile"]) for r in out},
                   key=lambda k: (k[0], k[1], profiles.index(k[2])))
     for n, m, prof in keys:
@@ -461,7 +578,8 @@ def main(argv=None) -> int:
               f"{pct(cat['total'], 90):.1f} | {pct(cat['total'], 99):.1f} | {_runs_p99(rs)} | "
               f"{pct(cat['request'], 50):.1f} | {pct(cat['rows'], 50):.1f} | {pct(cat['solve'], 50):.1f} | "
               f"{pct(cat['publish'], 50):.1f} | {sum(r['cpu_round_ms'] for r in rs) / len(rs):.1f} | "
-              f"{sum(r['retrans'].get('RetransSegs', 0) for r in rs)} |")
+              f"{sum(r['retrans'].get('RetransSegs', 0) for r in rs)} | "
+              f"{_loads(rs)} |")
     verdicts = []
     for prof in profiles:
         for n in [int(x) for x in a.agents.split(",") if x]:
