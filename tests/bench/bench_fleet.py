@@ -289,7 +289,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
             agents.append(a)
             procs.append(a)
         for a in agents:
-            a.wait_ready(60)
+            a.wait_ready(180)  # 50 agents starting on 2 cores shared with other jobs take a while
         ok = bus.wait(lambda: (st := bus.status()) is not None and
                       sum(1 for r in st.robots.values() if r.live) == n_agents, 30)
         if not ok:
@@ -325,6 +325,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
             missing_rows = 0
             slow_tcp: list[dict[str, int]] = []  # TCP counter deltas during samples over 150 ms, and the others
             fast_tcp: list[dict[str, int]] = []
+            slow_share: list[float] = []  # per sample over 150 ms: the fleet's CPU / the machine's busy CPU
             with bus.lock:
                 rounds0, seq_lost0, rb0, rm0 = len(bus.plan_events), bus.row_seq.lost, bus.row_bytes, bus.row_msgs
             tcp0, cpu0, wall0 = tcp_counters(), cpu_seconds(coord_pid), time.monotonic()
@@ -336,7 +337,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                 with bus.cv:
                     before = max(bus.requests, default=0)
                 tcp_s = tcp_counters()
-                sch_s = sched(groups) if diag is not None else {}
+                sch_s = sched(groups, threads=diag is not None)
                 snap: list[str] = []
                 done = threading.Event()
                 if diag is not None:  # an `ss` snapshot of the router's sockets if the sample is still open at 200 ms
@@ -376,10 +377,12 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                 totals.append((last - t_trig) * 1e3)
                 done.set()
                 tcp_d = tcp_delta(tcp_s, tcp_counters())
-                sch_e = sched(groups) if diag is not None else {}
+                sch_e = sched(groups, threads=diag is not None)
                 sch_d = {k: (round(sch_e[k][0] - v[0], 3), round(sch_e[k][1] - v[1], 3)) for k, v in sch_s.items()
                          if k in sch_e}
                 (slow_tcp if totals[-1] > 150 else fast_tcp).append(tcp_d)
+                if totals[-1] > 150 and sch_d.get("machine", (0.0, 0.0))[0] > 0:  # whose CPU was it?
+                    slow_share.append(sum(sch_d[g][0] for g in groups if g in sch_d) / sch_d["machine"][0])
                 if diag is not None:
                     import json
                     with open(diag, "a") as f:
@@ -412,7 +415,7 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                         "row_bytes_round": rbytes / max(n_rounds, 1),
                         "request_bytes": sum(req_bytes) / max(len(req_bytes), 1), "wall_s": wall1 - wall0,
                         "row_msgs_round": rmsgs / max(n_rounds, 1), "slow_tcp": slow_tcp, "fast_tcp": fast_tcp,
-                        "load": (load0, os.getloadavg()[0])})
+                        "load": (load0, os.getloadavg()[0]), "slow_share": slow_share})
             print(f"  [{profile} run {run}] N={n_agents} open={m_open}: {len(totals)} samples, p50 "
                   f"{pct(totals, 50):.0f} ms, p99 {pct(totals, 99):.0f} ms, load {load0:.1f}-{os.getloadavg()[0]:.1f}, "
                   f"{lost} lost, {missing_rows} rows missing "
@@ -455,6 +458,13 @@ def _mean_counters(ds: list[dict[str, int]]) -> dict[str, float]:
 def _loads(rs) -> str:
     """The 1-minute load average at the start and the end of each run's samples."""
     return ", ".join(f"{a:.0f}-{b:.0f}" for a, b in (r["load"] for r in rs))
+
+
+def _shares(rs) -> str:
+    """How many samples took over 150 ms, and the range of the fleet's share of the machine's busy CPU
+    during them: a low share means other jobs on the machine had the cores."""
+    xs = sorted(x for r in rs for x in r["slow_share"])
+    return f"{len(xs)}: {xs[0] * 100:.0f}-{xs[-1] * 100:.0f} %" if xs else "0"
 
 
 def _runs_p99(rs) -> str:
@@ -552,8 +562,13 @@ def main(argv=None) -> int:
             for prof in profiles:  # interleaved: both profiles see the same machine load, run by run
                 run_config(n, tasks, a.samples, random.Random(a.seed), omap, out, det, a.echo, prof, run,
                            diag=a.diag)
+    not_run = []
     for n in [int(x) for x in a.large.split(",") if x]:  # fleet size: the last profile, once
-        run_config(n, tasks, a.samples, random.Random(a.seed), omap, out, det, a.echo, profiles[-1], 0)
+        try:
+            run_config(n, tasks, a.samples, random.Random(a.seed), omap, out, det, a.echo, profiles[-1], 0)
+        except (TimeoutError, RuntimeError) as e:  # a fleet that did not start: said in the table, not lost
+            not_run.append(f"{n} agents: not measured, the fleet did not start ({str(e).splitlines()[0][:200]})")
+            print(f"  {not_run[-1]}", file=sys.stderr, flush=True)
     print(f"\n### Fleet replan latency (trigger -> every agent holds its new chain), {os.cpu_count()} CPUs\n")
     print("Bus profiles side by side in this one run (`JF_BUS_PROFILE`, shared/bus/qos.py): `legacy` = Zenoh's "
           "defaults (DATA, DROP, six runtime threads per process), `tuned` = the per-role table (commands and state "
@@ -561,12 +576,15 @@ def main(argv=None) -> int:
           "Runs are interleaved (legacy, tuned, legacy, ...), same task stream (seed) in each. `rows missing` = "
           "agents whose rows were not in by the coordinator's 500 ms row deadline (its plan events); `rows lost on "
           "the bus` = gaps in the agents' rows sequence numbers (CostRows.seq) as this bench receives them; TCP "
-          "retransmits are machine-wide (/proc/net/snmp), other jobs included.\n")
+          "retransmits are machine-wide (/proc/net/snmp), other jobs included. The machine is shared: the load "
+          "average (1 min) at the start and end of each run's samples, and for the samples over 150 ms the "
+          "fleet's processes' share (router, coordinator, agents, this bench) of all the CPU the machine spent "
+          "meanwhile (/proc/<pid>/task/*/schedstat against /proc/stat), show how much of a tail is other jobs'.\n")
     print("| agents | open tasks | bus | runs | samples | lost samples | rows missing | rows lost on the bus | "
           "total p50 ms | total p90 ms | total p99 ms | p99 of each run ms | request p50 ms | rows p50 ms | "
           "solve p50 ms | publish->held p50 ms | coordinator CPU ms/round | TCP retransmits | "
-          "load average of each run |")
-    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---|")
+          "load average of each run | samples > 150 ms: the fleet's share of the busy CPU |")
+    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---|---|")
     keys = sorted({(r["agents"], r["open"], r["profile"]) for r in out},
                   key=lambda k: (k[0], k[1], profiles.index(k[2])))
     for n, m, prof in keys:
@@ -579,7 +597,9 @@ def main(argv=None) -> int:
               f"{pct(cat['request'], 50):.1f} | {pct(cat['rows'], 50):.1f} | {pct(cat['solve'], 50):.1f} | "
               f"{pct(cat['publish'], 50):.1f} | {sum(r['cpu_round_ms'] for r in rs) / len(rs):.1f} | "
               f"{sum(r['retrans'].get('RetransSegs', 0) for r in rs)} | "
-              f"{_loads(rs)} |")
+              f"{_loads(rs)} | {_shares(rs)} |")
+    for line in not_run:
+        print(f"\n{line}")
     verdicts = []
     for prof in profiles:
         for n in [int(x) for x in a.agents.split(",") if x]:
