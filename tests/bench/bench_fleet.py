@@ -19,8 +19,9 @@ counted in the `lost` column (and would be a latency of more than 10 s).
 advertisements, tail-loss probes, delayed ACKs, ...), CPU and run-queue wait per process group and per
 thread name (Zenoh's rx-/tx-/app- pools; /proc/<pid>/task/*/schedstat), the rows' arrival times, and an
 `ss -tmnio` of the router's sockets for a sample still open after 200 ms (how issue 14's stall was found).
-Failure detection: `kill -9` of one agent -> the coordinator's `robot_failed` event (and SIGSTOP -> the
-same event once the agent's 1 s lease runs out). Prints a markdown table.
+Failure detection: `kill -9` of one agent -> the coordinator's `robot_unreachable` event, its first word
+that the robot is out (or `robot_failed`, whichever comes first; docs/design.md section 4: unreachable
+is not dead), and SIGSTOP -> the same event once the agent's 1 s lease runs out. Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -91,7 +92,7 @@ class Bus:
                     elif kind == "ev":
                         if m.kind == "plan" and "plan_id" in m.data and not m.data.get("error"):
                             self.plan_events[int(m.data["plan_id"])] = dict(m.data)
-                        elif m.kind == "robot_failed" and m.robot:
+                        elif m.kind in ("robot_unreachable", "robot_failed") and m.robot:  # the first one
                             self.failed.setdefault(m.robot, now)
                     self.cv.notify_all()
             return cb
@@ -381,8 +382,9 @@ def run_config(n_agents: int, task_counts: list[int], samples: int, rng, omap, o
                 sch_d = {k: (round(sch_e[k][0] - v[0], 3), round(sch_e[k][1] - v[1], 3)) for k, v in sch_s.items()
                          if k in sch_e}
                 (slow_tcp if totals[-1] > 150 else fast_tcp).append(tcp_d)
-                if totals[-1] > 150 and sch_d.get("machine", (0.0, 0.0))[0] > 0:  # whose CPU was it?
-                    slow_share.append(sum(sch_d[g][0] for g in groups if g in sch_d) / sch_d["machine"][0])
+                fleet_cpu = sum(sch_d[g][0] for g in groups if g in sch_d)  # < 0 if a thread exited meanwhile
+                if totals[-1] > 150 and sch_d.get("machine", (0.0, 0.0))[0] > 0 and fleet_cpu >= 0:  # whose CPU?
+                    slow_share.append(min(1.0, fleet_cpu / sch_d["machine"][0]))
                 if diag is not None:
                     import json
                     with open(diag, "a") as f:
@@ -611,7 +613,7 @@ def main(argv=None) -> int:
           "; ".join(verdicts) + ".")
     for line in projection(out, profiles[-1]):
         print(line)
-    print("\n### Failure detection (signal -> coordinator's robot_failed event)\n")
+    print("\n### Failure detection (signal -> coordinator's robot_unreachable event)\n")
     print("| signal | agents | bus | detection ms |")
     print("|---|---:|---|---:|")
     for kind, n, prof, ms in det:
