@@ -573,8 +573,9 @@ def main(argv=None) -> int:
             print(f"  {not_run[-1]}", file=sys.stderr, flush=True)
     print(f"\n### Fleet replan latency (trigger -> every agent holds its new chain), {os.cpu_count()} CPUs\n")
     print("Bus profiles side by side in this one run (`JF_BUS_PROFILE`, shared/bus/qos.py): `legacy` = Zenoh's "
-          "defaults (DATA, DROP, six runtime threads per process), `tuned` = the per-role table (commands and state "
-          "ahead of plan messages ahead of rows; BLOCK for plan messages, rows and reports; fewer runtime threads). "
+          "defaults (DATA, DROP, six runtime threads per process, shared memory on), `tuned` = the per-role table "
+          "(commands and state ahead of plan messages ahead of rows; BLOCK for plan messages, rows and reports; "
+          "fewer runtime threads; shared memory off). "
           "Runs are interleaved (legacy, tuned, legacy, ...), same task stream (seed) in each. `rows missing` = "
           "agents whose rows were not in by the coordinator's 500 ms row deadline (its plan events); `rows lost on "
           "the bus` = gaps in the agents' rows sequence numbers (CostRows.seq) as this bench receives them; TCP "
