@@ -1,7 +1,9 @@
-"""The QoS table reaches the wire, and the tuned profile runs fewer Zenoh threads (real router on loopback)."""
+"""The QoS table reaches the wire, and the tuned profile runs fewer Zenoh threads and no shared memory (real
+router on loopback)."""
 
 from __future__ import annotations
 
+import os
 import queue
 import sys
 
@@ -101,7 +103,8 @@ with zenoh.open(client_config(sys.argv[1])) as a, zenoh.open(client_config(sys.a
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")
+@pytest.mark.skipif(not sys.platform.startswith("linux") or not os.path.isdir("/dev/shm"),
+                    reason="reads /proc/self/maps; Zenoh's shared memory lives in /dev/shm")
 @pytest.mark.parametrize("profile", ["tuned", "legacy"])
 def test_tuned_sends_large_messages_without_shared_memory(profile):
     # Zenoh 1.10's default moves every message of 3072 bytes or more into a 16 MB shared-memory pool made at
