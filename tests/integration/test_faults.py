@@ -138,8 +138,9 @@ def test_sigstop_longer_than_the_lease_unreachable_not_dead_and_no_zombie(fleet,
                             and s.robots[idle].mode == "failed" and s, 30, "holder unreachable, idle robot failed")
         assert st.tasks["far"].state == "picked" and st.tasks["far"].robot == holder, st.tasks["far"]
         assert st.robots[holder].mode != "failed" and st.robots[holder].in_doubt_until > st.t
-        body = {b.id: b for b in fleet.world_status().robots}
-        assert body[idle].failed  # declared dead: an obstacle now
+        # Declared dead: an obstacle now. The coordinator tells the world asynchronously, so wait for it.
+        fleet.wait_for(lambda: {b.id: b for b in fleet.world_status().robots}[idle].failed, 10,
+                       f"{idle}'s body failed in the world")
     finally:
         h.signal(signal.SIGCONT)
         i.signal(signal.SIGCONT)
