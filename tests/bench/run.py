@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 BENCHES = ["tests.bench.bench_solver", "tests.bench.bench_world", "tests.bench.bench_fleet",
-           "tests.bench.bench_security", "tests.bench.bench_dashboard", "tests.bench.bench_properties"]
+           "tests.bench.bench_security", "tests.bench.bench_dashboard", "tests.bench.bench_properties",
+           "tests.bench.bench_chaos"]
 EXTRA = ["tests.bench.bench_mutants"]  # long: only when named (`make mutants`)
 FOOTER = re.compile(r"^\((tests\.bench\.\w+) took [^\n]*\)\n?", re.M)
 
