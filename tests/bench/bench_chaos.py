@@ -64,7 +64,8 @@ def table(res, cut_note: str) -> list[str]:
     if v.rejected_reasons:
         lines.append("\nRejections by reason: " +
                      "; ".join(f"{n}x \"{r}\"" for r, n in v.rejected_reasons.most_common()) + ".")
-    for title, items in (("Never answered", v.unanswered_ids), ("Lost", v.lost), ("Mismatches", v.mismatches), ("Double-booked", v.double_booked),
+    for title, items in (("Never answered", v.unanswered_ids), ("Lost", v.lost), ("Mismatches", v.mismatches),
+                         ("Double-booked", v.double_booked),
                          ("Zombies", v.zombies), ("Not on a faulted robot, not on time", v.healthy_missed)):
         if items:
             lines.append(f"\n{title}:\n" + "\n".join(f"- {x}" for x in items[:20]) +
@@ -95,6 +96,8 @@ def main(argv=None) -> int:
     cfg = RunConfig(seed=a.seed, agents=a.agents, duration=a.duration, rate=a.rate, speed=a.speed,
                     lockstep=a.lockstep, kills=a.kills, coords=a.coords, freezes=a.freezes, cuts=0, echo=a.echo)
     cut_note = "No link cuts (--cuts 0)." if a.cuts == 0 else ""
+    tmp = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="chaos-"))
+    tmp.mkdir(parents=True, exist_ok=True)
     cutter = None
     if a.cuts:
         try:
@@ -108,9 +111,7 @@ def main(argv=None) -> int:
         else:
             cfg.cuts = a.cuts
             cut_note = cutter.describe()
-    tmp = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="chaos-"))
-    tmp.mkdir(parents=True, exist_ok=True)
-    fleet = cutter.harness() if cutter is not None else FleetHarness()
+    fleet = cutter.harness(tmp) if cutter is not None else FleetHarness()
     res = None
     try:
         res = Chaos(fleet, tmp, cfg, cutter, log=lambda s: print(s, file=sys.stderr, flush=True)).run()

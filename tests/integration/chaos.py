@@ -324,8 +324,8 @@ class RunResult:
 class Chaos:
     """One chaos run on a started FleetHarness-like `fleet` (conftest.FleetHarness), files under `tmp`.
 
-    `cutter`: None (one router on loopback), or tests/bench/chaos_sites.py's SiteCutter: `start_routers(fleet)`,
-    `robots` (the ids behind the link it cuts), `cut(site)` / `restore(site)`."""
+    `cutter`: None (one router on loopback), or tests/bench/chaos_sites.py's SiteCutter (`fleet` is then its
+    SitesHarness): `robots` (the ids behind the link it cuts), `cut(site)` / `restore(site)`."""
 
     def __init__(self, fleet, tmp: Path, cfg: RunConfig, cutter=None, log=print) -> None:
         from shared.maps import OccupancyMap, default_map_path
@@ -362,10 +362,7 @@ class Chaos:
     def start(self) -> None:
         f, c = self.fleet, self.cfg
         world = ["--record", str(self.record_path)] + (["--lockstep"] if c.lockstep else [])
-        if self.cutter is None:
-            f.start_router()
-        else:
-            self.cutter.start_routers(f)
+        f.start_router()  # with a cutter: two routers on two sites (tests/bench/chaos_sites.py)
         f.start_world(c.speed, *world)
         f.start_coordinator(*self.coord_args)
         self._clock()
@@ -527,15 +524,13 @@ class Chaos:
                         self._undo(what, f)
                         busy.discard(f.target or "coordinator")
                 if todo_faults and todo_faults[0].at <= self.world_t and self.world_t < end:
-                    f = todo_faults.pop(0)
+                    f = todo_faults[0]  # fired once its target is free of the fault before it
                     if self._pick_target(f, busy | self.dead):
+                        todo_faults.pop(0)
                         busy.add(f.target or "coordinator")
                         if f.kind == "kill" and f.restart is None:
                             self.dead.add(f.target)  # never a target again
                         self._fire(f, pending)
-                    else:
-                        f.note = "skipped: no robot free of another fault"
-                        self.log(f"   chaos: skipped {f.describe()}")
                 time.sleep(0.05)  # the run's own pacing loop (faults and arrivals are due by world time)
             # Every accepted task must end: wait past the last delivery time + tolerance + the overdue grace.
             last_due = max((j.due for j in jobs), default=self.world_t)
