@@ -198,6 +198,7 @@ class Service:
         self.reconciled = False
         self._hello_wall = 0.0
         self._overdue_wall = 0.0
+        self._map_heard = not cfg.world  # the world's map message heard since this process started
         # this coordinator's id in its Hello, plan requests and assignments (agents follow the one that said
         # Hello last and ignore the others: README, "Run across hosts (secured)"); the session id makes it unique
         self.coord_id = f"coordinator-{os.getpid()}" + (f"-{session.zid()}" if session is not None else "")
@@ -352,6 +353,7 @@ class Service:
             except WireError as e:
                 self.bad(f"on {item.key}: {e}")
                 return
+            self._map_heard = True
             err = self.st.on_map(m.version, m.closures, self.now())
             if err:
                 self.bad(err)
@@ -590,7 +592,10 @@ class Service:
             self._overdue_wall = wall
             st.check_overdue(self.now())
             st.check_unreachable(self.now())
-        if st.wants_round() and self.clock.synced() and settled:
+        # A (re)started coordinator plans on the world's current map (repeated every second by the world), not
+        # on the one it loaded: after a failed body or a closed road every agent's rows are for the new version.
+        map_ok = self._map_heard or wall - self.started_wall > self.cfg.grace
+        if st.wants_round() and self.clock.synced() and settled and map_ok:
             rnd = st.begin_round(self.now(), wall, self.clock.speed)
             if rnd is not None:
                 self.hold_world(True)

@@ -315,11 +315,21 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
             speed = 0.0 if lockstep else (service.measured or cfg.speed)
             pub_clock.put(encode(WorldClock(world.time, speed, cfg.speed)))
 
+        map_said = [time.monotonic()]  # wall time the current map was last published
+
         def publish_events() -> None:
             for c in world.drain_contacts():
                 pub_contacts.put(encode(ContactEvent(c.t, c.kind, c.a, c.b, c.x, c.y)))
             for ev in world.drain_map_events():
                 pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures], list(ev.ids))))
+                map_said[0] = time.monotonic()
+            # A change is published once: a coordinator or agent that (re)starts or reconnects after it would
+            # plan on the map it started with until the next one. Say the current map every second (receivers
+            # ignore a version they hold; a starting coordinator plans once it has heard it).
+            if time.monotonic() - map_said[0] >= MAP_REPEAT_S:
+                map_said[0] = time.monotonic()
+                pub_map.put(encode(MapChange(world.time, world.map_version, [r.to_list() for r in world.closures],
+                                             list(world.closure_ids()))))
 
         def handle(item) -> None:
             kind = item[0]
@@ -404,6 +414,7 @@ def run_scaled(cfg, world, service, inbox, handle, publish_state, publish_events
 
 
 HEARTBEAT = 0.5  # wall s: while held or waiting, re-publish the last poses and clock this often
+MAP_REPEAT_S = 1.0  # wall s: the current map (version, closures) is re-published this often
 
 
 def run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_events, stop) -> None:

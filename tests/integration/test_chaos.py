@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import random
+import signal
+import time
 from types import SimpleNamespace as NS
 
 import pytest
@@ -114,3 +116,40 @@ def test_short_chaos_run_loses_nothing_and_the_record_agrees_with_the_world(flee
     assert v.accepted >= 4, (v, res.replies)
     assert v.ok, f"{v}\n{fleet.output(60)}"
     assert v.on_time >= 1, v
+
+
+@pytest.mark.integration
+def test_a_coordinator_restarted_after_a_map_change_plans_on_the_current_map(fleet, tmp_path):
+    """Found by the chaos run: the world published a map change once, so a coordinator restarted after it (a
+    failed body, a closed road) asked for rows on map version 0 while every agent was on the new version: all
+    rows were left out ("rows from r1 for map version 1, plan ... is for 0") and nothing could be planned until
+    the map changed again. The world now repeats the current map once it has changed."""
+    from shared.msgs_fleet import SubmitTask
+    from shared.msgs_world import CloseRoad
+    from shared.wire import encode
+
+    ledger = tmp_path / "ledger.sqlite"
+    fleet.start_router()
+    fleet.start_world("10")
+    fleet.start_coordinator("--ledger", str(ledger))
+    chg = MAP.stations["charging"]
+    for rid, c in (("r1", chg["C01"]), ("r2", chg["C09"])):
+        fleet.start_agent(rid, c, charger=f"{c[0]},{c[1]}", journal=str(tmp_path / f"{rid}.jsonl"))
+    fleet.wait_for(lambda: (st := fleet.status()) and all(st.robots.get(r) and st.robots[r].live for r in ("r1", "r2")),
+                   30, "agents registered")
+    assert fleet.query(fleet.keys.world_control, encode(CloseRoad(33.0, 22.0, 34.0, 23.0, "corner"))) is not None
+    fleet.wait_for(lambda: fleet.world_status().map_version >= 1, 10, "the road closed")
+    fleet.wait_for(lambda: any(e.kind == "map_changed" for _, e in list(fleet.events)), 10, "the coordinator saw it")
+    old = fleet.by_name["coordinator"]
+    old.signal(signal.SIGKILL)
+    old.proc.wait(5)
+    fleet.children.remove(old)
+    t_restart = time.monotonic()
+    fleet.start_coordinator("--ledger", str(ledger))
+    pick, pack = MAP.stations["pickup"]["P00"], MAP.stations["packing"]["K0"]
+    rep = fleet.wait_for(lambda: (r := fleet.submit(SubmitTask(pick, pack, 80.0, True, 2.0, 2.0, [], "after")))
+                         .code != "busy" and r, 40, "an answer to a submission after the restart")
+    assert rep.accepted, rep
+    left_out = [e for t, e in list(fleet.events)
+                if t > t_restart and e.kind == "bad_message" and "map version" in e.detail]
+    assert not left_out, left_out
