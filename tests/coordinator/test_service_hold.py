@@ -44,6 +44,7 @@ def test_world_is_held_from_plan_request_to_assignment():
                   Ledger(":memory:"), clock)
     for name in ("request", "assign", "events", "hold"):
         setattr(svc, f"pub_{name}", Pub(name, log))
+    svc._map_heard = True  # the world's map message (it repeats it every second): planning may start
     q = FakeQuery()
     assert st.submit(submit((1, 0), (3, 0), 40.0, tid="t1"), 5.0, time.monotonic(), Query(Topic.SUBMIT, q)) is None
     svc.tick()
