@@ -36,6 +36,7 @@ from pathlib import Path
 TERMINAL = ("delivered", "late", "failed", "rejected", "cancelled")
 AT_POINT_M = 0.4  # a robot "at" a delivery point: its body's centre within this of the point
 LEASE_S = 1.0  # the agents' Zenoh lease (robot_agent.agent.DEFAULT_LEASE_MS)
+IMMOBILE_S = 15.0  # world s a robot that set off to a task may stand still before it counts as a zombie
 
 
 # --- the schedule ---------------------------------------------------------------------------------------------
@@ -280,6 +281,23 @@ def check(jobs: dict[str, Job], replies: dict[str, object], record: dict[str, ob
             v.failed[_mask(rec.reason)] += 1
         if rec.state != "delivered" and not hit:
             v.healthy_missed.append(f"{tid}: {rec.state} {rec.reason} (robot {rec.robot}; holders {holders})")
+    # Zombies the world shows: a robot set off to a task (journaled `started`) whose body then did not move at
+    # all for IMMOBILE_S world s, away from the pick-up and under no fault: available in the record, immobile.
+    for rid, st in starts.items():
+        for tid, t0 in st.items():
+            pick = station[jobs[tid].pickup]
+            ix = poses.near(t0, 0.1)
+            if not ix or faulted(rid, t0 - 1.0, t0 + IMMOBILE_S):
+                continue
+            p0 = poses.poses[ix[0]].get(rid)
+            end = ends.get(rid, {}).get(tid, math.inf)
+            if p0 is None or math.hypot(p0[0] - pick[0], p0[1] - pick[1]) < 0.5 or end < t0 + IMMOBILE_S:
+                continue
+            later = [poses.poses[i].get(rid) for i in range(ix[0], bisect.bisect_right(poses.t, t0 + IMMOBILE_S))]
+            if poses.t[-1] >= t0 + IMMOBILE_S and all(p is not None and math.hypot(p[0] - p0[0], p[1] - p0[1]) < 0.05
+                                                      for p in later):
+                v.zombies.append(f"{rid}: set off to {tid} at t={t0:.1f} but its body did not move for "
+                                 f"{IMMOBILE_S:g} s (world pose record)")
     # Double-booking: a robot started a task while another one it had started was not yet ended by it.
     for rid, st in starts.items():
         iv = sorted((t0, ends.get(rid, {}).get(tid), tid) for tid, t0 in st.items())

@@ -26,9 +26,11 @@ def poses(samples):
                                   "failed": []}) for t, p in samples)
 
 
-def world(at_k0_from: float, robot: str = "r1"):
-    """r1 away from K0 until `at_k0_from`, then on it until 100 s; r2 always at K1."""
-    return poses([(i / 10, {robot: K0 if i / 10 >= at_k0_from else (20.0, 10.0), "r2": K1}) for i in range(1000)])
+def world(at_k0_from: float, robot: str = "r1", moving: bool = True):
+    """r1 driving (or standing) away from K0 until `at_k0_from`, then on it until 100 s; r2 always at K1."""
+    def away(t):
+        return (20.0 + (0.05 * t if moving else 0.0), 10.0)
+    return poses([(i / 10, {robot: K0 if i / 10 >= at_k0_from else away(i / 10), "r2": K1}) for i in range(1000)])
 
 
 JOBS = {"a": Job("a", 0.0, "P00", "K0", 50.0)}
@@ -81,6 +83,16 @@ def test_checker_finds_a_task_delivered_twice_and_a_double_booking():
               {**rec("delivered"), "b": NS(state="failed", robot="r1", actual=None, reason="x")}, j, world(45.0),
               MAP, [], 100.0)
     assert v.double_booked and "started b" in v.double_booked[0], v.double_booked
+
+
+def test_checker_finds_a_robot_that_set_off_but_never_moved():
+    v = check(JOBS, ACCEPTED, rec("failed", actual=None, reason="path blocked"), {"r1": journal()["r1"][:1]},
+              world(99.0, moving=False), MAP, [], 100.0)
+    assert not v.ok and v.zombies and "did not move" in v.zombies[0], v.zombies
+    f = Fault(12.0, "freeze", "r1", dur=5.0, fired=12.0, ended=30.0)  # frozen meanwhile: not a zombie
+    v = check(JOBS, ACCEPTED, rec("failed", actual=None, reason="x"), {"r1": journal()["r1"][:1]},
+              world(99.0, moving=False), MAP, [f], 100.0)
+    assert not v.zombies, v.zombies
 
 
 def test_checker_counts_tasks_on_faulted_robots_apart():
@@ -153,3 +165,31 @@ def test_a_coordinator_restarted_after_a_map_change_plans_on_the_current_map(fle
     left_out = [e for t, e in list(fleet.events)
                 if t > t_restart and e.kind == "bad_message" and "map version" in e.detail]
     assert not left_out, left_out
+
+
+@pytest.mark.integration
+@pytest.mark.netns
+def test_short_chaos_run_with_link_cuts_between_two_sites(tmp_path):
+    """The same checker with the coordinator on one site and the world and agents on another (network
+    namespaces, tests/bench/chaos_sites.py): the link between them cut twice, longer than the lease, and the
+    coordinator killed once. Skips with the reason where namespaces cannot be made."""
+    from tests.bench.chaos_sites import make_cutter
+
+    cutter, why = make_cutter(3)
+    if cutter is None:
+        pytest.skip(why)
+    fleet = cutter.harness(tmp_path)
+    try:
+        cfg = RunConfig(seed=5, agents=3, duration=80.0, rate=0.1, lead=(50.0, 90.0), kills=0, coords=1,
+                        freezes=0, cuts=2)
+        res = Chaos(fleet, tmp_path, cfg, cutter).run()
+    finally:
+        fleet.teardown()
+        still = [c.name for c in fleet.children if c.alive()]
+        cutter.close()
+    assert not still, still
+    v = res.verdict
+    assert sum(1 for f in res.faults if f.kind == "cut" and f.fired is not None) == 2, res.faults
+    assert v.accepted >= 3, (v, res.replies)
+    assert v.ok, f"{v}\n{fleet.output(60)}"
+    assert v.on_time >= 1, v
