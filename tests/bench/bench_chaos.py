@@ -13,7 +13,8 @@ last restarted later with the same id and journal where their body stands; `kill
 coordinator; SIGSTOP/SIGCONT shorter and longer than the 1 s lease; link cuts when network namespaces can be
 made). Then every accepted task must end, and per task the record is compared with what the robots journaled
 and the world saw (tests/integration/chaos.py `check`). Exits non-zero when an accepted task was lost, a record
-disagrees with the world, a robot was double-booked or a zombie seen.
+disagrees with the world, a robot was double-booked, a zombie seen, or an accepted task that no faulted robot
+held was not delivered on time.
 """
 
 from __future__ import annotations
@@ -32,11 +33,12 @@ def table(res, cut_note: str) -> list[str]:
              f"({res.world_s / max(res.wall_s, 1e-9):.1f}x achieved over the whole run, start-up and the final "
              f"drain included); tasks Poisson at {c.rate}/world s, delivery {c.lead[0]:.0f}-{c.lead[1]:.0f} s after "
              f"arrival; coordinator `--grace {c.grace:g}`, tolerance 1 s, overdue grace 10 s. {cut_note}\n",
-             "Schedule (world time since the fleet was up; each fault fired at its time or when the fault before "
-             "it was undone):\n"]
-    t0 = min((j.arrive for j in res.jobs.values()), default=0.0) - 10.0  # the stream starts 10 s after start
+             "Schedule (world time since the fleet was up; a fault fires at its time, or once its target is free of "
+             "the fault before it; undone = SIGCONT, link restored, process started again):\n"]
+    t0 = res.t0
     for f in res.faults:
-        fired = "not fired" if f.fired is None else f"fired at {f.fired - t0:.0f}"
+        fired = "not fired" if f.fired is None else f"fired at {f.fired - t0:.0f}" + (
+            f", undone at {f.ended - t0:.0f}" if f.ended is not None else "")
         lines.append(f"- {f.describe().split(' ', 1)[1]} ({fired}{'; ' + f.note if f.note else ''})")
     kinds = {k: sum(1 for f in res.faults if f.kind == k and f.fired is not None) for k in
              ("kill", "coord", "freeze", "cut")}
@@ -71,7 +73,9 @@ def table(res, cut_note: str) -> list[str]:
             lines.append(f"\n{title}:\n" + "\n".join(f"- {x}" for x in items[:20]) +
                          (f"\n- ... and {len(items) - 20} more" if len(items) > 20 else ""))
     verdict = "met" if v.ok else "MISSED"
-    lines.append(f"\nTargets (lost = 0, mismatches = 0, no double-booking, no zombie): {verdict}.")
+    lines.append(f"\nTargets (lost = 0, mismatches = 0, no double-booking, no zombie): {verdict}. Every accepted task "
+                 f"not held by a faulted robot delivered on time: {'met' if not v.healthy_missed else 'MISSED'} "
+                 f"({len(v.healthy_missed)} not).")
     return lines
 
 
@@ -125,7 +129,7 @@ def main(argv=None) -> int:
         print(line)
     if a.keep:
         print(f"\n(the run's files, chaos.json with every record the checker read: {tmp})")
-    return 0 if res.verdict.ok else 1
+    return 0 if res.verdict.ok and not res.verdict.healthy_missed else 1
 
 
 if __name__ == "__main__":

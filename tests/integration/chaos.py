@@ -337,6 +337,7 @@ class RunResult:
     wall_s: float
     world_s: float
     notes: list[str]
+    t0: float = 0.0  # world time the fleet was up (the stream's and the schedule's zero)
 
 
 class Chaos:
@@ -578,7 +579,7 @@ class Chaos:
                         zombies=self.zombies())
         self._dump(byid, record, faults, verdict, journals)
         return RunResult(c, byid, dict(self.replies), record, faults, verdict, time.monotonic() - wall0,
-                         end_t - t_start, self.notes)
+                         end_t - t_start, self.notes, t_start)
 
     def _dump(self, jobs, record, faults, verdict, journals) -> None:
         """Everything the checker saw, as JSON in the run's directory (for a person to look into a finding)."""
