@@ -104,6 +104,10 @@ class TaskRec:
     code: str = ""
     accepted_at: float = 0.0
     plan_id: int = 0
+    # The robot it was taken from, unloaded, when that robot became unreachable (not in the ledger): the robot
+    # may still have done it (an agent that lost only the coordinator keeps its chain), so its delivery report
+    # wins over a failure decided without its word (no one else could take it: "no longer feasible").
+    lost_from: str | None = None
 
     def status(self) -> TaskStatus:
         """The record as the status query reports it."""

@@ -142,6 +142,7 @@ class TaskBook:
                                f"{rec.task.id} on board of unreachable {rid}: in doubt until {until:.2f} s")
             elif rec.state in OPEN or rec.state == TaskState.STARTED:
                 self.change(rec, TaskState.ACCEPTED, robot=None, planned={})
+                rec.lost_from = rid
                 self.out.event(now, EventKind.TASK_REOPENED, rid, rec.task.id,
                                f"robot {rid} unreachable before loading it")
         if r.committed and r.committed != r.loaded:
@@ -191,6 +192,7 @@ class TaskBook:
                 self.out.event(now, EventKind.TASK_FAILED, rid, rec.task.id, reason)
             elif rec.state in OPEN or rec.state == TaskState.STARTED:
                 self.change(rec, TaskState.ACCEPTED, robot=None, planned={})
+                rec.lost_from = rid
                 self.out.event(now, EventKind.TASK_REOPENED, rid, rec.task.id, f"robot {rid} failed before loading it")
 
     # --- intake ------------------------------------------------------------------------------------------
@@ -310,7 +312,7 @@ class TaskBook:
         overrides (a start of a task another robot then did) is dropped quietly; the rest is taken as new."""
         if rec is None:
             return None  # a failure of its own, or a task this ledger never had (another fleet's run)
-        if rep.kind == "delivered" and rec.state == TaskState.FAILED and rec.code in PRESUMED:
+        if rep.kind == "delivered" and _presumed(rec, r.id):
             return self._live_report(r, rep, rec, now)  # the robot's own report wins over a presumed failure
         if rec.state in TERMINAL or rep.kind == "released":
             return None
@@ -364,8 +366,7 @@ class TaskBook:
         """`r` delivered `rec` at world time `t`: delivered or late, and the robot is free after unloading."""
         if rec.robot not in (None, r.id) and rec.state in COMMITTED:
             return f"{r.id} reported delivering {rec.task.id}, committed to {rec.robot}"
-        presumed = rec.state == TaskState.FAILED and rec.code in PRESUMED
-        if rec.state in TERMINAL and not presumed:
+        if rec.state in TERMINAL and not _presumed(rec, r.id):
             return f"{r.id} reported delivering {rec.task.id}, already {rec.state.value}"
         off = t - rec.task.delivery_time
         late = off > self.cfg.tolerance
@@ -474,3 +475,9 @@ class TaskBook:
             self.out.trigger(Trigger.OVERDUE)
             self.registry.mark_util(now)
         return out
+
+
+def _presumed(rec: TaskRec, rid: str) -> bool:
+    """`rec` failed without robot `rid`'s word: a presumed failure (it was lost, no report came in time), or
+    any failure after the task was taken from `rid` when it became unreachable (`TaskRec.lost_from`)."""
+    return rec.state == TaskState.FAILED and (rec.code in PRESUMED or rec.lost_from == rid)

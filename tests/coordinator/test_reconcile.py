@@ -109,3 +109,32 @@ def test_a_replay_for_another_task_of_the_same_id_or_an_unknown_one_changes_noth
     assert st.on_report(gone, 5.0) is None and "zz" not in st.tasks
     same = AgentReport("A", "delivered", 20.0, (3.0, 0.0), "t1", 1, None, "actual=20.000", True, 20.0)
     assert st.on_report(same, 21.0) is None and st.tasks["t1"].state == TaskState.DELIVERED
+
+
+def test_a_task_taken_from_an_unreachable_robot_that_no_one_else_could_do_is_its_own_if_it_delivers():
+    """Found by the chaos run (a link cut between the coordinator's site and the robots'): r1 had started c033,
+    its pick-up report was lost in the cut, the coordinator took the task back ("unreachable before loading
+    it"), no other robot could make it ("no longer feasible"), while r1, which had only lost the coordinator,
+    picked it and delivered on time; its replayed delivery was refused ("already failed")."""
+    from tests.coordinator.helpers import submit
+
+    far = register("C", (80.0, 0.0))
+    st = make(A, far)
+    st.submit(submit((1, 0), (3, 0), 20.0, tid="t1"), 0.0, 0.0, "tok")
+    run_round(st, [A, far])
+    assert st.tasks["t1"].robot == "A"
+    assert st.on_report(rep("A", "started", 0.5, "t1"), 0.5) is None
+    st.on_alive("A", False, 2.0)
+    assert st.tasks["t1"].state == TaskState.ACCEPTED  # taken back: not loaded as far as the record knows
+    run_round(st, [far], now=2.0, wall=1.0)
+    rec = st.tasks["t1"]
+    assert rec.state == TaskState.FAILED and "no longer feasible" in rec.reason, rec
+    st.on_alive("A", True, 21.0)
+    for kind, t in (("started", 0.5), ("picked", 3.0), ("delivered", 20.05)):
+        assert st.on_report(rep("A", kind, t, "t1", replay=True), 21.0) is None, kind
+    assert rec.state == TaskState.DELIVERED and rec.robot == "A" and rec.actual == 20.05 and rec.code == ""
+    # Another robot's claim on a failure that was not presumed for it is still refused.
+    st.submit(submit((1, 0), (3, 0), 60.0, tid="t2"), 21.0, 0.0, "tok")
+    run_round(st, [A, far], now=21.0, wall=2.0)
+    assert st.on_report(rep("A", "failed", 25.0, "t2"), 25.0) is None
+    assert "already failed" in st.on_report(rep("C", "delivered", 60.0, "t2"), 61.0)
