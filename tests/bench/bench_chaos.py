@@ -46,7 +46,7 @@ def table(res, cut_note: str) -> list[str]:
               f"| tasks submitted | {len(res.jobs)} | |",
               f"| accepted | {v.accepted} | |",
               f"| rejected at submission | {v.rejected} | with a reason |",
-              f"| never answered (coordinator down until too late) | {v.unanswered} | |",
+              f"| no final answer before the client gave up (coordinator down or busy) | {v.unanswered} | |",
               f"| **accepted tasks lost** | **{len(v.lost)}** | 0 |",
               f"| **record mismatches** | **{len(v.mismatches)}** | 0 |",
               f"| double-booked robots | {len(v.double_booked)} | 0 |",
@@ -66,7 +66,7 @@ def table(res, cut_note: str) -> list[str]:
     if v.rejected_reasons:
         lines.append("\nRejections by reason: " +
                      "; ".join(f"{n}x \"{r}\"" for r, n in v.rejected_reasons.most_common()) + ".")
-    for title, items in (("Never answered", v.unanswered_ids), ("Lost", v.lost), ("Mismatches", v.mismatches),
+    for title, items in (("No final answer", v.unanswered_ids), ("Lost", v.lost), ("Mismatches", v.mismatches),
                          ("Double-booked", v.double_booked),
                          ("Zombies", v.zombies), ("Not on a faulted robot, not on time", v.healthy_missed)):
         if items:

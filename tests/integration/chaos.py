@@ -359,6 +359,7 @@ class Chaos:
         self.world_t = 0.0
         self._lock = threading.Lock()
         self.replies: dict[str, object] = {}
+        self.tries: dict[str, str] = {}  # task id -> the last answer that was not final (busy, no reply)
         self.zombie_seen: dict[str, list[float]] = {}  # robot -> world times seen available with a frozen body
         self.notes: list[str] = []
         self.agent_n: dict[str, int] = {}
@@ -427,6 +428,7 @@ class Chaos:
                 if rep is not None and rep.code != "busy":
                     self.replies[job.id] = rep
                     break
+                self.tries[job.id] = f"{'busy' if rep is not None else 'no reply'} at t={self.world_t:.1f}"
                 stop.wait(0.5)
 
     # --- zombies: a robot the coordinator may plan whose body is frozen in the world ---
@@ -577,6 +579,8 @@ class Chaos:
         byid = {j.id: j for j in jobs}
         verdict = check(byid, self.replies, record, journals, poses, self.omap, faults, end_t,
                         zombies=self.zombies())
+        verdict.unanswered_ids = [f"{t}: last try {self.tries.get(t, 'none')} (due {byid[t].due:.1f}; the "
+                                  "client gives up 20 s before)" for t in verdict.unanswered_ids]
         self._dump(byid, record, faults, verdict, journals)
         return RunResult(c, byid, dict(self.replies), record, faults, verdict, time.monotonic() - wall0,
                          end_t - t_start, self.notes, t_start)
