@@ -425,7 +425,7 @@ class Chaos:
                     rep = self.fleet.submit(msg, timeout=6.0)
                 except BaseException:  # noqa: BLE001 - no reply (the harness asserts): the coordinator is down
                     rep = None
-                if rep is not None and rep.code != "busy":
+                if rep is not None and rep.code not in ("busy", "not_ready"):  # both say: try again
                     self.replies[job.id] = rep
                     break
                 self.tries[job.id] = f"{'busy' if rep is not None else 'no reply'} at t={self.world_t:.1f}"
