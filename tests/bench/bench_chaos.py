@@ -54,7 +54,8 @@ def table(res, cut_note: str) -> list[str]:
               f"| delivered on time | {v.on_time} | |",
               f"| delivered late | {v.late} | |",
               f"| failed | {sum(v.failed.values())} | with a reason |",
-              f"| on a robot killed, frozen past its lease or cut off while it held the task | {v.on_faulted} | |",
+              f"| planned for or held by a robot while it was killed, frozen past its lease or cut off | "
+              f"{v.on_faulted} | |",
               f"| of those, on robots that died for good | {v.on_dead} | |",
               f"| not on a faulted robot and not on time | {len(v.healthy_missed)} | 0 when the fleet has the "
               "capacity |",
@@ -74,7 +75,8 @@ def table(res, cut_note: str) -> list[str]:
                          (f"\n- ... and {len(items) - 20} more" if len(items) > 20 else ""))
     verdict = "met" if v.ok else "MISSED"
     lines.append(f"\nTargets (lost = 0, mismatches = 0, no double-booking, no zombie): {verdict}. Every accepted task "
-                 f"not held by a faulted robot delivered on time: {'met' if not v.healthy_missed else 'MISSED'} "
+                 "not planned for or held by a faulted robot delivered on time: "
+                 f"{'met' if not v.healthy_missed else 'MISSED'} "
                  f"({len(v.healthy_missed)} not).")
     return lines
 

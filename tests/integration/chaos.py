@@ -51,6 +51,8 @@ class Fault:
     ended: float | None = None  # world time it was undone (SIGCONT, restart, link back)
     note: str = ""
     robots: list[str] = field(default_factory=list)  # cut: every robot behind the cut link
+    fired_wall: float | None = None  # time.time() of fired / ended (the ledger's history is in wall time)
+    ended_wall: float | None = None
 
     def describe(self) -> str:
         if self.kind == "kill":
@@ -187,7 +189,8 @@ def _mask(reason: str) -> str:
 
 def check(jobs: dict[str, Job], replies: dict[str, object], record: dict[str, object],
           journals: dict[str, list[dict]], poses: PoseRecord, omap, faults: list[Fault], end_t: float,
-          tolerance: float = 1.0, zombies: list[str] | None = None) -> Verdict:
+          tolerance: float = 1.0, zombies: list[str] | None = None,
+          history: dict[str, list[tuple[str, str | None, float]]] | None = None) -> Verdict:
     """Compare the final record with the robots' journals and the world's poses (see the module docstring).
 
     `replies`: task id -> the SubmitReply (or None: never answered); `record`: task id -> TaskStatus (the
@@ -218,6 +221,22 @@ def check(jobs: dict[str, Job], replies: dict[str, object], record: dict[str, ob
 
     def faulted(rid: str, t0: float, t1: float) -> bool:
         return any(r == rid and a <= t1 and b >= t0 for r, a, b in down)
+
+    # The same by the ledger's history (wall time): a task planned for a robot that was then lost before it
+    # set off was on a faulted robot too (it was taken back and may not have fitted anyone else).
+    down_wall = [(r, f.fired_wall, f.ended_wall if f.ended_wall is not None else math.inf)
+                 for f in faults if f.fired_wall is not None and f.kind in ("kill", "freeze", "cut")
+                 and not (f.kind == "freeze" and f.dur <= LEASE_S) for r in (f.robots or [f.target])]
+
+    def planned_on_faulted(tid: str) -> list[str]:
+        rows = (history or {}).get(tid, [])
+        out = []
+        for i, (state, robot, w0) in enumerate(rows):
+            w1 = rows[i + 1][2] if i + 1 < len(rows) else math.inf
+            if robot and state in ("planned", "started", "picked") and any(
+                    r == robot and a <= w1 and b >= w0 for r, a, b in down_wall):
+                out.append(robot)
+        return out
 
     for tid, job in sorted(jobs.items()):
         rep = replies.get(tid)
@@ -268,10 +287,12 @@ def check(jobs: dict[str, Job], replies: dict[str, object], record: dict[str, ob
                                 f"it at t={a:.2f} (due {job.due:.2f})")
         # Outcome counts, and whether the task was on a robot hit by a fault while it held it.
         holders = [r for r in starts if tid in starts[r]]
-        hit = any(faulted(r, starts[r][tid], ends.get(r, {}).get(tid, job.due + tolerance)) for r in holders)
+        lost_on = planned_on_faulted(tid)
+        hit = bool(lost_on) or any(faulted(r, starts[r][tid], ends.get(r, {}).get(tid, job.due + tolerance))
+                                   for r in holders)
         if hit:
             v.on_faulted += 1
-            if any(r in dead for r in holders):
+            if any(r in dead for r in holders + lost_on):
                 v.on_dead += 1
         if rec.state == "delivered":
             v.on_time += 1
@@ -458,7 +479,7 @@ class Chaos:
 
     # --- faults ---
     def _fire(self, f: Fault, pending: list) -> None:
-        f.fired = self.world_t
+        f.fired, f.fired_wall = self.world_t, time.time()
         self.log(f"   chaos t={self.world_t:.1f}: {f.describe()}")
         if f.kind == "coord":
             c = self.fleet.by_name["coordinator"]
@@ -493,7 +514,7 @@ class Chaos:
             self.proc(f.target).signal(signal.SIGCONT)
         elif what == "restore":
             self.cutter.restore(f.target)
-        f.ended = self.world_t
+        f.ended, f.ended_wall = self.world_t, time.time()
         self.log(f"   chaos t={self.world_t:.1f}: undone ({what}) {f.target or 'coordinator'}")
 
     def _pick_target(self, f: Fault, busy: set[str]) -> bool:
@@ -578,7 +599,7 @@ class Chaos:
         poses = PoseRecord.load(self.record_path)
         byid = {j.id: j for j in jobs}
         verdict = check(byid, self.replies, record, journals, poses, self.omap, faults, end_t,
-                        zombies=self.zombies())
+                        zombies=self.zombies(), history=self._history())
         verdict.unanswered_ids = [f"{t}: last try {self.tries.get(t, 'none')} (due {byid[t].due:.1f}; the "
                                   "client gives up 20 s before)" for t in verdict.unanswered_ids]
         self._dump(byid, record, faults, verdict, journals)
@@ -610,6 +631,19 @@ class Chaos:
         d.mkdir(exist_ok=True)
         for c in [*self.retired, *self.fleet.children]:
             (d / f"{c.name}-{c.pid}.log").write_text("\n".join(c.lines) + "\n")
+
+    def _history(self) -> dict[str, list[tuple[str, str | None, float]]]:
+        """The ledger's history table: task id -> (state, robot, wall time) in order."""
+        import sqlite3
+
+        out: dict[str, list[tuple[str, str | None, float]]] = {}
+        db = sqlite3.connect(f"file:{self.ledger}?mode=ro", uri=True)
+        try:
+            for tid, state, robot, wall in db.execute("SELECT id, state, robot, wall FROM history ORDER BY rowid"):
+                out.setdefault(tid, []).append((state, robot, float(wall)))
+        finally:
+            db.close()
+        return out
 
     def _all_ended(self) -> bool:
         st = self.fleet.status(timeout=3.0)

@@ -193,3 +193,14 @@ def test_short_chaos_run_with_link_cuts_between_two_sites(tmp_path):
     assert v.accepted >= 3, (v, res.replies)
     assert v.ok, f"{v}\n{fleet.output(60)}"
     assert v.on_time >= 1, v
+
+
+def test_checker_counts_a_task_planned_for_a_robot_lost_before_it_set_off_as_on_a_faulted_robot():
+    f = Fault(30.0, "kill", "r1", fired=30.0, fired_wall=1030.0)
+    history = {"a": [("planned", "r1", 1000.0), ("accepted", None, 1031.0), ("failed", None, 1031.1)]}
+    failed = rec("failed", robot=None, actual=None, reason="no longer feasible: r2 ... would arrive 7.5 s after")
+    v = check(JOBS, ACCEPTED, failed, {}, world(99.0), MAP, [f], 100.0, history=history)
+    assert v.ok and v.on_faulted == 1 and v.on_dead == 1 and not v.healthy_missed, v
+    early = {"a": [("planned", "r1", 1000.0), ("accepted", None, 1010.0), ("failed", None, 1010.1)]}
+    v = check(JOBS, ACCEPTED, failed, {}, world(99.0), MAP, [f], 100.0, history=early)
+    assert v.healthy_missed and v.on_faulted == 0, v  # taken from r1 before its fault: a miss of its own
