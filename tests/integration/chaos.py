@@ -548,17 +548,24 @@ class Chaos:
         threads = [threading.Thread(target=self._submitter, args=(q, stop), daemon=True, name=f"submit-{i}")
                    for i in range(3)]
         threads.append(threading.Thread(target=self._watch, args=(stop,), daemon=True, name="zombie-watch"))
+        todo_jobs = list(jobs)
+
+        def feed() -> None:  # arrivals by world time, also while the loop below restarts a process
+            while todo_jobs and not stop.is_set():
+                while todo_jobs and todo_jobs[0].arrive <= self.world_t:
+                    q.put(todo_jobs.pop(0))
+                stop.wait(0.05)
+
+        threads.append(threading.Thread(target=feed, daemon=True, name="feed"))
         for th in threads:
             th.start()
         pending: list[tuple[float, str, Fault]] = []  # (when: wall for cont/coord/restore, world for agent)
         busy: set[str] = set()
-        todo_jobs, todo_faults = list(jobs), list(faults)
+        todo_faults = list(faults)
         end = t_start + c.duration
         try:
             while self.world_t < end or pending:
                 now = time.monotonic()
-                while todo_jobs and todo_jobs[0].arrive <= self.world_t:
-                    q.put(todo_jobs.pop(0))
                 for item in sorted(pending, key=lambda p: p[0]):
                     when, what, f = item
                     if (what == "agent" and self.world_t >= when) or (what != "agent" and now >= when):
