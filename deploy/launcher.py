@@ -330,7 +330,7 @@ def commands(cfg: FleetConfig) -> list[tuple[str, list[str]]]:
     ep = cfg.endpoint
     router_cfg = ["--config", str(cfg.secrets / "router.json5")] if cfg.secure else []
     out = [
-        ("router", python_module("deploy.router", "--listen", ep, *router_cfg)),
+        ("router", python_module("deploy.router", "--listen", ep, "--ns", cfg.ns, *router_cfg)),
         ("world", python_module("sim2d.server", "--connect", ep, "--ns", cfg.ns, *cfg.auth(WORLD),
                                 "--map", str(cfg.map), "--speed", cfg.world_speed, *cfg.world_args, *paused)),
         ("coordinator", python_module("coordinator.service", "--connect", ep, "--ns", cfg.ns, *cfg.auth(COORDINATOR),

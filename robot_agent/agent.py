@@ -318,6 +318,9 @@ class Agent:
         self.respawning = False
         self.coordinator: str | None = None  # the coordinator followed (module docstring)
         self.ignored = 0  # plan requests and assignments from another coordinator
+        self.coordinator_gone_wall: float | None = None  # when the coordinator's token vanished (wall)
+        self.router_gone_wall = -math.inf  # when a router's token last vanished (wall)
+        self.cut_off = False  # the coordinator's site is cut off: only what is on board is kept
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -410,6 +413,8 @@ class Agent:
             s.liveliness().declare_subscriber(
                 k.coordinator_alive, lambda smp: self.q.put(("coordinator", is_put(smp))),
                 history=True),
+            s.liveliness().declare_subscriber(
+                k.router_alive_all, lambda smp: self.q.put(("router", is_put(smp))), history=True),
         ]
         if self._costing is None:
             self._costing = threading.Thread(target=self.costing, name=f"costing-{self.spec.id}", daemon=True)
@@ -578,8 +583,34 @@ class Agent:
             self.register()
             self.replay("coordinator appeared" if was is None else "coordinator came back")
         elif not up and was:
+            self.coordinator_gone_wall = time.monotonic()
             log.warning("the coordinator's liveliness token vanished: keeping the committed chain %s",
                         self.executor.chain_ids())
+        if up:
+            self.coordinator_gone_wall, self.cut_off = None, False
+        self.check_cut_off()
+
+    CUT_WINDOW = 2.0  # wall seconds: a router's token and the coordinator's vanishing this close is one cut
+
+    def on_router(self, up: bool) -> None:
+        """A router's token came or went (keys.router_alive_all)."""
+        if not up:
+            self.router_gone_wall = time.monotonic()
+            self.check_cut_off()
+
+    def check_cut_off(self) -> None:
+        """The coordinator's token and a router's vanished together: the coordinator's site is cut off from
+        ours (its process may well be alive and reassigning our work), which is our link down, not a crash:
+        keep only what is on board and drop the rest, as after our own link was down. The world's clock
+        may keep coming (it is on our side), so this is not seen by the clock's silence."""
+        gone = self.coordinator_gone_wall
+        if self.cut_off or gone is None or abs(gone - self.router_gone_wall) > self.CUT_WINDOW:
+            return
+        self.cut_off = True
+        dropped = self.executor.keep_on_board("the coordinator's site is cut off (its router's token vanished)")
+        log.warning("the coordinator's token vanished with a router's: its site is cut off; kept only what is "
+                    "on board (%s); dropped %s", self.executor.loaded or "nothing", dropped or "nothing")
+        self.flush_events()
 
     # --- handlers ------------------------------------------------------------------------------
     def from_coordinator(self, msg, what: str) -> bool:
@@ -718,7 +749,8 @@ class Agent:
     def loop(self) -> None:
         self._last_tick_wall = time.monotonic()
         handlers = {"plan": self.on_plan, "assignment": self.on_assignment, "map": self.on_map,
-                    "status": self.on_status, "coordinator": self.on_coordinator, "link": self.on_link}
+                    "status": self.on_status, "coordinator": self.on_coordinator, "link": self.on_link,
+                    "router": self.on_router}
         while not self.stop.is_set():
             try:
                 tag, item = self.q.get(timeout=self.wall_timeout())

@@ -71,6 +71,9 @@ ACCESS: dict[str, dict[str, tuple[str, ...]]] = {
     "alive": {SELF: ("token",)},
     "alive_all": {COORDINATOR: ("watch",), WORLD: ("watch",), OPERATOR: ("watch",)},
     "coordinator_alive": {COORDINATOR: ("token",), AGENTS: ("watch",), OPERATOR: ("watch",)},
+    # declared by the routers' own sessions, which access control does not filter: nobody else may
+    "router_alive": {},
+    "router_alive_all": {AGENTS: ("watch",), OPERATOR: ("watch",)},
     "agent_register": {SELF: ("pub",)},
     "agent_register_all": {COORDINATOR: ("sub",)},
     "agent_report": {SELF: ("pub",)},

@@ -88,6 +88,16 @@ class Keys:
         """Liveliness token of the coordinator: agents replay their journals when it (re)appears."""
         return f"{self.root}/coordinator/alive"
 
+    def router_alive(self, zid: str) -> str:
+        """Liveliness token of one router serving this fleet (`jitfleet router --ns`), by its Zenoh id."""
+        return f"{self.root}/router/alive/{zid}"
+
+    @property
+    def router_alive_all(self) -> str:
+        """Every router's token: an agent that loses the coordinator's token together with a router's knows
+        that the coordinator's site is cut off (not crashed) and keeps only what is on board."""
+        return f"{self.root}/router/alive/*"
+
     def agent_register(self, robot: str) -> str:
         """One agent's spec (Register), at start and whenever the coordinator says Hello."""
         return f"{self.root}/agent/{robot}/register"

@@ -93,15 +93,22 @@ def client_config(endpoint: str = DEFAULT_ENDPOINT, lease_ms: int | None = None,
     return c
 
 
-def router_config(endpoint: str | None = DEFAULT_ENDPOINT, config: str | None = None) -> zenoh.Config:
+def router_config(endpoint: str | None = DEFAULT_ENDPOINT, config: str | None = None,
+                  connect: list[str] | None = None, lease_ms: int | None = None) -> zenoh.Config:
     """A router session's config: listen on `endpoint` (always give one: the default binds every address).
 
     `config` is a router config file (a secured fleet's `DIR/router.json5`: credentials dictionary, access
-    control, TLS); `endpoint` None keeps the file's listen endpoints."""
+    control, TLS); `endpoint` None keeps the file's listen endpoints. `connect`: other routers to link to
+    (one router per site, linked; Zenoh retries a lost link by itself). `lease_ms`: the lease this router
+    announces on its links (None: Zenoh's 10 s), i.e. how soon the other site notices a cut."""
     c = load_fragment(config) if config else zenoh.Config()
     c.insert_json5("mode", json.dumps("router"))
     if endpoint is not None or not config:
         c.insert_json5("listen/endpoints", json.dumps([endpoint or DEFAULT_ENDPOINT]))
+    if connect:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if lease_ms is not None:
+        c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     c.insert_json5("scouting/multicast/enabled", "false")
     return c
 

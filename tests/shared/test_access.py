@@ -84,7 +84,8 @@ def test_least_privilege(user, verb, key, ok):
 
 def test_a_robot_may_use_only_its_own_per_robot_keys():
     g = grants("t", ROBOTS)
-    own = [k for keys in g["r1"].values() for k in keys if "/r2" in k or "*" in k]
+    shared = {Keys("t").router_alive_all}  # which routers serve the fleet: no robot's data
+    own = [k for keys in g["r1"].values() for k in keys if ("/r2" in k or "*" in k) and k not in shared]
     assert own == [], own
 
 
