@@ -87,6 +87,7 @@ class Config:
     lockstep_timeout: float = 2.0  # wall seconds the world waits for one agent's answer to one step
     paused: bool = False  # lockstep: start held by "start" until a WorldHold("start", inf) releases it
     auth: str | None = None  # client auth file of a secured fleet (--auth / $JITFLEET_AUTH)
+    t0: float = 0.0  # world time at start (--t0)
 
     @property
     def is_lockstep(self) -> bool:
@@ -111,6 +112,19 @@ def _closure(text: str) -> ClosureSpec:
     if not (math.isfinite(tc) and tc >= 0 and to > tc):
         raise argparse.ArgumentTypeError(f"--closure {text!r}: needs 0 <= t_close < t_open")
     return ClosureSpec(rect, tc, to)
+
+
+def _t0(text: str) -> float:
+    """A start time in world seconds >= 0, or 'now' (the wall's Unix time)."""
+    if text.strip().lower() == "now":
+        return time.time()
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--t0 takes seconds >= 0 or 'now', got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"--t0 takes seconds >= 0 or 'now', got {text!r}")
+    return v
 
 
 def parse_args(argv) -> Config:
@@ -140,11 +154,14 @@ def parse_args(argv) -> Config:
                     help="lockstep: wall seconds to wait for one agent's answer before stepping without it")
     ap.add_argument("--paused", action="store_true",
                     help="lockstep: start held (holder 'start') until a WorldHold releases it")
+    ap.add_argument("--t0", type=_t0, default=0.0, metavar="SECONDS|now",
+                    help="world time at start (default 0); 'now': the wall's Unix time, so that with --speed 1 "
+                         "the fleet's clock is the wall's, as on a real site")
     a = ap.parse_args(argv)
     if a.substeps < 1:
         ap.error("--substeps must be >= 1")
     cfg = Config(a.connect, a.ns, a.map_path, a.speed, a.rate, a.record, a.record_rate, a.closure,
-                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused, a.auth)
+                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused, a.auth, a.t0)
     if cfg.paused and not cfg.is_lockstep:
         ap.error("--paused needs lockstep (--speed max or --lockstep)")
     return cfg
@@ -271,6 +288,8 @@ def run(cfg: Config, stop: StopFlag | None = None) -> int:
 def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
     stop, session = node.stop, node.session
     world = World(omap, dt=cfg.dt, substeps=cfg.substeps)
+    if cfg.t0:
+        world.start_at(cfg.t0)
     for c in cfg.closures:
         world.schedule_closure(c.rect, c.t_close, c.t_open)
     world.drain_map_events()

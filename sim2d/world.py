@@ -92,6 +92,7 @@ class World:
         self.base_map = omap.with_closures((), version=omap.version) if omap.closures else omap
         self.dt = float(dt)
         self.substeps = int(substeps)
+        self.t0 = 0.0  # world time at step 0 (`start_at`): a restarted world, or one on the wall's epoch
         self.time = 0.0
         self.steps = 0
         self.map_version = omap.version
@@ -305,7 +306,7 @@ class World:
             for _ in range(self.substeps):
                 self.space.step(h)
             self.steps += 1
-            self.time = self.steps * self.dt
+            self.time = self.t0 + self.steps * self.dt
             for rec in self.recorders:
                 rec.maybe_record(self)
 
@@ -339,8 +340,16 @@ class World:
         out, self._map_events = self._map_events, []
         return out
 
+    def start_at(self, t0: float) -> None:
+        """Make the clock read `t0` now (before the first step): a world restarted where its record ended, or
+        one whose time is the wall's Unix epoch (speed 1, as a real site's clocks)."""
+        if self.steps:
+            raise ValueError("start_at is for a world that has not stepped yet")
+        self.t0 = self.time = float(t0)
+
     def record_to(self, fp: IO[str], rate: float) -> PoseRecorder:
         rec = PoseRecorder(fp, rate)
+        rec.next_t = self.time
         rec.record(self)
         self.recorders.append(rec)
         return rec
