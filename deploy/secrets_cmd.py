@@ -30,6 +30,9 @@ def parse_args(argv):
     ap.add_argument("--host", action="append", default=[], metavar="NAME_OR_IP",
                     help="another name or address the router's certificate must be valid for (repeatable)")
     ap.add_argument("--router", default=None, help="override the config's router endpoint")
+    ap.add_argument("--spec", type=Path, default=None, metavar="FILE",
+                    help="also write the resolved fleet spec the agents read (`jitfleet agent --fleet FILE`), "
+                         "as `jitfleet up` writes its run directory's fleet.json")
     return ap.parse_args(argv)
 
 
@@ -49,6 +52,14 @@ def main(argv=None) -> int:
     except OSError as e:
         print(f"jitfleet secrets: cannot write {a.out}: {e.strerror}", file=sys.stderr)
         return 1
+    if a.spec is not None:
+        try:
+            a.spec.parent.mkdir(parents=True, exist_ok=True)
+            cfg.fleet.save(a.spec)
+        except OSError as e:
+            print(f"jitfleet secrets: cannot write {a.spec}: {e.strerror}", file=sys.stderr)
+            return 1
+        print(f"fleet spec: {a.spec} (jitfleet agent --fleet {a.spec} --id ROBOT)")
     print(f"secrets for ns={cfg.ns} ({len(sec.users)} users{', mutual TLS' if a.tls else ''}) in {sec.dir}/")
     print(f"  router:  jitfleet router --config {sec.router_config}   (listens on {sec.endpoint})")
     for u in sec.users:
