@@ -99,6 +99,7 @@ class FleetConfig:
     secure: bool = True  # credentials and access control on the bus (--insecure: off)
     tls: bool = False  # secure, over mutual-TLS links (--tls)
     secrets_dir: Path | None = None  # where the secrets go; default <state_dir>/secrets
+    supervise_world: bool = False  # restart a crashed world too (--supervise-world), its clock where it was
 
     @property
     def secrets(self) -> Path:
@@ -525,20 +526,35 @@ class Launcher:
                 reported.add(c.name)
                 self._drawn = 0
                 self.say(f"{c.name} (pid {c.pid}) exited with {c.proc.returncode}")
-                if c.name in self.SUPERVISED:
+                if c.name in self.supervised:
                     n = self.restarts.get(c.name, 0)
                     delay = self.BACKOFF[min(n, len(self.BACKOFF) - 1)]
                     self._restart_at[c.name] = time.monotonic() + delay
+                    what = ("its clock going on from the fleet's time; each agent respawns its body where it "
+                            "stands" if c.name == "world" else "ledger")
                     self.say(f"supervisor: restarting {c.name} in {delay:g} s (restart {n + 1}), same command "
-                             "line and ledger")
+                             f"line and {what}")
         for name, at in list(self._restart_at.items()):
             if time.monotonic() >= at:
                 del self._restart_at[name]
                 self.restart(name, reported)
 
+    @property
+    def supervised(self) -> tuple[str, ...]:
+        """The processes restarted when they crash: the coordinator, and the world with --supervise-world."""
+        return self.SUPERVISED + (("world",) if self.cfg.supervise_world else ())
+
     def restart(self, name: str, reported: set) -> None:
-        """Start the supervised process `name` again with its own command line (its ledger with it)."""
+        """Start the supervised process `name` again with its own command line (its ledger with it).
+
+        A world comes back empty, its clock at the fleet's time now (`--t0`: never back to 0, which every
+        agent and the coordinator would take for time running backwards), its pose record appended to; each
+        agent finds its body missing and respawns it where it stands (robot_agent/agent.py `body_missing`).
+        Failed robots' bodies are not re-created: their obstacles are gone with the old world."""
         args = dict(commands(self.cfg))[name]
+        if name == "world":
+            t0 = self.clock.now() if self.clock is not None and self.clock.synced() else 0.0
+            args = [a for a in args if a != "--paused"] + ["--t0", f"{t0:.3f}"]
         old = next(c for c in self.children if c.name == name)
         c = Child(name, args, echo=self.echo)
         self.children[self.children.index(old)] = c
@@ -662,6 +678,10 @@ def parse_args(argv):
 def add_dashboard_arguments(ap: argparse.ArgumentParser) -> None:
     """`--no-dashboard` and `--dashboard-listen HOST:PORT` (jitfleet up, jitfleet demo)."""
     ap.add_argument("--no-dashboard", action="store_true", help="do not start the web dashboard")
+    ap.add_argument("--supervise-world", action="store_true",
+                    help="restart a crashed world too (the coordinator always is): it comes back empty with its "
+                         "clock at the fleet's time and each agent respawns its body where it stands; failed "
+                         "robots' bodies are not re-created")
     ap.add_argument("--dashboard-listen", default="127.0.0.1:8765", metavar="HOST:PORT",
                     help="where the dashboard serves (default 127.0.0.1:8765; it prints `dashboard http://...`)")
 
@@ -708,6 +728,7 @@ def run(a) -> int:
     if a.world_speed:
         cfg.world_speed = a.world_speed
     cfg.dashboard = None if a.no_dashboard else a.dashboard_listen
+    cfg.supervise_world = bool(getattr(a, "supervise_world", False))
     sec_err = apply_security(cfg, a)
     if sec_err:
         print(f"jitfleet up: {sec_err}", file=sys.stderr)

@@ -321,6 +321,8 @@ class Agent:
         self.coordinator_gone_wall: float | None = None  # when the coordinator's token vanished (wall)
         self.router_gone_wall = -math.inf  # when a router's token last vanished (wall)
         self.cut_off = False  # the coordinator's site is cut off: only what is on board is kept
+        self.spawned_wall: float | None = None  # when the world last spawned our body (wall; None: never)
+        self.missing_wall = -math.inf  # when we last found the world without our body (wall)
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -446,6 +448,7 @@ class Agent:
                     last = f"world error: {r.err.payload.to_bytes()[:200]!r}"
             if reply is not None:
                 if reply.ok:
+                    self.spawned_wall = time.monotonic()
                     return
                 last = f"world refused the spawn: {reply.reason}"
                 if not replaced and "exist" in reply.reason.lower():
@@ -548,7 +551,15 @@ class Agent:
 
     def on_link(self, gap: float) -> None:
         """Our own link was down for `gap` wall seconds (longer than our lease): the coordinator has taken
-        our tasks not on board away, so drop them; the loaded one we still deliver. Then tell it all."""
+        our tasks not on board away, so drop them; the loaded one we still deliver. Then tell it all.
+        Unless the world answers without our body: then it was the world that was away (it restarted) and
+        the coordinator still counts on our chain (`body_missing`)."""
+        if self.cfg.world and self.coordinator_up and (
+                self.missing_wall >= time.monotonic() - gap - 2.0 or self.world_body() is None):
+            log.warning("no world clock for %.1f s but the coordinator stayed: the world restarted", gap)
+            if not self.respawning and self.missing_wall < time.monotonic() - gap - 2.0:
+                self.body_missing()
+            return
         dropped = self.executor.keep_on_board(f"link down for {gap:.1f} s")
         log.warning("own link was down for %.1f s: kept only what is on board (%s); dropped %s", gap,
                     self.executor.loaded or "nothing", dropped or "nothing")
@@ -572,6 +583,25 @@ class Agent:
             self.replay("body respawned")
         except RuntimeError as e:
             log.error("our body is frozen and could not be respawned: %s; staying silent (failed)", e)
+        finally:
+            self.respawning = False
+
+    def body_missing(self) -> None:
+        """The world publishes poses without our body: it restarted (`jitfleet up --supervise-world` brings
+        it back empty, its clock at the fleet's time). Take a new body where we stand and keep the chain:
+        nothing was reassigned, the coordinator never lost us."""
+        self.respawning = True
+        self.missing_wall = time.monotonic()
+        try:
+            self.spec = self.spec.with_(pose=self.pose)
+            self.spawn()
+            log.warning("the world has no body of ours (it restarted): respawned at (%.2f, %.2f); chain kept %s",
+                        *self.spec.pose, self.executor.chain_ids())
+            self.register()
+            self.report("state", None, "body respawned in a restarted world")
+        except RuntimeError as e:
+            log.error("the world has no body of ours and could not spawn one: %s", e)
+            self.spawned_wall = time.monotonic()  # try again in a while, not at every poses message
         finally:
             self.respawning = False
 
@@ -715,6 +745,8 @@ class Agent:
             if r.id == self.spec.id:
                 me = r
         if me is None:
+            if self.spawned_wall is not None and not self.respawning and time.monotonic() - self.spawned_wall > 1.0:
+                self.body_missing()  # the world answers without our body: it restarted
             return
         if me.failed:
             if not self.respawning:

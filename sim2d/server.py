@@ -312,7 +312,8 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
     record_fp = None
     try:
         if cfg.record is not None:
-            record_fp = open(cfg.record, "w", buffering=1 << 16)
+            # a world started at a later time (restarted by `jitfleet up --supervise-world`) continues its record
+            record_fp = open(cfg.record, "a" if cfg.t0 and cfg.record.exists() else "w", buffering=1 << 16)
             world.record_to(record_fp, cfg.record_rate)
         pub_poses = declare_publisher(session, keys.world_poses, Role.STATE)
         pub_clock = declare_publisher(session, keys.world_clock, Role.STATE)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from dataclasses import dataclass
 from typing import IO
 
@@ -365,6 +366,7 @@ class PoseRecorder:
         self.period = 1.0 / rate
         self.next_t = 0.0
         self.samples = 0
+        self._flushed = time.monotonic()
 
     def maybe_record(self, world: World) -> None:
         if world.time + 1e-9 >= self.next_t:
@@ -376,5 +378,8 @@ class PoseRecorder:
                 "failed": sorted(rid for rid, r in world.robots.items() if r.failed)}
         self.fp.write(json.dumps(line, separators=(",", ":")) + "\n")
         self.samples += 1
+        if time.monotonic() - self._flushed >= 1.0:  # a killed world loses at most a second of its record
+            self.fp.flush()
+            self._flushed = time.monotonic()
         while self.next_t <= world.time + 1e-9:
             self.next_t += self.period
