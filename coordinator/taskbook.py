@@ -32,6 +32,8 @@ from shared.plan import RejectCode, Rejection
 
 __all__ = ["TaskBook", "station_name"]
 
+BLOCKED = "unreachable"  # the code of a task failed because a failed robot's body blocks its point
+
 
 def station_name(omap: OccupancyMap | None, p: tuple[float, float]) -> str:
     """'station K0 (x, y)' for a point on (within 0.3 m of) a named station of `omap`, else '(x, y)'."""
@@ -150,14 +152,16 @@ class TaskBook:
         return until
 
     # --- failed bodies block points ------------------------------------------------------------------------
-    def blocked(self, task: Task, omap: OccupancyMap | None) -> str:
-        """Why `task`'s pick-up or delivery cannot be reached because a failed robot's body stands on it (its
-        footprint plus the widest registered robot's), naming the station; "" if neither is blocked."""
+    def blocked(self, task: Task, omap: OccupancyMap | None, points: tuple[str, ...] = ("pick-up", "delivery")) -> str:
+        """Why `task`'s pick-up or delivery (those of `points`) cannot be reached because a failed robot's body
+        stands on it (its footprint plus the widest registered robot's), naming the station; "" if not."""
         bodies = [r for r in self.registry.robots.values() if r.mode == Mode.FAILED and r.spec is not None]
         if not bodies:
             return ""
         widest = max((r.spec.radius for r in self.registry.robots.values() if r.spec is not None), default=0.3)
         for p, what in ((task.pickup, "pick-up"), (task.delivery, "delivery")):
+            if what not in points:
+                continue
             for r in bodies:
                 assert r.spec is not None
                 d = ((p[0] - r.pose[0]) ** 2 + (p[1] - r.pose[1]) ** 2) ** 0.5
@@ -167,16 +171,36 @@ class TaskBook:
         return ""
 
     def fail_blocked(self, now: float, omap: OccupancyMap | None) -> list[str]:
-        """Open tasks whose pick-up or delivery a failed body now blocks fail at once, with the reason."""
+        """Tasks whose pick-up or delivery a failed body now blocks fail at once, with the reason naming the
+        point (no robot can do them until an operator clears the body): open ones; a started one, whose robot
+        is told to give it up before loading (`Assignment.release`, as for a cancel) and is planned again;
+        and a loaded one whose delivery point is blocked (its robot keeps the item and stays committed until
+        its agent reports the task ended: that report is then taken quietly). Returns the ids failed."""
         out = []
         for rec in self.tasks.values():
-            if rec.state not in OPEN:
+            if rec.state in OPEN:
+                why = self.blocked(rec.task, omap)
+                robot = None
+            elif rec.state == TaskState.STARTED:
+                why = self.blocked(rec.task, omap)
+                robot = rec.robot
+            elif rec.state == TaskState.PICKED:
+                why = self.blocked(rec.task, omap, ("delivery",))
+                robot = rec.robot
+            else:
                 continue
-            why = self.blocked(rec.task, omap)
-            if why:
-                self.change(rec, TaskState.FAILED, robot=None, planned={}, reason=why, code="unreachable")
-                self.out.event(now, EventKind.TASK_FAILED, None, rec.task.id, why)
-                out.append(rec.task.id)
+            if not why:
+                continue
+            r = self.registry.robots.get(robot) if robot else None
+            if rec.state == TaskState.STARTED and r is not None:
+                self.registry.releases[r.id] = rec.task.id
+                r.let_go(rec.task.id)
+                why = f"{why}; {r.id}, on its way to it, gives it up"
+            self.change(rec, TaskState.FAILED, robot=robot, planned={}, reason=why, code=BLOCKED)
+            self.out.event(now, EventKind.TASK_FAILED, robot, rec.task.id, why)
+            out.append(rec.task.id)
+        if out:
+            self.out.trigger(Trigger.CONFLICT)
         return out
 
     def robot_failed(self, r: RobotRec, now: float) -> None:
@@ -339,6 +363,9 @@ class TaskBook:
         if rep.kind == "failed":
             if rec is None:
                 return None  # the robot reports a failure of its own; liveliness decides about the robot
+            if rec.state == TaskState.FAILED and rec.code == BLOCKED:
+                r.let_go(rec.task.id)  # its point was blocked: we failed it first, the robot now agrees
+                return None
             if rec.state in TERMINAL:
                 return f"{r.id} reported {rec.task.id} failed, already {rec.state.value}"
             reason = rep.detail or f"{r.id} reported the task failed"

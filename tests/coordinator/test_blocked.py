@@ -41,3 +41,70 @@ def test_a_body_failed_on_a_station_rejects_new_tasks_naming_it_and_fails_open_o
     assert st.submit(submit((4, 4), (12, 4), 300.0, tid="other"), 20.0, 0.0, "tok3") is None
     assert st.clear("A", 21.0).ok
     assert st.submit(submit((4, 4), (8, 4), 300.0, tid="again"), 21.0, 0.0, "tok4") is None
+
+
+def _two_robots_and_a_task(tid: str):
+    from coordinator.state import CoordinatorState
+
+    st = CoordinatorState(station_map(), speed_factor=1.0, initial_delay=0.0)
+    A, B = register("A", (8.0, 3.0)), register("B", (2.0, 2.0))
+    for r in (A, B):
+        st.on_alive(r.robot, True, 0.0)
+        st.on_register(r, 0.0)
+    st.submit(submit((4, 4), (8, 4), 200.0, tid=tid), 0.0, 0.0, "tok")
+    run_round(st, [A, B])
+    rec = st.tasks[tid]
+    assert rec.state == TaskState.PLANNED and rec.robot == "B", rec  # B does it: A, on K0, is the victim
+    return st
+
+
+def _lose_a_on_k0(st) -> None:
+    st.on_report(AgentReport("A", ReportKind.STATE, 1.0, (8.0, 4.1)), 1.0)
+    st.on_alive("A", False, 2.0)
+    assert st.check_unreachable(2.0 + st.overdue_grace + 0.1) == ["A"]
+
+
+def test_a_started_task_whose_point_a_body_then_blocks_fails_naming_it_and_its_robot_gives_it_up():
+    """Not left to the agent to fail with "path blocked": the coordinator fails it the moment the body is
+    declared, naming the station, tells B to give it up (release) and plans B for other work."""
+    st = _two_robots_and_a_task("go")
+    st.on_report(AgentReport("B", ReportKind.STARTED, 1.0, (2.5, 2.5), task="go"), 1.0)
+    assert st.tasks["go"].state == TaskState.STARTED
+    _lose_a_on_k0(st)
+    rec = st.tasks["go"]
+    assert rec.state == TaskState.FAILED and rec.robot == "B", rec
+    assert "delivery packing station K0 (8, 4) is blocked by failed robot A" in rec.reason, rec.reason
+    assert "B, on its way to it, gives it up" in rec.reason
+    assert st.registry.releases.get("B") == "go"  # sent in every assignment until B says released
+    assert st.robots["B"].committed is None
+    # B gives it up; nothing contradicts the book, and the release is no longer sent.
+    assert st.on_report(AgentReport("B", ReportKind.RELEASED, 20.0, (3.0, 3.0), task="go"), 20.0) is None
+    assert "B" not in st.registry.releases
+    # B is free for new work elsewhere.
+    assert st.submit(submit((4, 4), (12, 4), 300.0, tid="next"), 20.0, 0.0, "tok2") is None
+
+
+def test_a_loaded_task_whose_delivery_a_body_then_blocks_fails_naming_it_and_the_agents_failure_is_quiet():
+    st = _two_robots_and_a_task("on-board")
+    st.on_report(AgentReport("B", ReportKind.STARTED, 1.0, (2.5, 2.5), task="on-board"), 1.0)
+    st.on_report(AgentReport("B", ReportKind.PICKED, 1.5, (4.0, 4.0), task="on-board"), 1.5)
+    _lose_a_on_k0(st)
+    rec = st.tasks["on-board"]
+    assert rec.state == TaskState.FAILED and "delivery packing station K0" in rec.reason, rec
+    assert "failed robot A" in rec.reason and "gives it up" not in rec.reason  # a loaded item is not released
+    # B's agent later finds the point blocked and says so: no contradiction, B is free again.
+    err = st.on_report(AgentReport("B", ReportKind.FAILED, 60.0, (6.0, 4.0), task="on-board",
+                                   detail="could not reach the delivery point: path blocked"), 60.0)
+    assert err is None and st.robots["B"].loaded is None and st.robots["B"].committed is None
+    assert st.tasks["on-board"].reason == rec.reason  # the record keeps the reason that names the point
+
+
+def test_a_body_blocking_only_the_pick_up_of_a_loaded_task_does_not_fail_it():
+    st = _two_robots_and_a_task("picked-up")
+    st.on_report(AgentReport("B", ReportKind.STARTED, 1.0, (2.5, 2.5), task="picked-up"), 1.0)
+    st.on_report(AgentReport("B", ReportKind.PICKED, 1.5, (4.0, 4.0), task="picked-up"), 1.5)
+    # A dies on the pick-up point P0 instead: the item is on board already, the delivery is free.
+    st.on_report(AgentReport("A", ReportKind.STATE, 1.0, (4.0, 4.1)), 1.0)
+    st.on_alive("A", False, 2.0)
+    st.check_unreachable(2.0 + st.overdue_grace + 0.1)
+    assert st.tasks["picked-up"].state == TaskState.PICKED
