@@ -70,6 +70,7 @@ class Rounds:
         self._verdict: tuple[Plan, Problem, Verdict] | None = None  # of the last _solve
         self._last: Plan | None = None  # the last plan applied, for incremental replans
         self._since_full = 0  # rounds planned incrementally since the last full solve
+        self.omap: OccupancyMap | None = None  # the map of the round being finished
 
     # --- starting a round ------------------------------------------------------------------------------
     def t_ref(self, now: float, speed: float) -> float:
@@ -256,6 +257,7 @@ class Rounds:
         """Assemble, solve and apply the round in flight; a stale plan is discarded (replanned next)."""
         rnd = self.round
         assert rnd is not None
+        self.omap = omap  # the map of this round's decisions (explanations of unreachable tasks)
         rows_ms = (wall - rnd.started_wall) * 1e3
         result = RoundResult(rnd.plan_id, None, None, [], rows_ms=rows_ms)
         try:
@@ -362,7 +364,7 @@ class Rounds:
                     self.book.accept(t, robot_of[t.id], planned, now, rnd.plan_id)
                 else:
                     r = rej.get(t.id) or Rejection(t.id, RejectCode.INFEASIBLE, "no plan could include it")
-                    self.book.reject(t, r, now)
+                    self.book.reject(t, self.book.explain_cut(t, r, self.omap), now)
                 result.replies.append((p.token, self.book.reply_for(self.book.tasks[t.id])))
                 continue
             rec = self.book.tasks[t.id]

@@ -7,6 +7,7 @@ the reporting robot's record (committed, loaded, chain, pose); the robots themse
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from coordinator.outbox import Outbox
@@ -28,6 +29,7 @@ from shared.errors import ValidationError
 from shared.maps import OccupancyMap
 from shared.model import Mode, Task
 from shared.msgs_fleet import AgentReport, Availability, EventKind, ReplyCode, SubmitReply, SubmitTask
+from shared.paths import FieldCache, GridPaths
 from shared.plan import RejectCode, Rejection
 
 __all__ = ["TaskBook", "station_name"]
@@ -169,6 +171,33 @@ class TaskBook:
                     return (f"{what} {station_name(omap, p)} is blocked by failed robot {r.id}'s body at "
                             f"({r.pose[0]:.2f}, {r.pose[1]:.2f}), {d:.2f} m from it, until an operator clears it")
         return ""
+
+    def explain_cut(self, task: Task, rej: Rejection, omap: OccupancyMap | None) -> Rejection:
+        """An `unreachable` rejection while failed bodies stand in the map: when the map without their
+        footprints joins `task`'s pick-up and delivery and the map with them does not, its path runs
+        through them (an aisle they close, not only a point they stand on): say so, naming each body.
+        Otherwise `rej` as it is. With another way around, nothing is rejected: the agents' fields route
+        around the bodies (every map change is a new version of every field)."""
+        if rej.code != RejectCode.UNREACHABLE or omap is None or not omap.closures:
+            return rej
+        bodies = [r for r in self.registry.robots.values() if r.mode == Mode.FAILED and r.spec is not None]
+        hits = [(c, r) for c in omap.closures for r in bodies if c.contains(r.pose)]
+        if not hits:
+            return rej
+        radius = min((r.spec.radius for r in self.registry.robots.values()
+                      if r.spec is not None and r.mode != Mode.FAILED), default=0.3)
+        cut = {id(c) for c, _ in hits}
+        # fresh field caches: the map without the bodies shares its name and version with the real one
+        opened = omap.with_closures([c for c in omap.closures if id(c) not in cut], omap.version)
+        if not (math.isinf(GridPaths(omap, radius, FieldCache()).distance(task.pickup, task.delivery))
+                and math.isfinite(GridPaths(opened, radius, FieldCache()).distance(task.pickup, task.delivery))):
+            return rej
+        names = ", ".join(f"failed robot {r.id}'s body at ({r.pose[0]:.2f}, {r.pose[1]:.2f})" for _, r in hits)
+        return Rejection(task.id, RejectCode.UNREACHABLE,
+                         f"the way from pick-up {station_name(omap, task.pickup)} to delivery "
+                         f"{station_name(omap, task.delivery)} is closed by {names}, with no way around for a "
+                         f"{radius:g} m footprint, until an operator clears it", robot=rej.robot,
+                         short_by=rej.short_by)
 
     def fail_blocked(self, now: float, omap: OccupancyMap | None) -> list[str]:
         """Tasks whose pick-up or delivery a failed body now blocks fail at once, with the reason naming the

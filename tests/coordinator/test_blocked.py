@@ -108,3 +108,72 @@ def test_a_body_blocking_only_the_pick_up_of_a_loaded_task_does_not_fail_it():
     st.on_alive("A", False, 2.0)
     st.check_unreachable(2.0 + st.overdue_grace + 0.1)
     assert st.tasks["picked-up"].state == TaskState.PICKED
+
+
+def aisle_map(gaps) -> OccupancyMap:
+    """20 m x 10 m at 0.2 m; a wall at x = 10 m with openings (aisles) at the given (y0, y1) spans."""
+    grid = np.zeros((50, 100), dtype=bool)
+    grid[0, :] = grid[-1, :] = grid[:, 0] = grid[:, -1] = True
+    grid[:, 49:51] = True  # x 9.8 .. 10.2
+    for y0, y1 in gaps:
+        grid[int(round(y0 / 0.2)):int(round(y1 / 0.2)), 49:51] = False
+    return OccupancyMap(grid, 0.2, stations={"pickup": {"P0": (4.0, 5.0)}, "packing": {"K0": (16.0, 5.0)}})
+
+
+def _lose_a_in_the_aisle(omap):
+    from coordinator.state import CoordinatorState
+
+    st = CoordinatorState(omap, speed_factor=1.0, initial_delay=0.0)
+    A, B = register("A", (10.0, 5.0)), register("B", (2.0, 2.0))
+    for r in (A, B):
+        st.on_alive(r.robot, True, 0.0)
+        st.on_register(r, 0.0)
+    st.on_report(AgentReport("A", ReportKind.STATE, 1.0, (10.0, 5.0)), 1.0)
+    st.on_alive("A", False, 2.0)
+    assert st.check_unreachable(2.0 + st.overdue_grace + 0.1) == ["A"]
+    # the world puts the body's footprint into the planning map (a new version)
+    assert st.on_map(omap.version + 1, [[9.6, 4.6, 10.4, 5.4]], 20.0) is None
+    return st, B
+
+
+def _round_on_the_map(st, regs, now):
+    from tests.coordinator.helpers import agent_rows
+
+    rnd = st.begin_round(now, 0.0)
+    assert rnd is not None
+    for reg in regs:
+        if reg.robot in rnd.request.robots:
+            assert st.add_rows(agent_rows(rnd.request, reg, st.map), 0.0) is None
+    return st.finish_round(now, rnd.deadline_wall)
+
+
+def test_a_task_whose_only_way_runs_through_a_failed_body_is_rejected_naming_the_body():
+    """Not a blocked point: both stations are free; the one aisle between them is closed by A's body."""
+    st, B = _lose_a_in_the_aisle(aisle_map([(4.4, 5.6)]))
+    assert st.submit(submit((4, 5), (16, 5), 300.0, tid="across"), 20.0, 0.0, "tok") is None  # points are free
+    res = _round_on_the_map(st, [B], 20.0)
+    rep = {r.task: r for _, r in res.replies}["across"]
+    assert not rep.accepted and rep.code == "unreachable", rep
+    assert "closed by failed robot A's body at (10.00, 5.00)" in rep.reason, rep.reason
+    assert "pick-up pickup station P0 (4, 5)" in rep.reason and "packing station K0 (16, 5)" in rep.reason, rep.reason
+    # Once the operator clears A (the world removes the body: the closure goes), the task is plannable again.
+    assert st.clear("A", 21.0).ok
+    assert st.on_map(st.map_version + 1, [], 21.0) is None
+    assert st.submit(submit((4, 5), (16, 5), 300.0, tid="again"), 21.0, 0.0, "tok2") is None
+    res = _round_on_the_map(st, [B], 21.0)
+    assert {r.task: r for _, r in res.replies}["again"].accepted
+
+
+def test_a_task_with_another_way_around_a_failed_body_is_accepted_and_routed_around_it():
+    from shared.paths import oracle_for
+
+    omap = aisle_map([(4.4, 5.6), (7.4, 8.6)])
+    st, B = _lose_a_in_the_aisle(omap)
+    assert st.submit(submit((4, 5), (16, 5), 300.0, tid="around"), 20.0, 0.0, "tok") is None
+    res = _round_on_the_map(st, [B], 20.0)
+    rep = {r.task: r for _, r in res.replies}["around"]
+    assert rep.accepted and rep.robot == "B", rep
+    # Its path goes through the other aisle: longer than through A's, and nowhere near the body.
+    path = oracle_for(st.map, 0.3).path((4, 5), (16, 5))
+    assert path is not None and min(np.hypot(x - 10.0, y - 5.0) for x, y in path) > 1.0
+    assert oracle_for(st.map, 0.3).distance((4, 5), (16, 5)) > oracle_for(omap, 0.3).distance((4, 5), (16, 5)) + 1
