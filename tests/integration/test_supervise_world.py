@@ -45,14 +45,13 @@ def test_jitfleet_up_supervise_world_restarts_a_killed_world_and_the_fleet_deliv
         assert up.proc.wait(60) == 0, up.lines[-20:]
     finally:
         up.stop()
-    (tmp_path / "up.log").write_text("\n".join(up.lines))
     assert any("supervisor: world restarted 1x" in ln for ln in up.lines), "not in the live view"
     st = json.loads(out.read_text())
     accepted = [r for r in st["submitted"] if r["accepted"]]
     assert accepted
     for rep in accepted:
         rec = st["tasks"][rep["task"]]
-        assert rec["state"] == "delivered", (rep["task"], rec["state"], rec["robot"], rec["reason"], "\n".join(ln for ln in up.lines if "c2" in ln or "world" in ln)[-8000:])
+        assert rec["state"] == "delivered", (rep["task"], rec["state"], rec["robot"], rec["reason"])
     # The record goes on: one file, world time never running backwards across the restart; the new world
     # starts empty (its first sample) and every agent's body is back in it after.
     lines = [json.loads(ln) for ln in record.read_text().splitlines() if ln.strip()]
