@@ -321,6 +321,11 @@ class Agent:
         self.ignored = 0  # plan requests and assignments from another coordinator
         self.bad: dict[str, int] = {}  # key -> messages on it this agent could not use (AgentStatus.bad_messages)
         self._bad_lock = threading.Lock()
+        self.coordinator_gone_wall: float | None = None  # when the coordinator's token vanished (wall)
+        self.router_gone_wall = -math.inf  # when a router's token last vanished (wall)
+        self.cut_off = False  # the coordinator's site is cut off: only what is on board is kept
+        self.spawned_wall: float | None = None  # when the world last spawned our body (wall; None: never)
+        self.missing_wall = -math.inf  # when we last found the world without our body (wall)
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -427,6 +432,8 @@ class Agent:
             s.liveliness().declare_subscriber(
                 k.coordinator_alive, lambda smp: self.q.put(("coordinator", is_put(smp))),
                 history=True),
+            s.liveliness().declare_subscriber(
+                k.router_alive_all, lambda smp: self.q.put(("router", is_put(smp))), history=True),
         ]
         if self._costing is None:
             self._costing = threading.Thread(target=self.costing, name=f"costing-{self.spec.id}", daemon=True)
@@ -458,6 +465,7 @@ class Agent:
                     last = f"world error: {r.err.payload.to_bytes()[:200]!r}"
             if reply is not None:
                 if reply.ok:
+                    self.spawned_wall = time.monotonic()
                     return
                 last = f"world refused the spawn: {reply.reason}"
                 if not replaced and "exist" in reply.reason.lower():
@@ -560,7 +568,15 @@ class Agent:
 
     def on_link(self, gap: float) -> None:
         """Our own link was down for `gap` wall seconds (longer than our lease): the coordinator has taken
-        our tasks not on board away, so drop them; the loaded one we still deliver. Then tell it all."""
+        our tasks not on board away, so drop them; the loaded one we still deliver. Then tell it all.
+        Unless the world answers without our body: then it was the world that was away (it restarted) and
+        the coordinator still counts on our chain (`body_missing`)."""
+        if self.cfg.world and self.coordinator_up and (
+                self.missing_wall >= time.monotonic() - gap - 2.0 or self.world_body() is None):
+            log.warning("no world clock for %.1f s but the coordinator stayed: the world restarted", gap)
+            if not self.respawning and self.missing_wall < time.monotonic() - gap - 2.0:
+                self.body_missing()
+            return
         dropped = self.executor.keep_on_board(f"link down for {gap:.1f} s")
         log.warning("own link was down for %.1f s: kept only what is on board (%s); dropped %s", gap,
                     self.executor.loaded or "nothing", dropped or "nothing")
@@ -587,6 +603,25 @@ class Agent:
         finally:
             self.respawning = False
 
+    def body_missing(self) -> None:
+        """The world publishes poses without our body: it restarted (`jitfleet up --supervise-world` brings
+        it back empty, its clock at the fleet's time). Take a new body where we stand and keep the chain:
+        nothing was reassigned, the coordinator never lost us."""
+        self.respawning = True
+        self.missing_wall = time.monotonic()
+        try:
+            self.spec = self.spec.with_(pose=self.pose)
+            self.spawn()
+            log.warning("the world has no body of ours (it restarted): respawned at (%.2f, %.2f); chain kept %s",
+                        *self.spec.pose, self.executor.chain_ids())
+            self.register()
+            self.report("state", None, "body respawned in a restarted world")
+        except RuntimeError as e:
+            log.error("the world has no body of ours and could not spawn one: %s", e)
+            self.spawned_wall = time.monotonic()  # try again in a while, not at every poses message
+        finally:
+            self.respawning = False
+
     def on_coordinator(self, up: bool) -> None:
         """The coordinator's liveliness token came or went. Gone with our link up: keep executing the
         committed chain (the plan stays valid until a newer one). Back: register and replay the journal."""
@@ -595,8 +630,34 @@ class Agent:
             self.register()
             self.replay("coordinator appeared" if was is None else "coordinator came back")
         elif not up and was:
+            self.coordinator_gone_wall = time.monotonic()
             log.warning("the coordinator's liveliness token vanished: keeping the committed chain %s",
                         self.executor.chain_ids())
+        if up:
+            self.coordinator_gone_wall, self.cut_off = None, False
+        self.check_cut_off()
+
+    CUT_WINDOW = 2.0  # wall seconds: a router's token and the coordinator's vanishing this close is one cut
+
+    def on_router(self, up: bool) -> None:
+        """A router's token came or went (keys.router_alive_all)."""
+        if not up:
+            self.router_gone_wall = time.monotonic()
+            self.check_cut_off()
+
+    def check_cut_off(self) -> None:
+        """The coordinator's token and a router's vanished together: the coordinator's site is cut off from
+        ours (its process may well be alive and reassigning our work), which is our link down, not a crash:
+        keep only what is on board and drop the rest, as after our own link was down. The world's clock
+        may keep coming (it is on our side), so this is not seen by the clock's silence."""
+        gone = self.coordinator_gone_wall
+        if self.cut_off or gone is None or abs(gone - self.router_gone_wall) > self.CUT_WINDOW:
+            return
+        self.cut_off = True
+        dropped = self.executor.keep_on_board("the coordinator's site is cut off (its router's token vanished)")
+        log.warning("the coordinator's token vanished with a router's: its site is cut off; kept only what is "
+                    "on board (%s); dropped %s", self.executor.loaded or "nothing", dropped or "nothing")
+        self.flush_events()
 
     # --- handlers ------------------------------------------------------------------------------
     def from_coordinator(self, msg, what: str) -> bool:
@@ -725,6 +786,8 @@ class Agent:
             if r.id == self.spec.id:
                 me = r
         if me is None:
+            if self.spawned_wall is not None and not self.respawning and time.monotonic() - self.spawned_wall > 1.0:
+                self.body_missing()  # the world answers without our body: it restarted
             return
         if me.failed:
             if not self.respawning:
@@ -759,7 +822,8 @@ class Agent:
     def loop(self) -> None:
         self._last_tick_wall = time.monotonic()
         handlers = {"plan": self.on_plan, "assignment": self.on_assignment, "map": self.on_map,
-                    "status": self.on_status, "coordinator": self.on_coordinator, "link": self.on_link}
+                    "status": self.on_status, "coordinator": self.on_coordinator, "link": self.on_link,
+                    "router": self.on_router}
         while not self.stop.is_set():
             try:
                 tag, item = self.q.get(timeout=self.wall_timeout())

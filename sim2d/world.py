@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from dataclasses import dataclass
 from typing import IO
 
@@ -92,6 +93,7 @@ class World:
         self.base_map = omap.with_closures((), version=omap.version) if omap.closures else omap
         self.dt = float(dt)
         self.substeps = int(substeps)
+        self.t0 = 0.0  # world time at step 0 (`start_at`): a restarted world, or one on the wall's epoch
         self.time = 0.0
         self.steps = 0
         self.map_version = omap.version
@@ -305,7 +307,7 @@ class World:
             for _ in range(self.substeps):
                 self.space.step(h)
             self.steps += 1
-            self.time = self.steps * self.dt
+            self.time = self.t0 + self.steps * self.dt
             for rec in self.recorders:
                 rec.maybe_record(self)
 
@@ -339,8 +341,16 @@ class World:
         out, self._map_events = self._map_events, []
         return out
 
+    def start_at(self, t0: float) -> None:
+        """Make the clock read `t0` now (before the first step): a world restarted where its record ended, or
+        one whose time is the wall's Unix epoch (speed 1, as a real site's clocks)."""
+        if self.steps:
+            raise ValueError("start_at is for a world that has not stepped yet")
+        self.t0 = self.time = float(t0)
+
     def record_to(self, fp: IO[str], rate: float) -> PoseRecorder:
         rec = PoseRecorder(fp, rate)
+        rec.next_t = self.time
         rec.record(self)
         self.recorders.append(rec)
         return rec
@@ -356,6 +366,7 @@ class PoseRecorder:
         self.period = 1.0 / rate
         self.next_t = 0.0
         self.samples = 0
+        self._flushed = time.monotonic()
 
     def maybe_record(self, world: World) -> None:
         if world.time + 1e-9 >= self.next_t:
@@ -367,5 +378,8 @@ class PoseRecorder:
                 "failed": sorted(rid for rid, r in world.robots.items() if r.failed)}
         self.fp.write(json.dumps(line, separators=(",", ":")) + "\n")
         self.samples += 1
+        if time.monotonic() - self._flushed >= 1.0:  # a killed world loses at most a second of its record
+            self.fp.flush()
+            self._flushed = time.monotonic()
         while self.next_t <= world.time + 1e-9:
             self.next_t += self.period
