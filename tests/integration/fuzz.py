@@ -289,11 +289,18 @@ TARGETS: dict[str, Target] = {t.member: t for t in [
     Target("coordinator_alive", "token", ("agents",), (), lambda ctx: [ctx.keys.coordinator_alive],
            lambda ctx, k: None, ("replay",),
            "payload categories: a token has no payload; unknown ids: the key names no one"),
+    Target("router_alive", "token", ("agents",), (), lambda ctx: [ctx.keys.router_alive("ghost")],
+           lambda ctx, k: None, ("unknown_id",),
+           "payload categories: a token has no payload; replay: a router's token is its own session's "
+           "(access control lets only routers declare it); an unknown router's token coming and going only "
+           "stamps when a router vanished, which cuts nothing unless the coordinator's token vanishes within "
+           "2 s of it (robot_agent/agent.py, check_cut_off)"),
 ]}
 
 # Wildcards the processes declare, fuzzed through the per-robot key they match.
 ALIASES = {"world_cmd_all": "world_cmd", "world_body_all": "world_body", "alive_all": "alive",
-           "agent_register_all": "agent_register", "agent_report_all": "agent_report", "plan_rows_all": "plan_rows"}
+           "agent_register_all": "agent_register", "agent_report_all": "agent_report", "plan_rows_all": "plan_rows",
+           "router_alive_all": "router_alive"}
 # Keys no process of the fleet listens to, and why.
 EXEMPT = {
     "root": "the namespace prefix, never a message key",
@@ -603,7 +610,13 @@ class Barrage:
         ks = self.stats.setdefault(target.member, KeyStats(target.member, target.kind, target.receivers))
         cat = target.categories[0]
         for i in range(n):
-            key = self.ctx.keys.alive(f"ghost{i % 50}") if target.member == "alive" else self.ctx.keys.coordinator_alive
+            ghost = f"ghost{i % 50}"
+            if target.member == "alive":
+                key = self.ctx.keys.alive(ghost)
+            elif target.member == "router_alive":
+                key = self.ctx.keys.router_alive(ghost)
+            else:
+                key = self.ctx.keys.coordinator_alive
             ks.keys.add(key)
             tok = self.s.liveliness().declare_token(key)
             tok.undeclare()
