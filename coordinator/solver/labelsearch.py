@@ -17,6 +17,7 @@ EXCHANGE_ROUNDS = 3  # passes of the tail exchange over all pairs of chains of d
 RELOCATE_REPEAT = 30  # relocations, each followed by exact solves of the changed classes
 RELOCATE_ROUNDS = 2  # passes of the cheap relocation over the flexible tasks
 COVER_SCREEN_MIN = 100  # flexible tasks above which chain dissolves are screened by covers (below, a solve is cheaper)
+DISSOLVE_MAX_LEN = 12  # longest chain the insertion dissolve tries to empty
 FLEET_WINDOW = 8  # ejection partners tried per task in the fleet phase, each side in delivery time
 
 # labels per class, class of each task, class solutions, score: what a move may have to put back
@@ -542,6 +543,69 @@ class _LabelSearch:
                            for e in range(L)):
                         improved = True
                         break
+
+
+    def dissolve(self, attempts: int, max_len: int = DISSOLVE_MAX_LEN) -> bool:
+        """Fleet reduction by insertion, priced from the matrices (no solve until a chain is gone): take
+        a chain of a paid robot out, shortest first, and put each of its tasks, in delivery order, where
+        it costs least in the other chains of any class able to do it (its own class too: before a
+        chain's first task, between two tasks, or after the last; never a new chain). Feasibility is the
+        matrices' (each new arc valid, as the verifier's time windows are pairwise), so a chain whose
+        every task finds a place is a plan with one robot fewer; the changed classes are then solved
+        exactly (never worse than that plan) and kept if the score improves. At most `attempts`
+        chains of at most `max_len` tasks are tried. Returns whether a robot was saved."""
+        saved_any = False
+        tried: set[tuple[int, int]] = set()  # (robot, head) of chains that did not dissolve
+        while attempts > 0:
+            nxt = [dict(x.next_of) for x in self.sols]
+            robot_of = [{h: i for i, h in x.first_of.items()} for x in self.sols]
+            cands = sorted(((len(ch), c, i, h) for c in range(self.L) for i, h in self.sols[c].first_of.items()
+                            if self.paid[i] and (i, h) not in tried
+                            for ch in [_chain(self.sols[c], h)] if len(ch) <= max_len),
+                           key=lambda t: (t[0], self.p.tasks[t[3]].delivery_time))
+            if not cands:
+                break
+            _, c, i, h = cands[0]
+            attempts -= 1
+            chain = _chain(self.sols[c], h)
+            del robot_of[c][h]
+            for j in chain:
+                nxt[c].pop(j, None)
+            in_chain = [set(robot_of[d]) | set(nxt[d].values()) for d in range(self.L)]
+            moves: dict[int, int] = {}
+            for j in chain:
+                best: tuple[float, int, Where] | None = None
+                for d in np.nonzero(self.elig[:, j])[0].tolist():
+                    if not in_chain[d]:
+                        continue
+                    cost, where = _cheapest_insertion(self.p, self.S[d], j, _Slots(nxt[d], robot_of[d],
+                                                                                       in_chain[d], None))
+                    if where is not None and np.isfinite(cost) and (best is None or cost < best[0]):
+                        best = (cost, d, where)
+                if best is None:
+                    break
+                _, d, (kind, u, v) = best
+                if kind == "mid":
+                    nxt[d][u], nxt[d][j] = j, v
+                elif kind == "head":
+                    del robot_of[d][v]
+                    robot_of[d][j] = u
+                    nxt[d][j] = v
+                else:  # "tail" (no spare rows were offered, so never "new")
+                    nxt[d][u] = j
+                in_chain[d].add(j)
+                moves[j] = d
+            if len(moves) < len(chain):
+                tried.add((i, h))
+                continue
+            saved = self.snapshot()
+            self.relabel(moves)
+            if self.commit_if_better({c} | set(moves.values()), saved):
+                saved_any = True
+                tried.clear()  # the chains changed: what failed before may work now
+            else:
+                tried.add((i, h))
+        return saved_any
 
 
 class _Slots:

@@ -171,7 +171,7 @@ def table_stream(specs, log) -> tuple[list[str], list[str]]:
     return lines, missed
 
 
-def tables(quick: bool, log) -> tuple[list[str], list[str]]:
+def tables(quick: bool, log, only: str | None = None) -> tuple[list[str], list[str]]:
     out = ["### Three robot classes at warehouse scale: windows beside the single search", "",
            f"Above {WINDOWS_ABOVE} tasks `solve` runs the heterogeneous label search window by window "
            "(coordinator/solver/windows.py); the single search is today's `solve(..., windows=False)` on the same "
@@ -180,8 +180,13 @@ def tables(quick: bool, log) -> tuple[list[str], list[str]]:
            "above 1000 tasks). Targets: 2000 tasks <= 0.6 s, 10,000 <= 5 s of CPU, fleet never above the "
            "single search's, distance within 1 % of it where the fleets are equal.", ""]
     cases = [(2000, 0)] if quick else [(2000, 0), (2000, 1), (2000, 2), (10000, 0)]
-    lines, missed = table_scale(cases, 120.0 if quick else BASELINE_LIMIT_S, log)
-    out += lines
+    if only == "stream":
+        out, missed = [], []
+    else:
+        lines, missed = table_scale(cases, 120.0 if quick else BASELINE_LIMIT_S, log)
+        out += lines
+        if only == "scale":
+            return out, missed
     out += ["", "### Incremental replans on a Poisson stream of events", "",
             "Each event is planned from the previous plan (`coordinator.solver.replan`: the windows around the "
             "change re-solved, the rest of the chains kept) and, beside it, from scratch (`solve`); drift is the "
@@ -206,8 +211,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tests.bench.bench_replan", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer instances and events (a smoke run)")
+    ap.add_argument("--only", choices=("scale", "stream"),
+                    help="only the first table (windows beside the single search) or only the second (replans on "
+                         "a Poisson stream); default: both")
     args = ap.parse_args(argv)
-    out, missed = tables(args.quick, lambda m: print(m, file=sys.stderr, flush=True))
+    out, missed = tables(args.quick, lambda m: print(m, file=sys.stderr, flush=True), args.only)
     print("\n".join(out))
     return 1 if missed else 0
 

@@ -146,3 +146,135 @@ def test_windows_on_a_small_dense_problem_verify(sweeps):
     assert verify(plan, problem).ok
     assert _task_ids(plan) == sorted(t.id for t in tasks)
     assert plan.robots_used <= solve(problem).robots_used + 2
+
+
+# --- the improvement step after the repair (incremental._improve) ------------------------------------------
+#
+# What it guarantees, and what these tests hold it to:
+# 1. never worse: its plan scores (rejections, robots) no worse than the windows' repair alone, hence no worse
+#    than the previous plan plus what the change needs (one robot or rejection for an arrival, none else);
+# 2. fleet reduction: a chain of the repaired plan (among the ImproveBudget.dissolve shortest, of at most
+#    DISSOLVE_MAX_LEN tasks) whose tasks all fit, one by one, into the other chains of classes able to do them
+#    has its robot saved: the plan uses at least one robot fewer than the repair left.
+
+
+def _split(problem, plan, latest=np.inf):
+    """`plan` with a stretch of one chain (up to 6 tasks, the last due before `latest`, the earliest such)
+    handed to an unused robot of another class that can do it, the chain's robot going on from the task
+    before it to the task after it: a feasible plan with one robot more than it needs, the spare chain far
+    (in delivery time) from the latest tasks. Returns (the plan, the robot it was cut from, the stretch)."""
+    from coordinator.solver.assignment import _valid
+    from coordinator.solver.heterogeneous import _eligible
+    from shared.model import Mode
+    from shared.plan import Plan
+
+    idx = {t.id: j for j, t in enumerate(problem.tasks)}
+    rid = {r.id: i for i, r in enumerate(problem.robots)}
+    cls = problem.robot_class_index()
+    elig = _eligible(problem, np.ones(len(problem.robots), dtype=bool))
+    unused = [i for i, r in enumerate(problem.robots) if r.id not in plan.chains]
+    due = [t.delivery_time for t in problem.tasks]
+
+    def ok(c, arcs):
+        return all(_valid(np.asarray(problem.subsequent[c][a, b]), problem.kappa) for a, b in arcs)
+    best = None  # (the stretch's last delivery time, robot, start, end, taker)
+    for r, chain in plan.chains.items():
+        J = [idx[t] for t in chain]
+        c = cls[rid[r]]
+        for q in range(1, len(J) - 1):
+            for e in range(q + 1, min(q + 7, len(J))):  # J[q:e], J[e] stays with r
+                B = J[q:e]
+                if due[B[-1]] >= min(latest, best[0] if best else np.inf) or not ok(c, [(J[q - 1], J[e])]):
+                    continue
+                for u in unused:
+                    d = cls[u]
+                    if d != c and elig[d, B].all() and _valid(problem.first[u, B[0]], problem.kappa) \
+                            and ok(d, zip(B[:-1], B[1:], strict=True)):
+                        best = (due[B[-1]], r, q, e, u)
+                        break
+    if best is None:
+        raise AssertionError("no stretch of a chain another class can take over")
+    _, r, q, e, u = best
+    chain = plan.chains[r]
+    new = problem.robots[u].id
+    chains = dict(plan.chains) | {r: chain[:q] + chain[e:], new: chain[q:e]}
+    chains = {k: chains[k] for k in sorted(chains, key=rid.__getitem__)}
+    woken = [new] if problem.robots[u].mode == Mode.REST else []
+    out = Plan(chains, plan.activated + woken, [x for x in plan.rest if x != new], plan.rejected,
+               0.0, 0, 0.0, "lexicographic")
+    out.total_distance = verify(out, problem).distance  # (the walk's: the only error it had)
+    return out, r, chain[q:e]
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+@pytest.mark.parametrize("kind", ["arrive", "cancel"])
+def test_the_improvement_step_saves_the_robot_of_a_chain_whose_tasks_fit_elsewhere(seed, kind):
+    robots, tasks = heterogeneous(301, 100, seed, rate=0.25)
+    tasks = sorted(tasks, key=lambda t: t.delivery_time)  # the event at the end, the spare chain early
+    before = build_problem(robots, tasks[:-1], 0.0)
+    split, _, _ = _split(before, solve(before), tasks[-120].delivery_time)
+    assert verify(split, before).ok
+    robots2, tasks2 = robots, (tasks if kind == "arrive" else tasks[:-2])
+    problem = build_problem(robots2, tasks2, 0.0)
+    repair = replan(problem, split, improve=None)
+    inc = replan(problem, split)
+    assert verify(inc, problem).ok
+    assert _task_ids(inc) == sorted(t.id for t in tasks2)
+    assert len(repair.rejected) == len(inc.rejected) == 0
+    assert repair.robots_used >= split.robots_used  # the repair alone did not find it (the test's premise)
+    assert inc.robots_used <= repair.robots_used - 1
+
+
+def test_dissolve_empties_a_chain_whose_tasks_fit_into_other_classes_chains():
+    """The insertion dissolve on its own, on a whole problem's label search: the spare chain's robot is
+    saved, the changed classes are solved exactly, and the result is a valid plan."""
+    from coordinator.solver.classsolve import _Classes
+    from coordinator.solver.labelsearch import _LabelSearch
+    from coordinator.solver.planner import _plan_from, _prepare
+
+    robots, tasks = heterogeneous(300, 100, 3, rate=0.25)
+    problem = build_problem(robots, tasks, 0.0)
+    split, _, tail = _split(problem, solve(problem))
+    usable, weights, todo, pre = _prepare(problem)
+    index = {t.id: j for j, t in enumerate(problem.tasks)}
+    cls = problem.robot_class_index()
+    rindex = {r.id: i for i, r in enumerate(problem.robots)}
+    sets = [set() for _ in problem.classes]
+    for r, chain in split.chains.items():
+        sets[cls[rindex[r]]].update(index[t] for t in chain)
+    from coordinator.solver.heterogeneous import _eligible
+    K = _Classes(problem, usable, weights, None)
+    search = _LabelSearch(problem, K, _eligible(problem, usable), todo, usable, sets)
+    robots_before = search.score[1]
+    assert robots_before == split.robots_used  # the exact class solves keep the spare chain ...
+    assert search.dissolve(6)  # ... the dissolve empties it
+    assert search.score[1] <= robots_before - 1
+    plan = _plan_from(problem, search.sols, usable, "lexicographic", K.solves, 0.0, pre)
+    assert verify(plan, problem).ok
+    assert _task_ids(plan) == sorted(t.id for t in tasks)
+
+
+@settings(max_examples=examples(8), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 10_000), st.sampled_from(KINDS), st.integers(0, 99), st.integers(130, 220))
+def test_the_improvement_step_is_never_worse_than_the_repair_alone(seed, kind, pick, n_tasks):
+    """Above REPLAN_FULL_BELOW (no full solve beside the replan): with the improvement step the plan is
+    verified, loses no task, and scores no worse than the windows' repair alone, which is no worse than
+    the previous plan plus what the change needs."""
+    robots, tasks = heterogeneous(n_tasks + 1, n_tasks // 3, seed, rate=0.25)
+    previous = solve(build_problem(robots, tasks[:-1], 0.0))
+    robots2, tasks2 = _event(kind, robots, tasks, previous, pick)
+    problem = build_problem(robots2, tasks2, 0.0)
+    repair = replan(problem, previous, improve=None)
+    inc = replan(problem, previous)
+    assert verify(inc, problem).ok
+    assert _task_ids(inc) == sorted(t.id for t in tasks2)
+    # the lexicographic score: rejections, robots, woken robots, distance
+    assert (len(inc.rejected), inc.robots_used, len(inc.activated), inc.total_distance) <= (
+        len(repair.rejected), repair.robots_used, len(repair.activated), repair.total_distance * (1 + 1e-9))
+    # what the change needs: an arrival one robot or one rejection; a lost robot at most its chain's
+    # rejections (when no robot left can reach them in time), never a robot more
+    extra = 1 if kind == "arrive" else 0
+    ids = {r.id for r in robots2}
+    lost = sum(len(chain) for rid, chain in previous.chains.items() if rid not in ids)
+    assert len(inc.rejected) <= len(previous.rejected) + extra + lost
+    assert inc.robots_used <= previous.robots_used + extra
