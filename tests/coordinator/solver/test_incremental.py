@@ -278,3 +278,30 @@ def test_the_improvement_step_is_never_worse_than_the_repair_alone(seed, kind, p
     lost = sum(len(chain) for rid, chain in previous.chains.items() if rid not in ids)
     assert len(inc.rejected) <= len(previous.rejected) + extra + lost
     assert inc.robots_used <= previous.robots_used + extra
+
+
+@pytest.mark.parametrize("heterogeneous_fleet", [False, True])
+def test_the_plan_built_straight_from_the_chains_is_the_class_solutions_plan(heterogeneous_fleet):
+    """incremental._plan_of (the one-class replan's fast path) against planner._plan_from of the same
+    chains as class solutions: the same chains in the same order, rejections, woken and rested robots and
+    distance (to the last bit: both sum in task order)."""
+    from coordinator.solver.planner import _plan_from, _prepare
+    from coordinator.solver.windows import _Chains
+
+    rng = np.random.default_rng(5)
+    if heterogeneous_fleet:
+        robots, tasks = heterogeneous(261, 60, 5, rate=0.4)  # three classes
+    else:
+        robots, tasks = random_robots(12, rng), random_tasks(301, rng, rate=1.0)  # too few robots: rejections
+    previous = solve(build_problem(robots, tasks[:-1], 0.0))
+    problem = build_problem(robots, tasks[1:], 0.0)
+    usable, weights, todo, pre = _prepare(problem)
+    ch = _Chains(problem, usable, weights, todo, incremental.REPLAN_PARAMS.fresh)
+    for a, b in incremental._windows(incremental._load(ch, previous), 80, len(ch.order)):
+        ch.window(a, b, incremental.REPLAN_PARAMS)
+    fast = incremental._plan_of(ch, usable, "lexicographic", 0.0, pre)
+    slow = _plan_from(problem, ch.solutions(), usable, "lexicographic", ch.solves, 0.0, pre)
+    assert list(fast.chains.items()) == list(slow.chains.items())
+    assert (fast.rejected, fast.activated, fast.rest) == (slow.rejected, slow.activated, slow.rest)
+    assert fast.total_distance == slow.total_distance
+    assert verify(fast, problem).ok
