@@ -189,7 +189,9 @@ def tables(quick: bool, log, only: str | None = None) -> tuple[list[str], list[s
             return out, missed
     out += ["", "### Incremental replans on a Poisson stream of events", "",
             "Each event is planned from the previous plan (`coordinator.solver.replan`: the windows around the "
-            "change re-solved, the rest of the chains kept) and, beside it, from scratch (`solve`); drift is the "
+            "change re-solved, the rest of the chains kept; with several classes, then every class solved exactly "
+            "on the repaired labels and the shortest chains dissolved by insertion) and, beside it, from scratch "
+            "(`solve`); drift is the "
             "replan's distance over the full solve's where both have the same fleet and rejections. The previous "
             f"plan of the next event is the replan, or the full solve on a refresh (every {REFRESH}th event, and "
             "after a replan that used more robots or rejected more than the plan before it, as the coordinator's "
