@@ -164,6 +164,10 @@ class CoordinatorState:
     def on_alive(self, rid: str, alive: bool, now: float) -> None:
         """Liveliness: PUT (alive) or DELETE (lost -> failure handling)."""
         if self.registry.on_alive(rid, alive, now):
+            r = self.registry.robots[rid]
+            if r.spec is None and r.committed is None and r.loaded is None:
+                r.live = False  # a token that never registered and holds nothing: gone, nothing to fail
+                return
             self.robot_unreachable(rid, now, "its liveliness token vanished")
 
     def robot_unreachable(self, rid: str, now: float, why: str) -> None:
@@ -256,7 +260,7 @@ class CoordinatorState:
 
     def submit(self, msg: SubmitTask, now: float, wall: float, token: Any) -> SubmitReply | None:
         """Validate a submission; a reply now (invalid, duplicate), or None: it waits for the next plan."""
-        return self.book.submit(msg, now, wall, token, self.map)
+        return self.book.submit(msg, now, wall, token, self.map, self.round.pending if self.round else ())
 
     def expire_pending(self, wall: float) -> list[tuple[Any, SubmitReply]]:
         """Submissions that waited too long for a plan (no round could start) are answered 'busy'."""

@@ -7,6 +7,8 @@ the reporting robot's record (committed, loaded, chain, pose); the robots themse
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterable
 from typing import Any
 
 from coordinator.outbox import Outbox
@@ -28,9 +30,12 @@ from shared.errors import ValidationError
 from shared.maps import OccupancyMap
 from shared.model import Mode, Task
 from shared.msgs_fleet import AgentReport, Availability, EventKind, ReplyCode, SubmitReply, SubmitTask
+from shared.paths import FieldCache, GridPaths
 from shared.plan import RejectCode, Rejection
 
 __all__ = ["TaskBook", "station_name"]
+
+BLOCKED = "unreachable"  # the code of a task failed because a failed robot's body blocks its point
 
 
 def station_name(omap: OccupancyMap | None, p: tuple[float, float]) -> str:
@@ -142,6 +147,7 @@ class TaskBook:
                                f"{rec.task.id} on board of unreachable {rid}: in doubt until {until:.2f} s")
             elif rec.state in OPEN or rec.state == TaskState.STARTED:
                 self.change(rec, TaskState.ACCEPTED, robot=None, planned={})
+                rec.lost_from = rid
                 self.out.event(now, EventKind.TASK_REOPENED, rid, rec.task.id,
                                f"robot {rid} unreachable before loading it")
         if r.committed and r.committed != r.loaded:
@@ -150,14 +156,16 @@ class TaskBook:
         return until
 
     # --- failed bodies block points ------------------------------------------------------------------------
-    def blocked(self, task: Task, omap: OccupancyMap | None) -> str:
-        """Why `task`'s pick-up or delivery cannot be reached because a failed robot's body stands on it (its
-        footprint plus the widest registered robot's), naming the station; "" if neither is blocked."""
+    def blocked(self, task: Task, omap: OccupancyMap | None, points: tuple[str, ...] = ("pick-up", "delivery")) -> str:
+        """Why `task`'s pick-up or delivery (those of `points`) cannot be reached because a failed robot's body
+        stands on it (its footprint plus the widest registered robot's), naming the station; "" if not."""
         bodies = [r for r in self.registry.robots.values() if r.mode == Mode.FAILED and r.spec is not None]
         if not bodies:
             return ""
         widest = max((r.spec.radius for r in self.registry.robots.values() if r.spec is not None), default=0.3)
         for p, what in ((task.pickup, "pick-up"), (task.delivery, "delivery")):
+            if what not in points:
+                continue
             for r in bodies:
                 assert r.spec is not None
                 d = ((p[0] - r.pose[0]) ** 2 + (p[1] - r.pose[1]) ** 2) ** 0.5
@@ -166,17 +174,64 @@ class TaskBook:
                             f"({r.pose[0]:.2f}, {r.pose[1]:.2f}), {d:.2f} m from it, until an operator clears it")
         return ""
 
+    def explain_cut(self, task: Task, rej: Rejection, omap: OccupancyMap | None) -> Rejection:
+        """An `unreachable` rejection while failed bodies stand in the map: when the map without their
+        footprints joins `task`'s pick-up and delivery and the map with them does not, its path runs
+        through them (an aisle they close, not only a point they stand on): say so, naming each body.
+        Otherwise `rej` as it is. With another way around, nothing is rejected: the agents' fields route
+        around the bodies (every map change is a new version of every field)."""
+        if rej.code != RejectCode.UNREACHABLE or omap is None or not omap.closures:
+            return rej
+        bodies = [r for r in self.registry.robots.values() if r.mode == Mode.FAILED and r.spec is not None]
+        hits = [(c, r) for c in omap.closures for r in bodies if c.contains(r.pose)]
+        if not hits:
+            return rej
+        radius = min((r.spec.radius for r in self.registry.robots.values()
+                      if r.spec is not None and r.mode != Mode.FAILED), default=0.3)
+        cut = {id(c) for c, _ in hits}
+        # fresh field caches: the map without the bodies shares its name and version with the real one
+        opened = omap.with_closures([c for c in omap.closures if id(c) not in cut], omap.version)
+        if not (math.isinf(GridPaths(omap, radius, FieldCache()).distance(task.pickup, task.delivery))
+                and math.isfinite(GridPaths(opened, radius, FieldCache()).distance(task.pickup, task.delivery))):
+            return rej
+        names = ", ".join(f"failed robot {r.id}'s body at ({r.pose[0]:.2f}, {r.pose[1]:.2f})" for _, r in hits)
+        return Rejection(task.id, RejectCode.UNREACHABLE,
+                         f"the way from pick-up {station_name(omap, task.pickup)} to delivery "
+                         f"{station_name(omap, task.delivery)} is closed by {names}, with no way around for a "
+                         f"{radius:g} m footprint, until an operator clears it", robot=rej.robot,
+                         short_by=rej.short_by)
+
     def fail_blocked(self, now: float, omap: OccupancyMap | None) -> list[str]:
-        """Open tasks whose pick-up or delivery a failed body now blocks fail at once, with the reason."""
+        """Tasks whose pick-up or delivery a failed body now blocks fail at once, with the reason naming the
+        point (no robot can do them until an operator clears the body): open ones; a started one, whose robot
+        is told to give it up before loading (`Assignment.release`, as for a cancel) and is planned again;
+        and a loaded one whose delivery point is blocked (its robot keeps the item and stays committed until
+        its agent reports the task ended: that report is then taken quietly). Returns the ids failed."""
         out = []
         for rec in self.tasks.values():
-            if rec.state not in OPEN:
+            if rec.state in OPEN:
+                why = self.blocked(rec.task, omap)
+                robot = None
+            elif rec.state == TaskState.STARTED:
+                why = self.blocked(rec.task, omap)
+                robot = rec.robot
+            elif rec.state == TaskState.PICKED:
+                why = self.blocked(rec.task, omap, ("delivery",))
+                robot = rec.robot
+            else:
                 continue
-            why = self.blocked(rec.task, omap)
-            if why:
-                self.change(rec, TaskState.FAILED, robot=None, planned={}, reason=why, code="unreachable")
-                self.out.event(now, EventKind.TASK_FAILED, None, rec.task.id, why)
-                out.append(rec.task.id)
+            if not why:
+                continue
+            r = self.registry.robots.get(robot) if robot else None
+            if rec.state == TaskState.STARTED and r is not None:
+                self.registry.releases[r.id] = rec.task.id
+                r.let_go(rec.task.id)
+                why = f"{why}; {r.id}, on its way to it, gives it up"
+            self.change(rec, TaskState.FAILED, robot=robot, planned={}, reason=why, code=BLOCKED)
+            self.out.event(now, EventKind.TASK_FAILED, robot, rec.task.id, why)
+            out.append(rec.task.id)
+        if out:
+            self.out.trigger(Trigger.CONFLICT)
         return out
 
     def robot_failed(self, r: RobotRec, now: float) -> None:
@@ -191,21 +246,26 @@ class TaskBook:
                 self.out.event(now, EventKind.TASK_FAILED, rid, rec.task.id, reason)
             elif rec.state in OPEN or rec.state == TaskState.STARTED:
                 self.change(rec, TaskState.ACCEPTED, robot=None, planned={})
+                rec.lost_from = rid
                 self.out.event(now, EventKind.TASK_REOPENED, rid, rec.task.id, f"robot {rid} failed before loading it")
 
     # --- intake ------------------------------------------------------------------------------------------
-    def new_task_id(self) -> str:
-        """A fresh id T<n> for a submission that named none."""
+    def new_task_id(self, in_flight: Iterable[Pending] = ()) -> str:
+        """A fresh id T<n> for a submission that named none (none of the book's, the waiting or `in_flight`)."""
+        taken = {p.task.id for p in in_flight}
         while True:
             self._task_seq += 1
             tid = f"T{self._task_seq}"
-            if tid not in self.tasks and all(p.task.id != tid for p in self.pending):
+            if tid not in self.tasks and tid not in taken and all(p.task.id != tid for p in self.pending):
                 return tid
 
     def submit(self, msg: SubmitTask, now: float, wall: float, token: Any,
-               omap: OccupancyMap | None) -> SubmitReply | None:
-        """Validate a submission; a reply now (invalid, duplicate, unreachable on `omap`), or None: it waits."""
-        tid = msg.id or self.new_task_id()
+               omap: OccupancyMap | None, in_flight: Iterable[Pending] = ()) -> SubmitReply | None:
+        """Validate a submission; a reply now (invalid, duplicate, unreachable on `omap`), or None: it waits.
+        `in_flight` are the submissions of the planning round in flight (taken out of `pending`): an id of
+        theirs is a duplicate too (it reached the next round's task table twice, which refuses it)."""
+        in_flight = list(in_flight)
+        tid = msg.id or self.new_task_id(in_flight)
         t_abs = now + msg.delivery_time if msg.relative else msg.delivery_time
         fields = {"id": tid, "pickup": list(msg.pickup), "delivery": list(msg.delivery), "delivery_time": t_abs,
                   "load_time": msg.load_time, "unload_time": msg.unload_time, "skills": list(msg.skills)}
@@ -226,7 +286,7 @@ class TaskBook:
         if task.delivery_time - now > self.cfg.horizon:
             return SubmitReply(False, tid, f"delivery time {task.delivery_time:g} s is {task.delivery_time - now:g} s "
                                f"ahead, beyond the planning horizon of {self.cfg.horizon:g} s", ReplyCode.INVALID)
-        if old is not None or any(p.task.id == tid for p in self.pending):
+        if old is not None or any(p.task.id == tid for p in [*self.pending, *in_flight]):
             if old is not None and old.task == task:
                 return self.reply_for(old)  # an identical retry: the same answer again
             state = old.state.value if old is not None else "pending"
@@ -310,7 +370,7 @@ class TaskBook:
         overrides (a start of a task another robot then did) is dropped quietly; the rest is taken as new."""
         if rec is None:
             return None  # a failure of its own, or a task this ledger never had (another fleet's run)
-        if rep.kind == "delivered" and rec.state == TaskState.FAILED and rec.code in PRESUMED:
+        if rep.kind == "delivered" and _presumed(rec, r.id):
             return self._live_report(r, rep, rec, now)  # the robot's own report wins over a presumed failure
         if rec.state in TERMINAL or rep.kind == "released":
             return None
@@ -339,6 +399,9 @@ class TaskBook:
         if rep.kind == "failed":
             if rec is None:
                 return None  # the robot reports a failure of its own; liveliness decides about the robot
+            if rec.state == TaskState.FAILED and rec.code == BLOCKED:
+                r.let_go(rec.task.id)  # its point was blocked: we failed it first, the robot now agrees
+                return None
             if rec.state in TERMINAL:
                 return f"{r.id} reported {rec.task.id} failed, already {rec.state.value}"
             reason = rep.detail or f"{r.id} reported the task failed"
@@ -364,8 +427,7 @@ class TaskBook:
         """`r` delivered `rec` at world time `t`: delivered or late, and the robot is free after unloading."""
         if rec.robot not in (None, r.id) and rec.state in COMMITTED:
             return f"{r.id} reported delivering {rec.task.id}, committed to {rec.robot}"
-        presumed = rec.state == TaskState.FAILED and rec.code in PRESUMED
-        if rec.state in TERMINAL and not presumed:
+        if rec.state in TERMINAL and not _presumed(rec, r.id):
             return f"{r.id} reported delivering {rec.task.id}, already {rec.state.value}"
         off = t - rec.task.delivery_time
         late = off > self.cfg.tolerance
@@ -474,3 +536,9 @@ class TaskBook:
             self.out.trigger(Trigger.OVERDUE)
             self.registry.mark_util(now)
         return out
+
+
+def _presumed(rec: TaskRec, rid: str) -> bool:
+    """`rec` failed without robot `rid`'s word: a presumed failure (it was lost, no report came in time), or
+    any failure after the task was taken from `rid` when it became unreachable (`TaskRec.lost_from`)."""
+    return rec.state == TaskState.FAILED and (rec.code in PRESUMED or rec.lost_from == rid)

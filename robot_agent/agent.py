@@ -59,6 +59,7 @@ from shared.msgs_fleet import (
     PlanRequest,
     Register,
     ReportKind,
+    StatusQuery,
     chain_from_links,
 )
 from shared.msgs_world import (
@@ -74,7 +75,7 @@ from shared.msgs_world import (
 from shared.msgs_world import WorldClock as ClockMsg
 from shared.paths import oracle_for, warm_fields
 from shared.spec import FleetSpec, RobotSpec
-from shared.wire import decode, encode
+from shared.wire import ErrorReply, decode, encode
 
 log = logging.getLogger("jitfleet.agent")
 
@@ -318,6 +319,13 @@ class Agent:
         self.respawning = False
         self.coordinator: str | None = None  # the coordinator followed (module docstring)
         self.ignored = 0  # plan requests and assignments from another coordinator
+        self.bad: dict[str, int] = {}  # key -> messages on it this agent could not use (AgentStatus.bad_messages)
+        self._bad_lock = threading.Lock()
+        self.coordinator_gone_wall: float | None = None  # when the coordinator's token vanished (wall)
+        self.router_gone_wall = -math.inf  # when a router's token last vanished (wall)
+        self.cut_off = False  # the coordinator's site is cut off: only what is on board is kept
+        self.spawned_wall: float | None = None  # when the world last spawned our body (wall; None: never)
+        self.missing_wall = -math.inf  # when we last found the world without our body (wall)
 
     def warm_up(self) -> tuple[int, float]:
         """Compute the distance field of every station (pick-up, packing, charging) and of the spawn pose.
@@ -332,7 +340,18 @@ class Agent:
 
     # --- callbacks: decode and enqueue only -------------------------------------------------------
     def _put_bad(self, bad: Bad) -> None:
-        self.q.put(("bad", f"{bad.key}: {bad.reason}"))
+        self.q.put(("bad", (bad.key, bad.reason)))
+
+    def bad_counts(self) -> dict[str, int]:
+        with self._bad_lock:
+            return dict(self.bad)
+
+    def count_bad(self, key: str, why: str) -> None:
+        """A message on `key` this agent could not use: counted per key, logged at the first and every 100th."""
+        with self._bad_lock:  # the loop and the costing thread both count
+            n = self.bad[key] = self.bad.get(key, 0) + 1
+        if n % 100 == 1:
+            log.warning("bad message on %s: %s (%d on that key so far)", key, why, n)
 
     def _cb(self, tag: str, *types: type) -> Any:
         """A decode-and-enqueue callback: (tag, message) into the loop's queue, or ("bad", why)."""
@@ -343,7 +362,7 @@ class Agent:
         try:
             msg = decode(sample.payload.to_bytes(), WorldPoses)
         except WireError as e:
-            self.q.put(("bad", f"poses: {e}"))
+            self.q.put(("bad", (str(sample.key_expr), str(e))))
             return
         with self._poses_lock:
             self._poses = msg
@@ -355,7 +374,7 @@ class Agent:
         try:
             m = decode(sample.payload.to_bytes(), ClockMsg)
         except WireError as e:
-            self.q.put(("bad", f"clock: {e}"))
+            self.q.put(("bad", (str(sample.key_expr), str(e))))
             return
         if isinstance(self.clock, WorldClock):  # subscribed only with a world
             self.clock.update(m.t, m.speed)
@@ -386,9 +405,12 @@ class Agent:
                 continue
             while True:
                 try:
-                    req = self.plan_q.get_nowait()
+                    newer = self.plan_q.get_nowait()
                 except queue.Empty:
                     break
+                if req.coordinator != self.coordinator:  # superseded, and not ours anyway: counted
+                    self.from_coordinator(req, "plan request")
+                req = newer
             try:
                 self.on_plan(req)
             except Exception:  # one bad request must not stop the costing
@@ -410,6 +432,8 @@ class Agent:
             s.liveliness().declare_subscriber(
                 k.coordinator_alive, lambda smp: self.q.put(("coordinator", is_put(smp))),
                 history=True),
+            s.liveliness().declare_subscriber(
+                k.router_alive_all, lambda smp: self.q.put(("router", is_put(smp))), history=True),
         ]
         if self._costing is None:
             self._costing = threading.Thread(target=self.costing, name=f"costing-{self.spec.id}", daemon=True)
@@ -441,6 +465,7 @@ class Agent:
                     last = f"world error: {r.err.payload.to_bytes()[:200]!r}"
             if reply is not None:
                 if reply.ok:
+                    self.spawned_wall = time.monotonic()
                     return
                 last = f"world refused the spawn: {reply.reason}"
                 if not replaced and "exist" in reply.reason.lower():
@@ -543,7 +568,15 @@ class Agent:
 
     def on_link(self, gap: float) -> None:
         """Our own link was down for `gap` wall seconds (longer than our lease): the coordinator has taken
-        our tasks not on board away, so drop them; the loaded one we still deliver. Then tell it all."""
+        our tasks not on board away, so drop them; the loaded one we still deliver. Then tell it all.
+        Unless the world answers without our body: then it was the world that was away (it restarted) and
+        the coordinator still counts on our chain (`body_missing`)."""
+        if self.cfg.world and self.coordinator_up and (
+                self.missing_wall >= time.monotonic() - gap - 2.0 or self.world_body() is None):
+            log.warning("no world clock for %.1f s but the coordinator stayed: the world restarted", gap)
+            if not self.respawning and self.missing_wall < time.monotonic() - gap - 2.0:
+                self.body_missing()
+            return
         dropped = self.executor.keep_on_board(f"link down for {gap:.1f} s")
         log.warning("own link was down for %.1f s: kept only what is on board (%s); dropped %s", gap,
                     self.executor.loaded or "nothing", dropped or "nothing")
@@ -570,6 +603,25 @@ class Agent:
         finally:
             self.respawning = False
 
+    def body_missing(self) -> None:
+        """The world publishes poses without our body: it restarted (`jitfleet up --supervise-world` brings
+        it back empty, its clock at the fleet's time). Take a new body where we stand and keep the chain:
+        nothing was reassigned, the coordinator never lost us."""
+        self.respawning = True
+        self.missing_wall = time.monotonic()
+        try:
+            self.spec = self.spec.with_(pose=self.pose)
+            self.spawn()
+            log.warning("the world has no body of ours (it restarted): respawned at (%.2f, %.2f); chain kept %s",
+                        *self.spec.pose, self.executor.chain_ids())
+            self.register()
+            self.report("state", None, "body respawned in a restarted world")
+        except RuntimeError as e:
+            log.error("the world has no body of ours and could not spawn one: %s", e)
+            self.spawned_wall = time.monotonic()  # try again in a while, not at every poses message
+        finally:
+            self.respawning = False
+
     def on_coordinator(self, up: bool) -> None:
         """The coordinator's liveliness token came or went. Gone with our link up: keep executing the
         committed chain (the plan stays valid until a newer one). Back: register and replay the journal."""
@@ -578,8 +630,34 @@ class Agent:
             self.register()
             self.replay("coordinator appeared" if was is None else "coordinator came back")
         elif not up and was:
+            self.coordinator_gone_wall = time.monotonic()
             log.warning("the coordinator's liveliness token vanished: keeping the committed chain %s",
                         self.executor.chain_ids())
+        if up:
+            self.coordinator_gone_wall, self.cut_off = None, False
+        self.check_cut_off()
+
+    CUT_WINDOW = 2.0  # wall seconds: a router's token and the coordinator's vanishing this close is one cut
+
+    def on_router(self, up: bool) -> None:
+        """A router's token came or went (keys.router_alive_all)."""
+        if not up:
+            self.router_gone_wall = time.monotonic()
+            self.check_cut_off()
+
+    def check_cut_off(self) -> None:
+        """The coordinator's token and a router's vanished together: the coordinator's site is cut off from
+        ours (its process may well be alive and reassigning our work), which is our link down, not a crash:
+        keep only what is on board and drop the rest, as after our own link was down. The world's clock
+        may keep coming (it is on our side), so this is not seen by the clock's silence."""
+        gone = self.coordinator_gone_wall
+        if self.cut_off or gone is None or abs(gone - self.router_gone_wall) > self.CUT_WINDOW:
+            return
+        self.cut_off = True
+        dropped = self.executor.keep_on_board("the coordinator's site is cut off (its router's token vanished)")
+        log.warning("the coordinator's token vanished with a router's: its site is cut off; kept only what is "
+                    "on board (%s); dropped %s", self.executor.loaded or "nothing", dropped or "nothing")
+        self.flush_events()
 
     # --- handlers ------------------------------------------------------------------------------
     def from_coordinator(self, msg, what: str) -> bool:
@@ -592,6 +670,8 @@ class Agent:
         if sender == self.coordinator:
             return True
         self.ignored += 1
+        self.count_bad(self.keys.assignment if what == "assignment" else self.keys.plan_request,
+                       f"a {what} from coordinator {sender!r}, not from {self.coordinator!r}")
         if self.ignored % 100 == 1:
             log.warning("ignored a %s from coordinator %r: this agent follows %r (%d ignored so far)", what,
                         sender, self.coordinator, self.ignored)
@@ -619,6 +699,10 @@ class Agent:
     def on_assignment(self, asg) -> None:
         if not self.from_coordinator(asg, "assignment"):
             return
+        if asg.plan_id <= self.executor.plan_id:
+            self.count_bad(self.keys.assignment,
+                           f"assignment {asg.plan_id}: not newer than plan {self.executor.plan_id}")
+            return  # a stale plan epoch (a replay, or overtaken): fenced, changes nothing
         chain, elsewhere = chain_for(self.spec.id, asg)
         for t in chain:
             self.due[t.id] = float(t.delivery_time)
@@ -630,12 +714,15 @@ class Agent:
             self.report("state", None, f"plan {asg.plan_id}: chain {self.executor.chain_ids()}")
 
     def on_map(self, m) -> None:
+        if m.version < self.map.version:  # an older map (a replay, or overtaken): never undo newer closures
+            self.count_bad(self.keys.world_map, f"stale map version {m.version} (this agent has {self.map.version})")
+            return
         if m.version == self.map.version:
             return
         try:
             rects = [Rect.from_list(c) for c in m.closures]
         except ValidationError as e:
-            log.warning("bad map change: %s", e)
+            self.count_bad(self.keys.world_map, f"map change {m.version}: {e}")
             return
         self.map = self.base_map.with_closures(rects, m.version)
         self.oracle = oracle_for(self.map, self.spec.radius)
@@ -644,11 +731,23 @@ class Agent:
         self.report("state", None, f"map version {m.version}: {len(rects)} closure(s)")
 
     def on_status(self, q) -> None:
+        payload = q.payload
+        data = payload.to_bytes() if payload is not None else b""
+        if data:  # the CLI and the dashboard send nothing; anything else must be a StatusQuery
+            try:
+                decode(data, StatusQuery)
+            except WireError as e:
+                self.count_bad(self.keys.agent_status(self.spec.id), str(e))
+                try:
+                    q.reply_err(encode(ErrorReply(f"malformed status query: {e}")))
+                finally:
+                    q.drop()
+                return
         ex = self.executor
         st = AgentStatus(self.spec.id, self.mode(), ex.phase.value, self.clock.now(), self.pose,
                          ex.committed.id if ex.committed else None, ex.loaded, ex.chain_ids(), ex.plan_id,
                          self.map.version, self.cfg.world, os.getpid(), len(ex.delivered), self.plans_seen,
-                         self.rows_sent, self.coordinator or "", self.ignored)
+                         self.rows_sent, self.coordinator or "", self.ignored, self.bad_counts())
         try:
             q.reply(self.keys.agent_status(self.spec.id), encode(st))
         finally:
@@ -665,6 +764,9 @@ class Agent:
         cmd = self.executor.step(self.pose, self.velocity, self.neighbours, t)
         self.last_cmd_t = t
         self.last_cmd = (float(cmd[0]), float(cmd[1]))
+        if not all(math.isfinite(v) for v in self.last_cmd):  # never a command the world refuses
+            log.warning("the executor gave a non-finite command %s at t=%.2f: stopping instead", self.last_cmd, t)
+            self.last_cmd = (0.0, 0.0)
         if self.pub_cmd is not None:
             self.pub_cmd.put(encode(VelocityCmd(self.spec.id, *self.last_cmd, t, self.poses_seq)))
         else:
@@ -684,6 +786,8 @@ class Agent:
             if r.id == self.spec.id:
                 me = r
         if me is None:
+            if self.spawned_wall is not None and not self.respawning and time.monotonic() - self.spawned_wall > 1.0:
+                self.body_missing()  # the world answers without our body: it restarted
             return
         if me.failed:
             if not self.respawning:
@@ -718,16 +822,20 @@ class Agent:
     def loop(self) -> None:
         self._last_tick_wall = time.monotonic()
         handlers = {"plan": self.on_plan, "assignment": self.on_assignment, "map": self.on_map,
-                    "status": self.on_status, "coordinator": self.on_coordinator, "link": self.on_link}
+                    "status": self.on_status, "coordinator": self.on_coordinator, "link": self.on_link,
+                    "router": self.on_router}
         while not self.stop.is_set():
             try:
                 tag, item = self.q.get(timeout=self.wall_timeout())
             except queue.Empty:
                 tag, item = None, None
             if tag == "poses":
-                self.on_poses()
+                try:
+                    self.on_poses()
+                except Exception:  # forged or broken poses must not kill the robot
+                    log.exception("error handling poses")
             elif tag == "bad":
-                log.warning("bad message: %s", item)
+                self.count_bad(*item)
             elif tag is not None:
                 try:
                     handlers[tag](item)

@@ -49,13 +49,14 @@ from shared.msgs_world import (
     RemoveRobot,
     RobotState,
     SpawnRobot,
+    StatusRequest,
     VelocityCmd,
     WorldClock,
     WorldHold,
     WorldPoses,
     WorldStatus,
 )
-from shared.wire import decode, encode
+from shared.wire import ErrorReply, decode, encode
 from sim2d.errors import WorldError
 from sim2d.lockstep import Barrier, Holds
 from sim2d.world import RobotSpec, World
@@ -87,6 +88,7 @@ class Config:
     lockstep_timeout: float = 2.0  # wall seconds the world waits for one agent's answer to one step
     paused: bool = False  # lockstep: start held by "start" until a WorldHold("start", inf) releases it
     auth: str | None = None  # client auth file of a secured fleet (--auth / $JITFLEET_AUTH)
+    t0: float = 0.0  # world time at start (--t0)
 
     @property
     def is_lockstep(self) -> bool:
@@ -111,6 +113,19 @@ def _closure(text: str) -> ClosureSpec:
     if not (math.isfinite(tc) and tc >= 0 and to > tc):
         raise argparse.ArgumentTypeError(f"--closure {text!r}: needs 0 <= t_close < t_open")
     return ClosureSpec(rect, tc, to)
+
+
+def _t0(text: str) -> float:
+    """A start time in world seconds >= 0, or 'now' (the wall's Unix time)."""
+    if text.strip().lower() == "now":
+        return time.time()
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--t0 takes seconds >= 0 or 'now', got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"--t0 takes seconds >= 0 or 'now', got {text!r}")
+    return v
 
 
 def parse_args(argv) -> Config:
@@ -140,11 +155,14 @@ def parse_args(argv) -> Config:
                     help="lockstep: wall seconds to wait for one agent's answer before stepping without it")
     ap.add_argument("--paused", action="store_true",
                     help="lockstep: start held (holder 'start') until a WorldHold releases it")
+    ap.add_argument("--t0", type=_t0, default=0.0, metavar="SECONDS|now",
+                    help="world time at start (default 0); 'now': the wall's Unix time, so that with --speed 1 "
+                         "the fleet's clock is the wall's, as on a real site")
     a = ap.parse_args(argv)
     if a.substeps < 1:
         ap.error("--substeps must be >= 1")
     cfg = Config(a.connect, a.ns, a.map_path, a.speed, a.rate, a.record, a.record_rate, a.closure,
-                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused, a.auth)
+                 a.dt, a.substeps, a.cmd_timeout, a.lockstep, a.lockstep_timeout, a.paused, a.auth, a.t0)
     if cfg.paused and not cfg.is_lockstep:
         ap.error("--paused needs lockstep (--speed max or --lockstep)")
     return cfg
@@ -171,13 +189,20 @@ class Service:
         self.seq = 0
         self.held: list[str] = []
         self.refused_cmds: dict[str, int] = {}  # key's robot -> commands naming another robot
+        self.bad: dict[str, int] = {}  # key -> messages on it that could not be used (WorldStatus.bad_messages)
+
+    def count_bad(self, key: str, why: str) -> None:
+        """A message on `key` the world could not use: counted per key, logged at the first and every 100th."""
+        n = self.bad[key] = self.bad.get(key, 0) + 1
+        if n % 100 == 1:
+            log.warning("ignored a bad message on %s: %s (%d on that key so far)", key, why, n)
 
     def status(self) -> WorldStatus:
         w, b = self.world, self.barrier
         st = WorldStatus(w.time, self.speed, robot_states(w), w.counts["robot-robot"], w.counts["robot-wall"],
                          w.counts["robot-failed"], w.map_version, [r.to_list() for r in w.closures],
                          self.measured, lockstep=b is not None, seq=self.seq, closure_ids=list(w.closure_ids()),
-                         refused_cmds=dict(self.refused_cmds))
+                         refused_cmds=dict(self.refused_cmds), bad_messages=dict(self.bad))
         if b is not None:
             st.waited, st.stale, st.missed, st.dropped = b.waited(), b.stale(), dict(b.missed), dict(b.dropped)
             st.held_by, st.lockstep_wait_s = list(self.held), round(b.timed_out_s, 3)
@@ -209,20 +234,27 @@ class Service:
                 return ControlReply(False, f"unsupported request {type(msg).__name__}", w.time)
         except (WorldError, ValueError, ValidationError) as e:
             return ControlReply(False, str(e), w.time, map_version=w.map_version)
+        except Exception as e:  # the physics refused it (a request no check above foresaw): refused, not a crash
+            log.exception("control request %s failed", type(msg).__name__)
+            return ControlReply(False, f"the world could not do it: {type(e).__name__}: {e}", w.time,
+                                map_version=w.map_version)
         return ControlReply(True, "", w.time, map_version=w.map_version)
 
-    def command(self, rid: str, msg: VelocityCmd) -> None:
+    def command(self, rid: str, msg: VelocityCmd, key: str = "") -> None:
         """`msg` arrived on robot `rid`'s command key. A command naming another robot is refused (counted,
         logged at the first and every 100th): the router's access control lets only `rid` publish on its key,
         so a mismatch is a bug or a forgery by `rid` itself, never a reason to drive anyone."""
         if msg.robot != rid:
             n = self.refused_cmds[rid] = self.refused_cmds.get(rid, 0) + 1
+            self.count_bad(key or rid, f"a velocity command naming robot {msg.robot!r}")
             if n % 100 == 1:
                 log.warning("refused a velocity command on %s's key naming robot %r (%d refused so far)",
                             rid, msg.robot, n)
             return
         r = self.world.robots.get(rid)
-        if r is not None:
+        if r is None:
+            self.count_bad(key or rid, f"a velocity command for {rid}, which has no body")
+        else:
             if not r.failed:
                 self.world.set_velocity(rid, msg.vx, msg.vy)
             self.last_cmd[rid] = time.monotonic()
@@ -271,6 +303,8 @@ def run(cfg: Config, stop: StopFlag | None = None) -> int:
 def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
     stop, session = node.stop, node.session
     world = World(omap, dt=cfg.dt, substeps=cfg.substeps)
+    if cfg.t0:
+        world.start_at(cfg.t0)
     for c in cfg.closures:
         world.schedule_closure(c.rect, c.t_close, c.t_open)
     world.drain_map_events()
@@ -282,7 +316,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
     inbox: queue.Queue[tuple[Any, ...]] = queue.Queue()
 
     def put(item: Any) -> None:  # zenoh threads: enqueue only
-        inbox.put(("bad", f"{item.key}: {item.reason}") if isinstance(item, Bad) else item)
+        inbox.put(("bad", item.key, item.reason) if isinstance(item, Bad) else item)
 
     def on_alive(sample: zenoh.Sample) -> None:
         try:
@@ -293,14 +327,16 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
     record_fp = None
     try:
         if cfg.record is not None:
-            record_fp = open(cfg.record, "w", buffering=1 << 16)
+            # a world started at a later time (restarted by `jitfleet up --supervise-world`) continues its record
+            record_fp = open(cfg.record, "a" if cfg.t0 and cfg.record.exists() else "w", buffering=1 << 16)
             world.record_to(record_fp, cfg.record_rate)
         pub_poses = declare_publisher(session, keys.world_poses, Role.STATE)
         pub_clock = declare_publisher(session, keys.world_clock, Role.STATE)
         pub_contacts = declare_publisher(session, keys.world_contacts, Role.EVENT)
         pub_map = declare_publisher(session, keys.world_map, Role.PLAN)  # closures: never dropped
         node.keep(pub_poses, pub_clock, pub_contacts, pub_map)
-        node.subscribe(keys.world_cmd_all, put, VelocityCmd, wrap=lambda key, m: ("cmd", robot_from_key(key), m))
+        node.subscribe(keys.world_cmd_all, put, VelocityCmd,
+                       wrap=lambda key, m: ("cmd", robot_from_key(key), m, key))
         node.keep(session.declare_queryable(keys.world_status, lambda q: inbox.put(("status", q))),
                   session.declare_queryable(keys.world_control, lambda q: inbox.put(("control", q))),
                   session.declare_queryable(keys.world_body_all, lambda q: inbox.put(("body", q))))
@@ -315,18 +351,49 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
             speed = 0.0 if lockstep else (service.measured or cfg.speed)
             pub_clock.put(encode(WorldClock(world.time, speed, cfg.speed)))
 
+        map_said = [time.monotonic()]  # wall time the current map was last published
+
         def publish_events() -> None:
             for c in world.drain_contacts():
                 pub_contacts.put(encode(ContactEvent(c.t, c.kind, c.a, c.b, c.x, c.y)))
             for ev in world.drain_map_events():
                 pub_map.put(encode(MapChange(ev.t, ev.version, [r.to_list() for r in ev.closures], list(ev.ids))))
+                map_said[0] = time.monotonic()
+            # A change is published once: a coordinator or agent that (re)starts or reconnects after it would
+            # plan on the map it started with until the next one. Say the current map every second (receivers
+            # ignore a version they hold; a starting coordinator plans once it has heard it).
+            if time.monotonic() - map_said[0] >= MAP_REPEAT_S:
+                map_said[0] = time.monotonic()
+                pub_map.put(encode(MapChange(world.time, world.map_version, [r.to_list() for r in world.closures],
+                                             list(world.closure_ids()))))
 
         def handle(item) -> None:
+            try:
+                handle_one(item)
+            except Exception as e:  # one message must not stop the world; a query still gets its answer
+                log.exception("error handling %s", item[0])
+                if item[0] in ("status", "control", "body"):
+                    try:
+                        item[1].reply_err(encode(ErrorReply(f"internal error in the world: {type(e).__name__}: {e}")))
+                        item[1].drop()
+                    except Exception:  # answered and dropped already, or the asker is gone
+                        pass
+
+        def handle_one(item) -> None:
             kind = item[0]
             if kind == "cmd":
-                service.command(item[1], item[2])
+                service.command(item[1], item[2], item[3])
             elif kind == "status":
                 with item[1] as q:
+                    payload = q.payload
+                    data = payload.to_bytes() if payload is not None else b""
+                    try:
+                        if data:
+                            decode(data, StatusRequest)
+                    except WireError as e:
+                        service.count_bad(keys.world_status, str(e))
+                        q.reply_err(encode(ErrorReply(f"bad status request: {e}")))
+                        return
                     q.reply(keys.world_status, encode(service.status()))
             elif kind == "control":
                 with item[1] as q:
@@ -335,6 +402,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                         msg = decode(payload.to_bytes() if payload is not None else b"", *CONTROL_TYPES)
                         reply = service.control(msg)
                     except WireError as e:
+                        service.count_bad(keys.world_control, str(e))
                         reply = ControlReply(False, f"bad control request: {e}", world.time)
                     q.reply(keys.world_control, encode(reply))
                     for ev in world.drain_map_events():
@@ -350,7 +418,10 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
                         reply = (service.control(msg) if msg.id == rid else
                                  ControlReply(False, f"{keys.world_body(rid)} is for {rid}'s body, not {msg.id}'s",
                                               world.time))
+                        if msg.id != rid:
+                            service.count_bad(keys.world_body(rid), reply.reason)
                     except WireError as e:
+                        service.count_bad(keys.world_body(rid), str(e))
                         reply = ControlReply(False, f"bad body request: {e}", world.time)
                     q.reply(keys.world_body(rid), encode(reply))
             elif kind == "hold":
@@ -358,7 +429,7 @@ def _serve(cfg: Config, omap: OccupancyMap, node: Node) -> int:
             elif kind == "alive":
                 service.alive(item[1], item[2])
             elif kind == "bad":
-                log.warning("ignored a bad message: %s", item[1])
+                service.count_bad(item[1], item[2])
 
         publish_state()
         if lockstep:
@@ -404,6 +475,7 @@ def run_scaled(cfg, world, service, inbox, handle, publish_state, publish_events
 
 
 HEARTBEAT = 0.5  # wall s: while held or waiting, re-publish the last poses and clock this often
+MAP_REPEAT_S = 1.0  # wall s: the current map (version, closures) is re-published this often
 
 
 def run_lockstep(cfg, world, service, inbox, handle, publish_state, publish_events, stop) -> None:
