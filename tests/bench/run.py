@@ -60,6 +60,17 @@ def main(argv=None) -> int:
     # `run [NAME...] [OPTIONS...]`: the names pick benchmarks, the options (from the first "-") go to each one
     cut = next((i for i, a in enumerate(argv) if a.startswith("-")), len(argv))
     only, extra = list(argv[:cut]), list(argv[cut:])
+    if "-h" in extra or "--help" in extra:  # help text to the terminal, never into the README
+        if not only:
+            print(__doc__.strip() + "\n\nbenchmarks: " + ", ".join(n.rsplit(".", 1)[1] for n in BENCHES)
+                  + "; only when named: " + ", ".join(n.rsplit(".", 1)[1] for n in EXTRA))
+            return 0
+        for name in BENCHES + EXTRA:
+            if any(o in name for o in only):
+                print(f"== {name}")
+                with contextlib.suppress(SystemExit):
+                    importlib.import_module(name).main(extra)
+        return 0
     sections, failed = [], []
     by_name: dict[str, str] = {}
     for name in BENCHES + EXTRA:

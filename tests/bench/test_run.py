@@ -29,3 +29,22 @@ def test_options_after_the_names_go_to_the_benchmark(monkeypatch, tmp_path):
     assert run.main(["dashboard", "--runs", "1", "--agents", "5"]) == 0
     assert got == [["--runs", "1", "--agents", "5"]]
     assert "## D" in (tmp_path / "README.md").read_text() and "figures b" in (tmp_path / "README.md").read_text()
+
+
+def test_help_goes_to_the_terminal_and_leaves_the_readme_alone(monkeypatch, tmp_path, capsys):
+    import argparse
+    import types
+
+    def bench_main(argv):
+        argparse.ArgumentParser(description="the fake bench").parse_args(argv)
+        return 0
+
+    monkeypatch.setattr(run.importlib, "import_module", lambda name: types.SimpleNamespace(main=bench_main))
+    monkeypatch.setattr(run, "__file__", str(tmp_path / "run.py"))
+    (tmp_path / "README.md").write_text(README)
+    assert run.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "replaces just their sections" in out and "bench_chaos" in out and "bench_mutants" in out
+    assert run.main(["dashboard", "--help"]) == 0
+    assert "the fake bench" in capsys.readouterr().out
+    assert (tmp_path / "README.md").read_text() == README
