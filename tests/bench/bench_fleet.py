@@ -575,7 +575,7 @@ def main(argv=None) -> int:
     print("Bus profiles side by side in this one run (`JF_BUS_PROFILE`, shared/bus/qos.py): `legacy` = Zenoh's "
           "defaults (DATA, DROP, six runtime threads per process, shared memory on), `tuned` = the per-role table "
           "(commands and state ahead of plan messages ahead of rows; BLOCK for plan messages, rows and reports; "
-          "fewer runtime threads; shared memory off). "
+          "fewer runtime threads; shared memory off: why, in docs/bus-stall.md). "
           "Runs are interleaved (legacy, tuned, legacy, ...), same task stream (seed) in each. `rows missing` = "
           "agents whose rows were not in by the coordinator's 500 ms row deadline (its plan events); `rows lost on "
           "the bus` = gaps in the agents' rows sequence numbers (CostRows.seq) as this bench receives them; TCP "
