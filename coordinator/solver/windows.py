@@ -29,6 +29,7 @@ import scipy.sparse as sp
 
 from coordinator.solver.assignment import BoolArray, ClassSolution, FloatArray, IntArray, Matrix, _dense, _valid
 from coordinator.solver.classsolve import _Classes
+from coordinator.solver.eligibility import _eligible, _packings
 from coordinator.solver.labelsearch import _ArcCosts, _LabelSearch
 from coordinator.solver.lagrangians import _coverage_lagrangian, _distance_lagrangian
 from shared.costs import Problem
@@ -101,7 +102,6 @@ class _Chains:
         self.label = np.full(M, NONE, dtype=np.int64)
         self.rejected = np.zeros(M, dtype=bool)
         self.fv = _valid(p.first, p.kappa) & robot_ok[:, None]
-        from coordinator.solver.heterogeneous import _eligible  # (it imports this module)
         self.elig = _eligible(p, robot_ok)  # which classes can do each task at all
         self._S: list[_ArcCosts] | None = None
         self.solves = 0
@@ -349,7 +349,6 @@ def _solve_windows(problem: Problem, robot_ok: BoolArray, weights: FloatArray, t
 def _forced_covers(problem: Problem, robot_ok: BoolArray, weights: FloatArray, tasks: IntArray) -> list[int]:
     """Per class, the fewest chains that cover the tasks only that class can do: a lower bound on the
     robots of that class in any plan that rejects none of them."""
-    from coordinator.solver.heterogeneous import _eligible  # (it imports this module)
 
     e = _eligible(problem, robot_ok)[:, tasks]
     K = _Classes(problem, robot_ok, weights, None)
@@ -383,7 +382,6 @@ def _window_search(sub: Problem, ok: BoolArray, w: FloatArray, free: BoolArray, 
     and the current labels (`labels`, NONE for tasks not planned yet, which take packings'), then the
     fleet phase, tail
     exchanges and relocations, optionally the Lagrangians, and a bounded descent."""
-    from coordinator.solver.heterogeneous import _packings  # (it imports this module)
 
     L = len(sub.classes)
     K = _Classes(sub, ok, w, None, free)
