@@ -16,9 +16,9 @@ import pytest
 
 from shared.maps import OccupancyMap
 from shared.msgs_fleet import SubmitTask
+from tests.integration.stations import TERMINAL
 
 pytestmark = pytest.mark.integration
-TERMINAL = ("delivered", "late", "failed", "rejected")
 RES = 0.1
 STATIONS = {"pickup": {"P0": (4.0, 5.0), "P1": (15.0, 8.0)}, "packing": {"K0": (15.0, 5.0), "K1": (25.0, 5.0)},
             "charging": {"C0": (15.0, 2.0)}}

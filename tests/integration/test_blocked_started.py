@@ -9,16 +9,10 @@ import time
 
 import pytest
 
-from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import SubmitTask
+from tests.integration.stations import CHG, PACK, PICK, TERMINAL
 
 pytestmark = pytest.mark.integration
-
-MAP = OccupancyMap.load(default_map_path())
-PICK = MAP.station_points("pickup")
-PACK = MAP.station_points("packing")
-CHG = MAP.station_points("charging")
-TERMINAL = ("delivered", "late", "failed", "rejected")
 
 
 def test_a_started_task_whose_delivery_point_a_failed_body_blocks_fails_naming_it_and_its_robot_works_on(fleet):

@@ -10,16 +10,10 @@ import time
 
 import pytest
 
-from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import SubmitTask
+from tests.integration.stations import CHG, PACK, PICK, TERMINAL
 
 pytestmark = pytest.mark.integration
-
-MAP = OccupancyMap.load(default_map_path())
-PICK = MAP.station_points("pickup")
-PACK = MAP.station_points("packing")
-CHG = MAP.station_points("charging")
-TERMINAL = ("delivered", "late", "failed", "rejected")
 
 
 def actual_of(report) -> float:

@@ -16,16 +16,11 @@ import pytest
 
 from deploy.launcher import commands, load_config, main
 from deploy.process import Child, free_port
-from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import Assignment, SubmitTask, TaskMsg, TaskTable
 from shared.wire import encode
+from tests.integration.stations import CHG, PACK, PICK
 
 integration = pytest.mark.integration
-
-MAP = OccupancyMap.load(default_map_path())
-PICK = MAP.station_points("pickup")
-PACK = MAP.station_points("packing")
-CHG = MAP.station_points("charging")
 
 
 def actual_of(report) -> float:

@@ -14,17 +14,13 @@ import pytest
 
 from shared.access import key_members
 from shared.keys import Keys
-from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import SubmitTask
 from tests.integration import fuzz
+from tests.integration.stations import CHG, PACK, PICK
 from tests.integration.test_faults import TERMINAL, poses_at
 
 pytestmark = pytest.mark.integration
 
-MAP = OccupancyMap.load(default_map_path())
-PICK = MAP.station_points("pickup")
-PACK = MAP.station_points("packing")
-CHG = MAP.station_points("charging")
 WARM = ("warm1", "warm2")  # carried while the barrage runs
 ROBOTS = ("r1", "r2")  # the CI version: two agents (the bench runs three)
 

@@ -34,18 +34,14 @@ from pathlib import Path
 import pytest
 
 from deploy.process import python_module
-from shared.maps import OccupancyMap, default_map_path
 from shared.msgs_fleet import EventKind, SubmitTask
 from tests.integration.conftest import FleetHarness
 from tests.integration.sites import Sites, SitesError, why_not
+from tests.integration.stations import CHG, PACK, PICK
 from tests.integration.test_faults import TERMINAL, actual_of, poses_at
 
 pytestmark = [pytest.mark.integration, pytest.mark.netns]
 ROOT = Path(__file__).resolve().parents[2]
-MAP = OccupancyMap.load(default_map_path())
-PICK = MAP.station_points("pickup")
-PACK = MAP.station_points("packing")
-CHG = MAP.station_points("charging")
 LEASE_MS = "1000"
 CUT_AT_LEAST = 8.0  # wall seconds the link stays down: several leases
 AFTER_DELIVERY = 5.0  # and this long after the holders delivered
