@@ -69,6 +69,7 @@ class Trigger(str, Enum):  # noqa: UP042 (as TaskState)
     STARTUP = "startup"
     OVERDUE = "overdue"
     OPERATOR = "operator"  # a task cancelled, a robot decommissioned or recommissioned
+    REFRESH = "refresh"  # a background full solve beat the last plan (rounds.py)
 
 
 def as_point(p: Sequence[float]) -> Point:

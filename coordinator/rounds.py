@@ -13,7 +13,7 @@ no longer fits the task book when it is ready (`_stale`) is discarded and replan
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Protocol
 
 from coordinator.assembly import assemble, row_length, subproblem
 from coordinator.outbox import Outbox
@@ -46,9 +46,23 @@ log = logging.getLogger("jitfleet.coordinator")
 
 # Rounds whose change since the last plan is at most one task (new or gone) and one robot (gone or new),
 # beyond the chain heads robots started, are planned from the last plan (coordinator.solver.replan);
-# every FULL_REFRESH_EVERY-th round, and a round whose repair used more robots or rejected more than
-# the last plan, solves from scratch. Either plan is verified before it is applied.
+# a round whose repair used more robots or rejected more than the last plan also solves from scratch,
+# and the better plan is kept. The full solve as the periodic refresh: with a background solver
+# (coordinator/refresh.py, `--refresh background`) on every repaired round's problem off the loop, adopted
+# by a new round when it is better; without one (`--refresh inline`), every FULL_REFRESH_EVERY-th round
+# is solved from scratch in the round. Every plan is verified before it is applied.
 FULL_REFRESH_EVERY = 10
+REFRESH_MIN_GAIN = 0.001  # a background full solve with the same fleet is adopted if 0.1 % shorter or more
+
+
+class Refresher(Protocol):
+    """A full solve off the loop (coordinator/refresh.py's BackgroundSolver)."""
+
+    alive: bool
+
+    def submit(self, key: int, problem: Problem, method: str) -> None: ...
+
+    def poll(self) -> tuple[int, Plan | None, str, float] | None: ...
 
 
 class Rounds:
@@ -70,6 +84,12 @@ class Rounds:
         self._verdict: tuple[Plan, Problem, Verdict] | None = None  # of the last _solve
         self._last: Plan | None = None  # the last plan applied, for incremental replans
         self._since_full = 0  # rounds planned incrementally since the last full solve
+        self.refresher: Refresher | None = None  # set by the service (--refresh background)
+        self._sent: dict[int, tuple[int, int, int, float]] = {}  # plan id -> score of the plan the refresh is for
+        self._better: Plan | None = None  # a background full solve that beat its round's plan, for the next round
+        self.refreshes = 0  # background full solves finished
+        self.refreshes_adopted = 0  # ... that beat their round's plan (and started a round)
+        self._repaired = False  # whether the last _solve's plan was a repair of the last plan
         self.omap: OccupancyMap | None = None  # the map of the round being finished
 
     # --- starting a round ------------------------------------------------------------------------------
@@ -155,11 +175,41 @@ class Rounds:
         rnd = self.round
         return rnd is not None and (rnd.expected <= set(rnd.rows) or wall >= rnd.deadline_wall)
 
+    # --- the background refresh ---------------------------------------------------------------------------
+    def background(self) -> bool:
+        """Whether full solves run off the loop (a live background solver, lexicographic method)."""
+        return self.refresher is not None and self.refresher.alive and self.cfg.method == "lexicographic"
+
+    def poll_refresh(self) -> bool:
+        """Take a finished background full solve, if any: one that beats the plan of its round
+        (`adopts`) is kept for the next round, which this starts (Trigger.REFRESH). Returns whether."""
+        got = self.refresher.poll() if self.refresher is not None else None
+        if got is None:
+            return False
+        key, plan, err, cpu_ms = got
+        self.refreshes += 1
+        sent = self._sent.pop(key, None)
+        self._sent = {k: v for k, v in self._sent.items() if k > key}  # older ones were dropped unsolved
+        if plan is None:
+            log.warning("background full solve for plan %d failed: %s", key, err)
+            return False
+        if sent is None or not adopts(_score(plan), sent):
+            log.debug("background full solve for plan %d (%.0f ms CPU): no better", key, cpu_ms)
+            return False
+        log.info("background full solve for plan %d (%.0f ms CPU) beats it: %d robot(s), %.1f m, against %d, %.1f m; "
+                 "replanning from it", key, cpu_ms, plan.robots_used, plan.total_distance, sent[1], sent[3])
+        self._better = plan
+        self.refreshes_adopted += 1
+        self.out.trigger(Trigger.REFRESH)
+        return True
+
     # --- solving -----------------------------------------------------------------------------------------
     def _incremental(self, problem: Problem, rnd: Round) -> bool:
         """Whether this round may be planned from the last plan (FULL_REFRESH_EVERY)."""
         last = self._last
-        if last is None or self.cfg.method != "lexicographic" or self._since_full >= FULL_REFRESH_EVERY - 1:
+        if last is None or self.cfg.method != "lexicographic":
+            return False
+        if not self.background() and self._since_full >= FULL_REFRESH_EVERY - 1:
             return False
         if Trigger.MAP_CHANGE in rnd.triggers:
             return False  # every cost changed
@@ -174,18 +224,27 @@ class Rounds:
     def _solve(self, problem: Problem, rnd: Round, omap: OccupancyMap | None, warm: bool = False) -> Plan:
         """Solve and verify once; the verdict (its times) is kept for _apply, which needs the same walk.
         With `warm`, a round with a small change is planned from the last plan (`_incremental`)."""
+        better, self._better = self._better, None
         try:
             if warm and self._incremental(problem, rnd):
                 assert self._last is not None
                 plan = replan(problem, self._last, self.cfg.method, check=False)
+                if better is not None:  # a background full solve beat the last plan: start from it too
+                    other = replan(problem, better, self.cfg.method, check=False)
+                    if _better(other, plan):
+                        other.notes.append("planned from the background full solve")
+                        plan = other
+                self._repaired = True
                 if grew(plan, problem, self._last):  # the check: a full solve, the better plan kept
                     full = solve(problem, self.cfg.method, check=False)
-                    plan = full if _better(full, plan) else plan
+                    self._repaired = not _better(full, plan)
+                    plan = plan if self._repaired else full
                     self._since_full = 0
                 else:
                     self._since_full += 1
             else:
                 plan = solve(problem, self.cfg.method, check=False)
+                self._repaired = False
                 self._since_full = 0 if warm else self._since_full
             verdict = verify(plan, problem)
             if not verdict.ok:
@@ -286,6 +345,11 @@ class Rounds:
         result.plan = plan
         result.assignment = self._apply(plan, problem, rnd, missing, now, result, wall)
         self._last = plan
+        if self._repaired and self.background() and rnd.triggers != {Trigger.REFRESH}:
+            # (a round that only adopted a refresh is not checked again: a full solve started it)
+            assert self.refresher is not None
+            self._sent[rnd.plan_id] = _score(plan)
+            self.refresher.submit(rnd.plan_id, problem, self.cfg.method)
         alpha = self.cfg.alpha
         elapsed = wall - rnd.started_wall + plan.solve_ms / 1e3
         self.delay_wall = (1 - alpha) * self.delay_wall + alpha * elapsed
@@ -402,6 +466,19 @@ class Rounds:
                              reason=f"no longer feasible: {reason}")
             self.out.event(now, EventKind.TASK_FAILED, None, t.id, rec.reason)
         return False
+
+
+def _score(plan: Plan) -> tuple[int, int, int, float]:
+    return len(plan.rejected), plan.robots_used, len(plan.activated), plan.total_distance
+
+
+def adopts(full: tuple[int, int, int, float], plan: tuple[int, int, int, float]) -> bool:
+    """Whether a full solve scoring `full` replaces a published plan scoring `plan` (rejections, robots,
+    woken robots, distance): fewer of the first three, or as many and REFRESH_MIN_GAIN shorter. (The
+    margin keeps two plans that differ by rounding from replacing each other round after round.)"""
+    if full[:3] != plan[:3]:
+        return full[:3] < plan[:3]
+    return full[3] < plan[3] * (1 - REFRESH_MIN_GAIN)
 
 
 def _better(a: Plan, b: Plan) -> bool:

@@ -35,6 +35,7 @@ from typing import Any
 import zenoh
 
 from coordinator.ledger import DEFAULT_PATH, Ledger, LedgerError
+from coordinator.refresh import BackgroundSolver
 from coordinator.solver import METHODS
 from coordinator.state import DEFAULT_SPEED_FACTOR, CoordinatorState, RoundResult
 from shared.bus.node import Node, StopFlag, run_node
@@ -89,6 +90,7 @@ class Config:
     overdue_grace: float = 10.0
     auth: str | None = None  # client auth file of a secured fleet (--auth / $JITFLEET_AUTH)
     horizon: float = 3600.0
+    refresh: str = "background"  # the periodic full solve: "background" (coordinator/refresh.py) or "inline"
 
 
 def parse_args(argv: list[str]) -> Config:
@@ -122,6 +124,11 @@ def parse_args(argv: list[str]) -> Config:
                          "delivery report is marked failed (default 10)")
     ap.add_argument("--horizon", type=float, default=3600.0,
                     help="fleet seconds ahead a delivery time may be; later ones are refused (default 3600)")
+    ap.add_argument("--refresh", choices=("background", "inline"), default="background",
+                    help="where the full solve that checks the incremental replans runs: 'background' (default) "
+                         "solves every replanned round's problem from scratch in a child process and plans a new "
+                         "round from it when it is better; 'inline' solves every 10th round from scratch in the "
+                         "round itself (that round waits for it: about 1 s at 400 open tasks of three classes)")
     ap.add_argument("--log-level", default="INFO", help="logging level on stderr (default INFO)")
     a = ap.parse_args(argv)
     if a.speed_factor <= 0 or a.speed_factor > 1.0:
@@ -133,7 +140,8 @@ def parse_args(argv: list[str]) -> Config:
     if not a.horizon > 0 or a.horizon == float("inf"):
         ap.error(f"--horizon must be a positive number of seconds, got {a.horizon}")
     return Config(a.connect, a.ns, a.map, a.method, a.speed_factor, a.row_deadline, a.ledger, a.world,
-                  a.tolerance, a.submit_timeout, a.grace, a.log_level, a.overdue_grace, a.auth, a.horizon)
+                  a.tolerance, a.submit_timeout, a.grace, a.log_level, a.overdue_grace, a.auth, a.horizon,
+                  a.refresh)
 
 
 # --- what the callbacks enqueue -------------------------------------------------------------------
@@ -597,6 +605,7 @@ class Service:
             held, self._held = self._held, []
             for item in held:
                 self.handle(item)
+        st.poll_refresh()
         if st.round is not None and st.round_ready(wall):
             t0 = time.perf_counter()
             res = st.finish_round(self.now(), wall)
@@ -764,6 +773,9 @@ def run(cfg: Config) -> int:
     except ValueError:
         log.warning("the ledger's list of decommissioned robots is unreadable; none restored")
     clock = WorldClock() if cfg.world else WallClock(start=time.time())
+    # started before the Zenoh session opens, with subprocess (docs: never fork after zenoh.open)
+    solver = BackgroundSolver() if cfg.refresh == "background" else None
+    state.rounds.refresher = solver
 
     def serve(node: Node) -> int:
         svc = Service(cfg, node.session, state, ledger, clock)
@@ -782,6 +794,8 @@ def run(cfg: Config) -> int:
     try:
         return run_node("coordinator", BusConfig(cfg.connect, cfg.ns, auth=cfg.auth), serve, stop=stop)
     finally:
+        if solver is not None:
+            solver.close()
         ledger.close()
 
 

@@ -303,6 +303,10 @@ class CoordinatorState:
     def finish_round(self, now: float, wall: float) -> RoundResult:
         return self.rounds.finish_round(now, wall, self.map)
 
+    def poll_refresh(self) -> bool:
+        """Take a finished background full solve (rounds.py): True if it beat its round's plan (a round is wanted)."""
+        return self.rounds.poll_refresh()
+
     # --- an operator's controls (coordinator/controls.py) -------------------------------------------
     def cancel(self, tid: str, now: float) -> ControlResult:
         """Cancel a task before its pick-up; refused (with a code) once it is loaded or ended."""
@@ -327,8 +331,11 @@ class CoordinatorState:
         for rec in self.tasks.values():
             counts[rec.state.value] = counts.get(rec.state.value, 0) + 1
         robots = {rid: r.status(now) for rid, r in sorted(self.robots.items())}
+        rounds = self.rounds
         plan = PlanStatus(**self.last_plan, discarded_rounds=self.discarded_rounds, stale_rows=self.stale_rows,
-                          pending=len(self.pending), in_flight=self.round.plan_id if self.round else None)
+                          pending=len(self.pending), in_flight=self.round.plan_id if self.round else None,
+                          refresh="background" if rounds.background() else "inline", refreshes=rounds.refreshes,
+                          refreshes_adopted=rounds.refreshes_adopted)
         return StatusReply(now, robots, {tid: rec.status() for tid, rec in self.tasks.items()}, plan,
                            dict(sorted(self.event_counts.items())), self._utilisation(now), counts)
 

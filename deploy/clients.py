@@ -220,6 +220,11 @@ def render_status(d: dict) -> str:
         out.append(f"last plan #{lp['id']}: {lp.get('tasks', 0)} open task(s), {lp.get('robots_used', 0)} robot(s) "
                    f"used, rows {_fmt(lp.get('rows_ms'))} ms, solve {_fmt(lp.get('solve_ms'))} ms, "
                    f"missing {', '.join(lp.get('missing') or []) or 'none'}")
+        if lp.get("refresh") == "background":
+            out.append(f"background full solves: {lp.get('refreshes', 0)} done, {lp.get('refreshes_adopted', 0)} "
+                       "better than their round's plan (each planned again from)")
+        elif lp.get("refresh"):
+            out.append("full solves: every 10th round, in the round (--refresh inline)")
     else:
         out.append("no plan yet")
     rows = [["ROBOT", "MODE", "LIVE", "POSE", "CURRENT", "CHAIN", "LAST SEEN"]]
