@@ -6,11 +6,13 @@ Two tables, every figure measured in this run, side by side on the same instance
    windows.py, what `solve` runs above WINDOWS_ABOVE tasks) beside today's single search
    (`solve(..., windows=False)`) on the same Problem; the single search runs in a child process with a
    time limit, since at 10,000 tasks it may not finish;
-2. a Poisson stream of events (arrivals, cancellations, lost robots) replayed on 400 open heterogeneous
-   tasks and on 2000 open tasks of one class: each event is planned by `replan` from the previous plan
-   and, for the comparison, by a full `solve`; the previous plan of the next event is the replan, or the
-   full solve on a refresh (every REFRESH-th event, and after a replan that grew the fleet or the
-   rejections, as coordinator/rounds.py does). Every plan passes the verifier.
+2. a Poisson stream of events (arrivals, cancellations, lost robots; EVENT_RATE per second) replayed on
+   400 open heterogeneous tasks and on 2000 open tasks of one class: each event is planned by `replan`
+   from the previous plan and, for the comparison, by a full `solve`, under both of the coordinator's
+   refresh policies side by side (`jitfleet coordinator --refresh`): `inline`, every REFRESH-th round
+   solved from scratch in the round; `background`, every repaired round's problem solved from scratch
+   beside the rounds and a round planned from it when it is better (`stream` says how it is replayed).
+   Every plan passes the verifier.
 Times are CPU seconds of this process (`time.process_time`), wall time beside them.
 """
 
@@ -24,7 +26,7 @@ import time
 
 import numpy as np
 
-from coordinator.rounds import FULL_REFRESH_EVERY
+from coordinator.rounds import FULL_REFRESH_EVERY, adopts
 from coordinator.solver import replan, solve
 from coordinator.solver.incremental import grew
 from coordinator.solver.windows import WINDOWS_ABOVE
@@ -34,6 +36,8 @@ from shared.verify import verify
 
 BASELINE_LIMIT_S = 600.0  # the single search's time limit per instance (child process, CPU and wall)
 REFRESH = FULL_REFRESH_EVERY
+REFRESH_POLICIES = ("inline", "background")  # as coordinator --refresh
+EVENT_RATE = 1.0  # events per wall second of the replayed stream: the background full solve's time to finish
 
 
 def scale_instance(M: int, seed: int):
@@ -92,20 +96,46 @@ def table_scale(cases, limit: float, log) -> tuple[list[str], list[str]]:
     return lines, missed
 
 
-def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], log):
-    """Replay `events` Poisson events on M open tasks; per event: kind, replan CPU ms, wall ms, full CPU ms,
-    robots and rejections (replan - full), distance drift (%, same fleet), and whether it was a refresh."""
+def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], log, refresh: str = "background"):
+    """Replay `events` Poisson events (EVENT_RATE per wall second) on M open tasks as the coordinator's rounds
+    plan them with `refresh` (REFRESH_POLICIES):
+    - inline: every REFRESH-th round is solved from scratch in the round;
+    - background: the full solve of each repaired round runs beside the rounds (coordinator/refresh.py: one
+      at a time, the newest waiting problem next), taking its measured CPU time; when it finishes and beats
+      the plan of its round (`adopts`), a round is planned from it and from the last plan, the better kept.
+    Both: a repair that used more robots or rejected more than the plan before it is checked with a full
+    solve at once, the better kept. Per event: kind, replan CPU ms, wall ms, full CPU ms, the round's CPU ms
+    (what the coordinator spends before it publishes), robots and rejections of the published plan minus the
+    full solve's, its distance drift (%, same fleet), whether a full solve was adopted since the event
+    before, the replan's robots minus the previous plan's, and whether the full solve of the instance before
+    had fewer robots than the published plan (a refresh in time would have brought them)."""
     rng = np.random.default_rng(seed)
+    gaps = np.random.default_rng(seed + 1).exponential(1.0 / EVENT_RATE, events)  # wall s before each event
     if classes == 1:
         robots = random_robots(60, rng)
         pool = random_tasks(M + events + 1, rng, rate=0.5)
     else:
         robots, pool = heterogeneous(M + events + 1, max(6, M // 3), seed, rate=0.25)
     live, open_, nxt = list(robots), pool[:M], M
-    previous = solve(build_problem(live, open_, 0.0))
+    current = build_problem(live, open_, 0.0)
+    previous = prev_full = solve(current)
     kinds, weights = list(mix), np.array(list(mix.values()))
-    since, rows = 0, []
-    for _ in range(events):
+    since, rows, t = 0, [], 0.0
+    fulls: list = []  # per event: (full plan, its CPU s)
+    sent: dict[int, tuple] = {}  # event -> the score of the plan its round published (background)
+    job: tuple[int, float] | None = None  # (event, finish time) the background solver works on
+    waiting: int | None = None
+    for e in range(events):
+        t += gaps[e]
+        adopted = False
+        while job is not None and job[1] <= t:  # background solves finished before this event
+            j, done = job
+            job = None
+            if adopts(_score(fulls[j][0]), sent[j]):  # a REFRESH round on the problem of that moment
+                cand = replan(current, fulls[j][0], check=False)
+                previous, adopted = _best(cand, previous), True
+            if waiting is not None:
+                job, waiting = (waiting, done + fulls[waiting][1]), None
         kind = kinds[int(rng.choice(len(kinds), p=weights / weights.sum()))]
         if kind == "arrival":
             open_, nxt = open_ + [pool[nxt]], nxt + 1
@@ -125,49 +155,76 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
         full = solve(problem, check=False)
         full_cpu = (time.process_time() - c0) * 1e3
         assert verify(full, problem).ok
-        same = inc.robots_used == full.robots_used and len(inc.rejected) == len(full.rejected)
-        drift = (inc.total_distance / full.total_distance - 1) * 100 if same else float("nan")
-        since += 1
-        refresh = since >= REFRESH or grew(inc, problem, previous)
-        rows.append((kind, cpu, wall, full_cpu, inc.robots_used - full.robots_used,
-                     len(inc.rejected) - len(full.rejected), drift, refresh, inc.robots_used - previous.robots_used))
-        previous, since = (full, 0) if refresh else (inc, since)
+        fulls.append((full, full_cpu / 1e3))
+        check = grew(inc, problem, previous)  # the coordinator's check: a full solve at once, the better kept
+        published, round_cpu = (_best(full, inc), cpu + full_cpu) if check else (inc, cpu)
+        if refresh == "inline":  # every REFRESH-th round solved from scratch, in the round
+            since += 1
+            if since >= REFRESH:
+                published, round_cpu = full, full_cpu
+            if since >= REFRESH or check:
+                since, adopted = 0, True
+        elif published is inc:  # a repaired round: its problem to the background solver
+            sent[e] = _score(published)
+            if job is None:
+                job = (e, t + full_cpu / 1e3)
+            else:
+                waiting = e
+        same = published.robots_used == full.robots_used and len(published.rejected) == len(full.rejected)
+        drift = (published.total_distance / full.total_distance - 1) * 100 if same else float("nan")
+        rows.append((kind, cpu, wall, full_cpu, round_cpu, published.robots_used - full.robots_used,
+                     len(published.rejected) - len(full.rejected), drift, adopted,
+                     inc.robots_used - previous.robots_used, prev_full.robots_used < published.robots_used))
+        previous, prev_full, current = published, full, problem
     return rows
 
 
+def _score(plan):
+    return len(plan.rejected), plan.robots_used, len(plan.activated), plan.total_distance
+
+
+def _best(a, b):
+    return a if _score(a) < _score(b) else b
+
+
 def table_stream(specs, log) -> tuple[list[str], list[str]]:
-    lines = ["| open tasks | classes | event | events | replan CPU p50 / p99 (ms) | wall p50 / p99 (ms) | "
-             "full solve CPU p50 (ms) | robots replan vs full: fewer / same / more | more than the plan before | "
-             "more rejections | "
+    lines = ["| open tasks | classes | refresh | event | events | replan CPU p50 / p99 (ms) | wall p50 / p99 (ms) | "
+             "round CPU p99 (ms) | full solve CPU p50 (ms) | robots published vs full: fewer / same / more | "
+             "of the more: the full solve before had fewer | more than the plan before | more rejections | "
              "drift, same fleet: median / p90 / max | within 0.5 % |",
-             "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     missed = []
     for M, classes, events, mix, target in specs:
-        log(f"  stream: {M} open tasks, {classes} class(es), {events} events ...")
-        rows = stream(M, events, 7, classes, mix, log)
-        for kind in mix:
-            rs = [r for r in rows if r[0] == kind]
-            if not rs:
-                continue
-            cpu, wall = np.array([r[1] for r in rs]), np.array([r[2] for r in rs])
-            d = np.array([r[6] for r in rs if r[6] == r[6]])
-            fewer, more = sum(r[4] < 0 for r in rs), sum(r[4] > 0 for r in rs)
-            within = f"{(d <= 0.5).mean() * 100:.0f} %" if len(d) else "-"
-            ds = (f"{np.median(d):+.2f} % / {np.percentile(d, 90):+.2f} % / {d.max():+.2f} %" if len(d) else "-")
-            lines.append(f"| {M} | {classes} | {kind} | {len(rs)} | {np.percentile(cpu, 50):.1f} / "
-                         f"{np.percentile(cpu, 99):.1f} | {np.percentile(wall, 50):.1f} / "
-                         f"{np.percentile(wall, 99):.1f} | "
-                         f"{np.median([r[3] for r in rs]):.0f} | {fewer} / {len(rs) - fewer - more} / {more} | "
-                         f"{sum(r[8] > 0 for r in rs)} | "
-                         f"{sum(r[5] > 0 for r in rs)} | {ds} | {within} |")
-            if kind == "arrival" and np.percentile(cpu, 99) > target:
-                missed.append(f"{M} open tasks, {classes} class(es): arrival p99 {np.percentile(cpu, 99):.1f} ms "
-                              f"> {target:g} ms")
-            if kind == "arrival" and (more or (d > 0.5).any()):
-                missed.append(f"{M} open tasks, {classes} class(es): {more} arrival(s) with more robots than the "
-                              f"full solve, {int((d > 0.5).sum())} more than 0.5 % above its distance")
-        refreshes = sum(r[7] for r in rows)
-        lines.append(f"| {M} | {classes} | all | {len(rows)} | | | | | | | | {refreshes} refreshes |")
+        for refresh in REFRESH_POLICIES:
+            log(f"  stream: {M} open tasks, {classes} class(es), {events} events, refresh {refresh} ...")
+            rows = stream(M, events, 7, classes, mix, log, refresh)
+            for kind in mix:
+                rs = [r for r in rows if r[0] == kind]
+                if not rs:
+                    continue
+                cpu, wall = np.array([r[1] for r in rs]), np.array([r[2] for r in rs])
+                d = np.array([r[7] for r in rs if r[7] == r[7]])
+                fewer, more = sum(r[5] < 0 for r in rs), sum(r[5] > 0 for r in rs)
+                known = sum(r[5] > 0 and r[10] for r in rs)
+                within = f"{(d <= 0.5).mean() * 100:.0f} %" if len(d) else "-"
+                ds = (f"{np.median(d):+.2f} % / {np.percentile(d, 90):+.2f} % / {d.max():+.2f} %" if len(d) else "-")
+                lines.append(f"| {M} | {classes} | {refresh} | {kind} | {len(rs)} | {np.percentile(cpu, 50):.1f} / "
+                             f"{np.percentile(cpu, 99):.1f} | {np.percentile(wall, 50):.1f} / "
+                             f"{np.percentile(wall, 99):.1f} | {np.percentile([r[4] for r in rs], 99):.0f} | "
+                             f"{np.median([r[3] for r in rs]):.0f} | {fewer} / {len(rs) - fewer - more} / {more} | "
+                             f"{known} | {sum(r[9] > 0 for r in rs)} | "
+                             f"{sum(r[6] > 0 for r in rs)} | {ds} | {within} |")
+                if refresh != "background" or kind != "arrival":
+                    continue
+                if np.percentile(cpu, 99) > target:
+                    missed.append(f"{M} open tasks, {classes} class(es): arrival p99 {np.percentile(cpu, 99):.1f} ms "
+                                  f"> {target:g} ms")
+                if more or (d > 0.5).any():
+                    missed.append(f"{M} open tasks, {classes} class(es): {more} arrival(s) with more robots than the "
+                                  f"full solve, {int((d > 0.5).sum())} more than 0.5 % above its distance")
+            adopted = sum(r[8] for r in rows)
+            what = "full solves in the rounds" if refresh == "inline" else "background full solves adopted"
+            lines.append(f"| {M} | {classes} | {refresh} | all | {len(rows)} | | | | | | | | | | {adopted} {what} |")
     return lines, missed
 
 
@@ -191,14 +248,19 @@ def tables(quick: bool, log, only: str | None = None) -> tuple[list[str], list[s
             "Each event is planned from the previous plan (`coordinator.solver.replan`: the windows around the "
             "change re-solved, the rest of the chains kept; with several classes, then every class solved exactly "
             "on the repaired labels and the shortest chains dissolved by insertion) and, beside it, from scratch "
-            "(`solve`); drift is the "
-            "replan's distance over the full solve's where both have the same fleet and rejections. The previous "
-            f"plan of the next event is the replan, or the full solve on a refresh (every {REFRESH}th event, and "
-            "after a replan that used more robots or rejected more than the plan before it, as the coordinator's "
-            "rounds do). Arrivals are the next tasks of the stream; a cancellation removes an open task at "
-            "random, a lost robot is one with work. \"More than the plan before\": replans that used more robots "
-            "than the plan they started from (the coordinator checks those with a full solve at once). "
-            "Targets: arrival p99 <= 50 ms at 400 heterogeneous tasks and <= 10 ms at 2000 tasks of one class; "
+            "(`solve`). Events come at 1 per s (Poisson). Two refresh policies side by side, as "
+            f"`jitfleet coordinator --refresh`: `inline`, every {REFRESH}th round is solved from scratch in the "
+            "round; `background`, the full solve of every repaired round runs beside the rounds (one at a time, "
+            "the newest waiting problem next, each taking its measured CPU time) and, when it finishes and beats "
+            "its round's plan, a round is planned from it and from the last plan, the better kept. In both, a "
+            "repair that used more robots or rejected more than the plan before it is checked with a full solve "
+            "at once, the better kept. The published plan is compared with the full solve of the same instance: "
+            "drift is its distance over the full solve's where both have the same fleet and rejections. Round "
+            "CPU = what the coordinator spends before it publishes. Arrivals are the next tasks of the stream; a "
+            "cancellation removes an open task at random, a lost robot is one with work. \"More than the plan "
+            "before\": replans that used more robots than the plan they started from. "
+            "Targets (the background policy, the default): arrival p99 <= 50 ms at 400 heterogeneous tasks and "
+            "<= 10 ms at 2000 tasks of one class; "
             "every arrival's plan with the full solve's fleet and within 0.5 % of its distance.", ""]
     n = 20 if quick else 200
     mix = {"arrival": 0.6, "cancellation": 0.3, "robot lost": 0.1}
