@@ -212,12 +212,21 @@ def tcp_counters() -> dict[str, int]:
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of a process so far (Linux /proc; nan elsewhere)."""
+    """User + system CPU seconds so far of a process and of its live descendants (the coordinator's background
+    solver, coordinator/refresh.py, is its child): Linux /proc; nan elsewhere."""
     try:
         f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+        own = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return float("nan")
+    kids: list[int] = []
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/children") as fh:
+                kids += [int(x) for x in fh.read().split()]
+    except OSError:
+        pass
+    return own + sum(c for c in map(cpu_seconds, kids) if c == c)
 
 
 def make_task(rng, omap, t_deliver: float, tid: str):
@@ -491,7 +500,8 @@ def projection(out, profile: str, n_target: int = 500) -> list[str]:
     lines = [f"\n### Projection to a {n_target}-robot fleet (from the `{profile}` rows above)\n",
              "Linear fits over the agent counts measured in this run, per open-task count: bytes of cost rows per "
              "round, plan request size, and the coordinator's CPU per round (all its work for a round: rows "
-             "intake, solve, verification, publishing; `/proc/<pid>/stat`). One round per arrival; rates are "
+             "intake, solve, verification, publishing, and its background full solve; `/proc/<pid>/stat` of it and "
+             "its child). One round per arrival; rates are "
              "given at 1 arrival per second.\n",
              "| open tasks | measured at agents | rows per round (msgs) | row bytes per round | request bytes | "
              f"coordinator CPU ms/round | at {n_target}: row bytes/round | request fan-out bytes/round | "
