@@ -121,9 +121,10 @@ class BackgroundSolver:
         return frame
 
     def _died(self, why: str) -> None:
-        if self.alive:  # (SIGTERM: the whole process group is being stopped, this coordinator too)
-            level = logging.INFO if self.proc.poll() == -signal.SIGTERM else logging.WARNING
-            log.log(level, "the background solver %s; full solves run in the rounds from now on", why)
+        if self.alive and self.proc.poll() == -signal.SIGTERM:  # its process group is stopping, this coordinator too
+            log.info("the background solver was stopped (SIGTERM)")
+        elif self.alive:
+            log.warning("the background solver %s; full solves run in the rounds from now on", why)
         self.alive, self.busy, self._next = False, None, None
 
     def close(self, timeout: float = 2.0) -> None:
