@@ -31,7 +31,7 @@ from coordinator.records import (
 )
 from coordinator.registry import Registry
 from coordinator.solver import replan, solve
-from coordinator.solver.incremental import grew
+from coordinator.solver.incremental import REPLAN_FULL_BELOW, grew
 from coordinator.taskbook import TaskBook
 from shared.costs import Problem, build_problem
 from shared.maps import OccupancyMap
@@ -61,6 +61,8 @@ class Refresher(Protocol):
     alive: bool
 
     def submit(self, key: int, problem: Problem, method: str) -> None: ...
+
+    def pending(self) -> set[int]: ...
 
     def poll(self) -> tuple[int, Plan | None, str, float] | None: ...
 
@@ -180,6 +182,14 @@ class Rounds:
         """Whether full solves run off the loop (a live background solver, lexicographic method)."""
         return self.refresher is not None and self.refresher.alive and self.cfg.method == "lexicographic"
 
+    def refresh_mode(self) -> str:
+        """What checks the repairs (the status's `refresh`): "background", "inline" (every FULL_REFRESH_EVERY-th
+        round from scratch: `--refresh inline`, or the background solver stopped), or "none" (a method
+        without repairs: every round is solved from scratch)."""
+        if self.cfg.method != "lexicographic":
+            return "none"
+        return "background" if self.background() else "inline"
+
     def poll_refresh(self) -> bool:
         """Take a finished background full solve, if any: one that beats the plan of its round
         (`adopts`) is kept for the next round, which this starts (Trigger.REFRESH). Returns whether."""
@@ -225,6 +235,8 @@ class Rounds:
         """Solve and verify once; the verdict (its times) is kept for _apply, which needs the same walk.
         With `warm`, a round with a small change is planned from the last plan (`_incremental`)."""
         better, self._better = self._better, None
+        if better is not None:  # this round plans from it: a round it triggered is no longer needed
+            self.out.triggers.discard(Trigger.REFRESH)
         try:
             if warm and self._incremental(problem, rnd):
                 assert self._last is not None
@@ -246,12 +258,16 @@ class Rounds:
                 plan = solve(problem, self.cfg.method, check=False)
                 self._repaired = False
                 self._since_full = 0 if warm else self._since_full
+            if not self._repaired:  # a full solve here: what the background solver may still return is older
+                self._sent.clear()
             verdict = verify(plan, problem)
             if not verdict.ok:
                 raise PlanRejected(verdict)
             self._verdict = (plan, problem, verdict)
             return plan
         except PlanRejected as e:
+            self._repaired = False  # (its problem, from the agents' rows, is not one to solve again)
+            self._sent.clear()
             log.warning("plan %d from agents' rows failed verification (%s); recomputing every row locally",
                         rnd.plan_id, e)
             local = build_problem(problem.robots, rnd.tasks, rnd.request.t_ref, omap, self.cfg.speed_factor)
@@ -345,11 +361,15 @@ class Rounds:
         result.plan = plan
         result.assignment = self._apply(plan, problem, rnd, missing, now, result, wall)
         self._last = plan
-        if self._repaired and self.background() and rnd.triggers != {Trigger.REFRESH}:
-            # (a round that only adopted a refresh is not checked again: a full solve started it)
+        if (self._repaired and self.background() and rnd.triggers != {Trigger.REFRESH}
+                and len(problem.tasks) >= REPLAN_FULL_BELOW):
+            # (a round that only adopted a refresh is not checked again: a full solve started it; below
+            # REPLAN_FULL_BELOW tasks the replan ran the full solve itself and kept the better plan)
             assert self.refresher is not None
-            self._sent[rnd.plan_id] = _score(plan)
             self.refresher.submit(rnd.plan_id, problem, self.cfg.method)
+            live = self.refresher.pending()  # only these can still come back
+            self._sent = {k: v for k, v in self._sent.items() if k in live}
+            self._sent[rnd.plan_id] = _score(plan)
         alpha = self.cfg.alpha
         elapsed = wall - rnd.started_wall + plan.solve_ms / 1e3
         self.delay_wall = (1 - alpha) * self.delay_wall + alpha * elapsed

@@ -334,7 +334,7 @@ class CoordinatorState:
         rounds = self.rounds
         plan = PlanStatus(**self.last_plan, discarded_rounds=self.discarded_rounds, stale_rows=self.stale_rows,
                           pending=len(self.pending), in_flight=self.round.plan_id if self.round else None,
-                          refresh="background" if rounds.background() else "inline", refreshes=rounds.refreshes,
+                          refresh=rounds.refresh_mode(), refreshes=rounds.refreshes,
                           refreshes_adopted=rounds.refreshes_adopted)
         return StatusReply(now, robots, {tid: rec.status() for tid, rec in self.tasks.items()}, plan,
                            dict(sorted(self.event_counts.items())), self._utilisation(now), counts)

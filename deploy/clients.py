@@ -222,9 +222,10 @@ def render_status(d: dict) -> str:
                    f"missing {', '.join(lp.get('missing') or []) or 'none'}")
         if lp.get("refresh") == "background":
             out.append(f"background full solves: {lp.get('refreshes', 0)} done, {lp.get('refreshes_adopted', 0)} "
-                       "better than their round's plan (each planned again from)")
-        elif lp.get("refresh"):
-            out.append("full solves: every 10th round, in the round (--refresh inline)")
+                       "of them better than their round's plan and planned from")
+        elif lp.get("refresh") == "inline":
+            out.append("full solves: every 10th round, in the round (--refresh inline, or the background solver "
+                       "stopped: see the coordinator's log)")
     else:
         out.append("no plan yet")
     rows = [["ROBOT", "MODE", "LIVE", "POSE", "CURRENT", "CHAIN", "LAST SEEN"]]

@@ -502,7 +502,7 @@ class PlanStatus:
     in_flight: int | None = None  # the plan id of the round in flight
     clock: ClockStatus | None = None
     ledger: str = ""
-    refresh: str = ""  # where the checking full solve runs: "background" (a child process) or "inline"
+    refresh: str = ""  # what checks the repairs: "background" (a child), "inline" or "none" (coordinator/rounds.py)
     refreshes: int = 0  # background full solves finished
     refreshes_adopted: int = 0  # ... that beat their round's plan, each planned again from in a new round
 

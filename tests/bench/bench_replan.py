@@ -28,7 +28,7 @@ import numpy as np
 
 from coordinator.rounds import FULL_REFRESH_EVERY, adopts
 from coordinator.solver import replan, solve
-from coordinator.solver.incremental import grew
+from coordinator.solver.incremental import REPLAN_FULL_BELOW, grew
 from coordinator.solver.windows import WINDOWS_ABOVE
 from shared.costs import build_problem
 from shared.generate import heterogeneous, random_robots, random_tasks
@@ -108,7 +108,10 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
     (what the coordinator spends before it publishes), robots and rejections of the published plan minus the
     full solve's, its distance drift (%, same fleet), whether a full solve was adopted since the event
     before, the replan's robots minus the previous plan's, and whether the full solve of the instance before
-    had fewer robots than the published plan (a refresh in time would have brought them)."""
+    had fewer robots than the published plan (a refresh in time would have brought them), and whether the
+    repair was checked with a full solve in the round. Also returns the CPU ms of each adopting round's replan.
+    Not modelled: an adopting round's rows round (a request to every agent, ~50 ms of wall at 20 agents), and
+    the child's wall time beyond its CPU time (it is niced: on a busy machine it takes longer)."""
     rng = np.random.default_rng(seed)
     gaps = np.random.default_rng(seed + 1).exponential(1.0 / EVENT_RATE, events)  # wall s before each event
     if classes == 1:
@@ -125,6 +128,7 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
     sent: dict[int, tuple] = {}  # event -> the score of the plan its round published (background)
     job: tuple[int, float] | None = None  # (event, finish time) the background solver works on
     waiting: int | None = None
+    refresh_cpu: list[float] = []  # CPU ms of each adopting round's replan from the background plan
     for e in range(events):
         t += gaps[e]
         adopted = False
@@ -132,7 +136,9 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
             j, done = job
             job = None
             if adopts(_score(fulls[j][0]), sent[j]):  # a REFRESH round on the problem of that moment
+                c0 = time.process_time()
                 cand = replan(current, fulls[j][0], check=False)
+                refresh_cpu.append((time.process_time() - c0) * 1e3)
                 previous, adopted = _best(cand, previous), True
             if waiting is not None:
                 job, waiting = (waiting, done + fulls[waiting][1]), None
@@ -164,7 +170,7 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
                 published, round_cpu = full, full_cpu
             if since >= REFRESH or check:
                 since, adopted = 0, True
-        elif published is inc:  # a repaired round: its problem to the background solver
+        elif published is inc and len(problem.tasks) >= REPLAN_FULL_BELOW:  # a repaired round: to the solver
             sent[e] = _score(published)
             if job is None:
                 job = (e, t + full_cpu / 1e3)
@@ -174,9 +180,9 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
         drift = (published.total_distance / full.total_distance - 1) * 100 if same else float("nan")
         rows.append((kind, cpu, wall, full_cpu, round_cpu, published.robots_used - full.robots_used,
                      len(published.rejected) - len(full.rejected), drift, adopted,
-                     inc.robots_used - previous.robots_used, prev_full.robots_used < published.robots_used))
+                     inc.robots_used - previous.robots_used, prev_full.robots_used < published.robots_used, check))
         previous, prev_full, current = published, full, problem
-    return rows
+    return rows, refresh_cpu
 
 
 def _score(plan):
@@ -197,7 +203,7 @@ def table_stream(specs, log) -> tuple[list[str], list[str]]:
     for M, classes, events, mix, target in specs:
         for refresh in REFRESH_POLICIES:
             log(f"  stream: {M} open tasks, {classes} class(es), {events} events, refresh {refresh} ...")
-            rows = stream(M, events, 7, classes, mix, log, refresh)
+            rows, refresh_cpu = stream(M, events, 7, classes, mix, log, refresh)
             for kind in mix:
                 rs = [r for r in rows if r[0] == kind]
                 if not rs:
@@ -223,8 +229,12 @@ def table_stream(specs, log) -> tuple[list[str], list[str]]:
                     missed.append(f"{M} open tasks, {classes} class(es): {more} arrival(s) with more robots than the "
                                   f"full solve, {int((d > 0.5).sum())} more than 0.5 % above its distance")
             adopted = sum(r[8] for r in rows)
-            what = "full solves in the rounds" if refresh == "inline" else "background full solves adopted"
-            lines.append(f"| {M} | {classes} | {refresh} | all | {len(rows)} | | | | | | | | | | {adopted} {what} |")
+            if refresh == "inline":
+                what = f"{adopted} full solves in the rounds"
+            else:
+                what = (f"{adopted} background full solves adopted"
+                        + (f" (their rounds' replan CPU p50 {np.median(refresh_cpu):.0f} ms)" if refresh_cpu else ""))
+            lines.append(f"| {M} | {classes} | {refresh} | all | {len(rows)} | | | | | | | | | | {what} |")
     return lines, missed
 
 

@@ -133,7 +133,8 @@ def main(argv=None) -> int:
           "`off` (open router, `--insecure`), `acl` (user/password and the generated access control, default "
           "deny: what `jitfleet up` runs) and `tls` (the same over mutual TLS, `--tls`); runs interleaved (off, acl, "
           "tls, off, ...), the same task stream in each. Replan latency = trigger -> every agent holds its new "
-          "chain; detection = signal -> the coordinator's robot_unreachable event (run_config of bench_fleet). The bench's observer is one extra "
+          "chain; detection = signal -> the coordinator's robot_unreachable event (run_config of bench_fleet). "
+          "The bench's observer is one extra "
           "user allowed to subscribe to and query the namespace (docstring).\n")
     print("| open tasks | bus | runs | samples | lost | rows missing | total p50 ms | total p99 ms | rows p50 ms | "
           "publish->held p50 ms | coordinator CPU ms/round | p50 / off | p99 / off |")

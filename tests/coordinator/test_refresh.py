@@ -93,11 +93,20 @@ class Standin:
     def submit(self, key, problem, method) -> None:
         self.sent.append((key, problem, method))
 
+    def pending(self):
+        return {key for key, _, _ in self.sent[-2:]}
+
     def poll(self):
         return self.results.pop(0) if self.results else None
 
 
 H = register("H", (10.0, 8.0), speed=0.8, skills=("heavy",))
+
+
+@pytest.fixture
+def small(monkeypatch):
+    """Rounds send problems of any size (the real threshold, REPLAN_FULL_BELOW, is 120 tasks)."""
+    monkeypatch.setattr(rounds_mod, "REPLAN_FULL_BELOW", 0)
 
 
 def _round(st, k, regs=(A, B, H)):
@@ -110,7 +119,7 @@ def _round(st, k, regs=(A, B, H)):
     return rnd, res
 
 
-def test_a_repaired_round_goes_to_the_background_and_no_round_is_solved_from_scratch_in_it():
+def test_a_repaired_round_goes_to_the_background_and_no_round_is_solved_from_scratch_in_it(small):
     st = make(None, A, B, H)
     bg = st.rounds.refresher = Standin()
     how = []
@@ -126,7 +135,7 @@ def test_a_repaired_round_goes_to_the_background_and_no_round_is_solved_from_scr
     assert st.status(0.0).last_plan.refresh == "inline"
 
 
-def test_a_better_background_plan_starts_a_round_planned_from_it_and_a_worse_one_does_not(monkeypatch):
+def test_a_better_background_plan_starts_a_round_planned_from_it_and_a_worse_one_does_not(monkeypatch, small):
     st = make(None, A, B, H)
     bg = st.rounds.refresher = Standin()
     _round(st, 0)
@@ -145,20 +154,24 @@ def test_a_better_background_plan_starts_a_round_planned_from_it_and_a_worse_one
     starts = []
     real = rounds_mod.replan
 
+    made = []
+
     def spy(problem, previous, *a, **kw):
         starts.append(previous)
-        return real(problem, previous, *a, **kw)
+        made.append(real(problem, previous, *a, **kw))
+        return made[-1]
     monkeypatch.setattr(rounds_mod, "replan", spy)
     rnd = st.begin_round(0.0, 0.0)
     assert rnd is not None and rnd.triggers == {Trigger.REFRESH}
     answer_all(st, rnd, [A, B, H])
-    assert finish(st, rnd).plan is not None
+    res = finish(st, rnd)
     assert starts[-1] is better and len(starts) == 2  # the last plan and the background one, the better kept
+    assert rounds_mod._score(res.plan) == min(rounds_mod._score(p) for p in made)
     assert len(bg.sent) == 2  # a round that only adopted a refresh is not sent again
     assert st.poll_refresh() is False and st.rounds._better is None
 
 
-def test_a_failed_background_solve_changes_nothing():
+def test_a_failed_background_solve_changes_nothing(small):
     st = make(None, A, B, H)
     bg = st.rounds.refresher = Standin()
     _round(st, 0)
@@ -168,9 +181,97 @@ def test_a_failed_background_solve_changes_nothing():
 
 
 @pytest.mark.parametrize("method", ["dream", "milp"])
-def test_other_methods_refresh_inline(method):
+def test_other_methods_have_no_repairs_to_check(method, small):
     st = make(None, A, B, H, method=method)
     bg = st.rounds.refresher = Standin()
     _round(st, 0)
     _round(st, 1)
-    assert bg.sent == [] and st.status(0.0).last_plan.refresh == "inline"
+    assert bg.sent == [] and st.status(0.0).last_plan.refresh == "none"
+
+
+def test_below_the_replans_own_full_solve_threshold_nothing_is_sent():
+    st = make(None, A, B, H)
+    bg = st.rounds.refresher = Standin()
+    for k in range(3):
+        _round(st, k)
+    assert bg.sent == [] and st.status(0.0).last_plan.refresh == "background"
+
+
+def test_a_refresh_that_lands_while_a_round_is_in_flight_is_used_by_that_round_not_by_another(small):
+    st = make(None, A, B, H)
+    bg = st.rounds.refresher = Standin()
+    _round(st, 0)
+    rnd, res = _round(st, 1)
+    key, problem, _ = bg.sent[-1]
+    st.submit(submit((5, 2), (7, 5), 80.0, tid="t9"), 0.0, 0.0, "k9")
+    rnd = st.begin_round(0.0, 0.0)  # in flight when the background plan lands
+    better = dataclasses.replace(solve(problem, check=False), total_distance=res.plan.total_distance * 0.5)
+    bg.results.append((key, better, "", 5.0))
+    assert st.poll_refresh() and Trigger.REFRESH in st.triggers
+    answer_all(st, rnd, [A, B, H])
+    assert finish(st, rnd).plan is not None
+    assert Trigger.REFRESH not in st.triggers and st.rounds._better is None  # no second round for it
+
+
+def test_a_round_whose_plan_failed_verification_is_not_sent(monkeypatch, small):
+    from shared.verify import Verdict
+
+    st = make(None, A, B, H)
+    bg = st.rounds.refresher = Standin()
+    _round(st, 0)
+    real = rounds_mod.verify
+    calls = []
+
+    def once_bad(plan, problem):
+        calls.append(1)
+        return Verdict(["made to fail"]) if len(calls) == 1 else real(plan, problem)
+    monkeypatch.setattr(rounds_mod, "verify", once_bad)
+    _round(st, 1)  # its repair "fails": recomputed from local rows, solved from scratch
+    assert calls and bg.sent == []
+
+
+PARENT = """
+import sys
+from coordinator.refresh import BackgroundSolver
+from tests.coordinator.test_refresh import _problem
+solver = BackgroundSolver()
+solver.submit(1, _problem(700, 0), "lexicographic")
+print(solver.proc.pid, flush=True)
+sys.stdin.read()  # until killed
+"""
+
+
+def _cpu_s(pid: int) -> float:
+    import os
+
+    with open(f"/proc/{pid}/stat") as fh:
+        f = fh.read().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_the_child_dies_with_its_parent_even_in_the_middle_of_a_solve():
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from tests.integration.test_refresh import _gone
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    parent = subprocess.Popen([sys.executable, "-c", PARENT], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True, cwd=root)
+    try:
+        child = int(parent.stdout.readline())
+        deadline = time.monotonic() + 60
+        while _cpu_s(child) < 1.0:  # the child's imports, then the problem: well into the solve
+            assert time.monotonic() < deadline, "the child never got busy"
+            time.sleep(0.05)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(5)
+        deadline = time.monotonic() + 1.0  # the solve of 700 tasks takes several seconds more
+        while not _gone(child):
+            assert time.monotonic() < deadline, "the child went on solving after its parent was killed"
+            time.sleep(0.02)
+    finally:
+        parent.kill()
+        parent.wait(5)

@@ -1,5 +1,6 @@
-"""The coordinator's background full solve (coordinator/refresh.py) as a real process: it runs on repaired
-rounds (status counts it), and it never outlives the coordinator, on SIGTERM or on kill -9."""
+"""The coordinator's background full solve (coordinator/refresh.py) as a real process beside a real
+coordinator: status reports it, and it never outlives the coordinator, on SIGTERM or on kill -9. (What it is
+sent and what is adopted: tests/coordinator/test_refresh.py, also with the child process for real.)"""
 
 from __future__ import annotations
 
@@ -50,16 +51,15 @@ def _submit(fleet, pick: str, drop: str, due: str, tid: str) -> None:  # noqa: F
     assert p.returncode == 0 and json.loads(p.stdout)["accepted"], p.stdout + p.stderr
 
 
-def test_repaired_rounds_are_solved_again_in_the_background_and_sigterm_ends_the_solver(fleet):  # noqa: F811
+def test_the_coordinator_runs_a_background_solver_and_sigterm_ends_it(fleet):  # noqa: F811
     fleet.wait_status(both_live, 10, "both agents registered")
     solver = _solver_of(fleet.coordinator.pid)
     _submit(fleet, "4,4", "8,4", "+30", "a1")  # the first plan: a full solve
-    _submit(fleet, "12,12", "14,10", "+40", "a2")  # one new task: repaired from the last plan ...
-    d = fleet.wait_status(lambda d: d["last_plan"]["refreshes"] >= 1, 10, "a background full solve finished")
-    assert d["last_plan"]["refresh"] == "background"
-    # ... which is the optimum here, so nothing is adopted and no extra round runs
-    assert d["last_plan"]["refreshes_adopted"] == 0 and d["tasks"]["a2"]["state"] == "planned"
-    assert "background full solves: " in fleet.cli("status").stdout
+    _submit(fleet, "12,12", "14,10", "+40", "a2")  # one new task: repaired from the last plan, which at two
+    d = fleet.status()  # tasks ran the full solve itself (REPLAN_FULL_BELOW): nothing to send the solver
+    assert d["last_plan"]["refresh"] == "background" and d["last_plan"]["refreshes"] == 0
+    assert d["tasks"]["a2"]["state"] == "planned" and not _gone(solver)
+    assert "background full solves: 0 done" in fleet.cli("status").stdout
     fleet.coordinator.signal(signal.SIGTERM)  # only the coordinator: it must end its solver itself
     assert fleet.coordinator.proc.wait(15) == 0
     _wait_gone(solver, 5, "the background solver after the coordinator's SIGTERM")
