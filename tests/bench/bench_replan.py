@@ -193,7 +193,7 @@ def _best(a, b):
     return a if _score(a) < _score(b) else b
 
 
-def table_stream(specs, log) -> tuple[list[str], list[str]]:
+def table_stream(specs, log, seed: int = 7) -> tuple[list[str], list[str]]:
     lines = ["| open tasks | classes | refresh | event | events | replan CPU p50 / p99 (ms) | wall p50 / p99 (ms) | "
              "round CPU p99 (ms) | full solve CPU p50 (ms) | robots published vs full: fewer / same / more | "
              "of the more: the full solve before had fewer | more than the plan before | more rejections | "
@@ -203,7 +203,7 @@ def table_stream(specs, log) -> tuple[list[str], list[str]]:
     for M, classes, events, mix, target in specs:
         for refresh in REFRESH_POLICIES:
             log(f"  stream: {M} open tasks, {classes} class(es), {events} events, refresh {refresh} ...")
-            rows, refresh_cpu = stream(M, events, 7, classes, mix, log, refresh)
+            rows, refresh_cpu = stream(M, events, seed, classes, mix, log, refresh)
             for kind in mix:
                 rs = [r for r in rows if r[0] == kind]
                 if not rs:
@@ -238,7 +238,7 @@ def table_stream(specs, log) -> tuple[list[str], list[str]]:
     return lines, missed
 
 
-def tables(quick: bool, log, only: str | None = None) -> tuple[list[str], list[str]]:
+def tables(quick: bool, log, only: str | None = None, seed: int = 7) -> tuple[list[str], list[str]]:
     out = ["### Three robot classes at warehouse scale: windows beside the single search", "",
            f"Above {WINDOWS_ABOVE} tasks `solve` runs the heterogeneous label search window by window "
            "(coordinator/solver/windows.py); the single search is today's `solve(..., windows=False)` on the same "
@@ -274,7 +274,7 @@ def tables(quick: bool, log, only: str | None = None) -> tuple[list[str], list[s
             "every arrival's plan with the full solve's fleet and within 0.5 % of its distance.", ""]
     n = 20 if quick else 200
     mix = {"arrival": 0.6, "cancellation": 0.3, "robot lost": 0.1}
-    lines, missed2 = table_stream([(400, 3, n, mix, 50.0), (2000, 1, n // 2, {"arrival": 1.0}, 10.0)], log)
+    lines, missed2 = table_stream([(400, 3, n, mix, 50.0), (2000, 1, n // 2, {"arrival": 1.0}, 10.0)], log, seed)
     out += lines
     missed += missed2
     out += ["", "Targets: " + ("all met." if not missed else "missed: " + "; ".join(missed) + ".")]
@@ -285,11 +285,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tests.bench.bench_replan", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer instances and events (a smoke run)")
+    ap.add_argument("--seed", type=int, default=7,
+                    help="the replayed stream's seed (instances, events and their gaps; default 7, the README's)")
     ap.add_argument("--only", choices=("scale", "stream"),
                     help="only the first table (windows beside the single search) or only the second (replans on "
                          "a Poisson stream); default: both")
     args = ap.parse_args(argv)
-    out, missed = tables(args.quick, lambda m: print(m, file=sys.stderr, flush=True), args.only)
+    out, missed = tables(args.quick, lambda m: print(m, file=sys.stderr, flush=True), args.only, args.seed)
     print("\n".join(out))
     return 1 if missed else 0
 
