@@ -42,7 +42,8 @@ _HEADER = struct.Struct("!I")
 
 def _write(stream: IO[bytes], obj: Any) -> None:
     data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-    stream.write(_HEADER.pack(len(data)) + data)
+    stream.write(_HEADER.pack(len(data)))
+    stream.write(data)
     stream.flush()
 
 
@@ -182,7 +183,8 @@ class BackgroundSolver:
 
 def _die_with_parent() -> None:
     """Linux: SIGKILL this process when its parent dies (kill -9 of the coordinator in the middle of a
-    solve: without it the child finished that solve first, seconds when niced on a busy machine)."""
+    solve: without it the child finished that solve first, seconds when niced on a busy machine). The
+    signal comes when the parent *thread* that started it ends: the service starts it on its main thread."""
     try:
         import ctypes
 
@@ -194,12 +196,12 @@ def _die_with_parent() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """The child: solve each problem read from stdin, write each plan to stdout, until stdin closes."""
-    from coordinator.solver import solve
-
     args = sys.argv[1:] if argv is None else argv
     _die_with_parent()
     if args and os.getppid() != int(args[0]):  # the coordinator died before the death signal was armed
         return 0
+    from coordinator.solver import solve  # (after: the import takes a while)
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C reaches the whole process group: the parent ends us
     try:
         os.nice(NICE)

@@ -32,6 +32,7 @@ from coordinator.records import (
 from coordinator.registry import Registry
 from coordinator.solver import replan, solve
 from coordinator.solver.incremental import REPLAN_FULL_BELOW, grew
+from coordinator.solver.incremental import plan_score as _score
 from coordinator.taskbook import TaskBook
 from shared.costs import Problem, build_problem
 from shared.maps import OccupancyMap
@@ -488,10 +489,6 @@ class Rounds:
         return False
 
 
-def _score(plan: Plan) -> tuple[int, int, int, float]:
-    return len(plan.rejected), plan.robots_used, len(plan.activated), plan.total_distance
-
-
 def adopts(full: tuple[int, int, int, float], plan: tuple[int, int, int, float]) -> bool:
     """Whether a full solve scoring `full` replaces a published plan scoring `plan` (rejections, robots,
     woken robots, distance): fewer of the first three, or as many and REFRESH_MIN_GAIN shorter. (The
@@ -503,5 +500,4 @@ def adopts(full: tuple[int, int, int, float], plan: tuple[int, int, int, float])
 
 def _better(a: Plan, b: Plan) -> bool:
     """Whether plan a beats b lexicographically: rejections, robots, woken robots, distance."""
-    return ((len(a.rejected), a.robots_used, len(a.activated), a.total_distance)
-            < (len(b.rejected), b.robots_used, len(b.activated), b.total_distance))
+    return _score(a) < _score(b)

@@ -89,7 +89,7 @@ def replan(problem: Problem, previous: Plan | None, method: str = "lexicographic
         plan = _plan_of(ch, usable, method, t0, pre)
     if len(tasks) < REPLAN_FULL_BELOW:
         full = solve(problem, method, check=False)
-        if _plan_score(full) < _plan_score(plan):
+        if plan_score(full) < plan_score(plan):
             full.notes.append(how + "; the full solve did better")
             plan = full
     plan.notes.append(how)
@@ -160,7 +160,8 @@ def _plan_of(ch: _Chains, robot_ok: BoolArray, method: str, t0: float, pre: list
     return Plan(chains, activated, rest, rejected, distance, ch.solves, (time.perf_counter() - t0) * 1e3, method)
 
 
-def _plan_score(plan: Plan) -> tuple[int, int, int, float]:
+def plan_score(plan: Plan) -> tuple[int, int, int, float]:
+    """A plan's lexicographic score, lower is better: rejections, robots, woken robots, distance."""
     return len(plan.rejected), plan.robots_used, len(plan.activated), plan.total_distance
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from coordinator.rounds import FULL_REFRESH_EVERY, adopts
 from coordinator.solver import replan, solve
 from coordinator.solver.incremental import REPLAN_FULL_BELOW, grew
+from coordinator.solver.incremental import plan_score as _score
 from coordinator.solver.windows import WINDOWS_ABOVE
 from shared.costs import build_problem
 from shared.generate import heterogeneous, random_robots, random_tasks
@@ -183,10 +184,6 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
                      inc.robots_used - previous.robots_used, prev_full.robots_used < published.robots_used, check))
         previous, prev_full, current = published, full, problem
     return rows, refresh_cpu
-
-
-def _score(plan):
-    return len(plan.rejected), plan.robots_used, len(plan.activated), plan.total_distance
 
 
 def _best(a, b):
