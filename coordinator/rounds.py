@@ -199,8 +199,7 @@ class Rounds:
             return False
         key, plan, err, cpu_ms = got
         self.refreshes += 1
-        sent = self._sent.pop(key, None)
-        self._sent = {k: v for k, v in self._sent.items() if k > key}  # older ones were dropped unsolved
+        sent = self._sent.pop(key, None)  # (it holds only keys that may come back: see finish_round)
         if plan is None:
             log.warning("background full solve for plan %d failed: %s", key, err)
             return False

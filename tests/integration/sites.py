@@ -38,7 +38,8 @@ import shutil
 import subprocess
 import sys
 import uuid
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 
 NET = "10.213"  # a private /16 no real network here uses; each Sites takes one /24 of it
 OBSERVER_HOST = 254
@@ -174,3 +175,24 @@ class Sites:
     def _routes(self, verb: str, a: str, b: str) -> None:
         for here, there in ((a, b), (b, a)):
             _must("netns", "exec", self.ns[here], "ip", "route", verb, "blackhole", f"{self.addr[there]}/32")
+
+
+@contextmanager
+def sites_for_test(names: str, **kw) -> Iterator[Sites]:
+    """A test's network of sites: skipped (pytest) where it cannot be built, torn down after, and checked
+    to leave nothing behind (namespaces, links, processes)."""
+    import pytest
+
+    why = why_not()
+    if why:
+        pytest.skip(why)
+    s = Sites(names, **kw)
+    try:
+        s.up()
+    except SitesError as e:
+        pytest.skip(f"cannot build the test network: {e}")
+    try:
+        yield s
+    finally:
+        s.down()
+        assert not s.left(), s.left()

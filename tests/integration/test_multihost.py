@@ -18,7 +18,7 @@ import pytest
 
 from deploy.process import Child
 from tests.integration.fleet_probe import check
-from tests.integration.sites import Sites, SitesError, why_not
+from tests.integration.sites import sites_for_test
 from tests.integration.test_security import fleet_config, start_fleet, stop_all
 
 pytestmark = [pytest.mark.integration, pytest.mark.netns]
@@ -27,19 +27,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture
 def hosts():
-    why = why_not()
-    if why:
-        pytest.skip(why)
-    h = Sites("abc")
-    try:
-        h.up()
-    except SitesError as e:
-        pytest.skip(f"cannot build the test network: {e}")
-    try:
+    with sites_for_test("abc") as h:
         yield h
-    finally:
-        h.down()
-        assert not h.left(), h.left()
 
 
 HOST_OF = {"router": "a", "coordinator": "a", "world": "b"}  # every agent: c

@@ -36,7 +36,7 @@ import pytest
 from deploy.process import python_module
 from shared.msgs_fleet import EventKind, SubmitTask
 from tests.integration.conftest import FleetHarness
-from tests.integration.sites import Sites, SitesError, why_not
+from tests.integration.sites import sites_for_test
 from tests.integration.stations import CHG, PACK, PICK
 from tests.integration.test_faults import TERMINAL, actual_of, poses_at
 
@@ -49,19 +49,8 @@ AFTER_DELIVERY = 5.0  # and this long after the holders delivered
 
 @pytest.fixture
 def sites():
-    why = why_not()
-    if why:
-        pytest.skip(why)
-    s = Sites("ab", observer=True)
-    try:
-        s.up()
-    except SitesError as e:
-        pytest.skip(f"cannot build the test network: {e}")
-    try:
+    with sites_for_test("ab", observer=True) as s:
         yield s
-    finally:
-        s.down()
-        assert not s.left(), s.left()
 
 
 @pytest.fixture
