@@ -332,3 +332,18 @@ def test_heterogeneous_plans_on_sparse_candidate_matrices(seed):
     assert len(plan.rejected) == len(ref.rejected)
     assert plan.robots_used <= ref.robots_used + 1
     assert plan.total_distance <= ref.total_distance * 1.05 or plan.robots_used < ref.robots_used
+
+
+def test_the_distance_lagrangian_goes_on_while_it_has_found_nothing_better(monkeypatch):
+    """On this instance its default 20 steps find no labels better than the incumbent, and the full solve
+    stops 5 % above what more steps reach (found by search over the bench's instance family: 4 of 24
+    instances of 240 and 300 tasks change, each for the better). Steps that go on (DISTANCE_EXTEND) reach it."""
+    import coordinator.solver.lagrangians as lagrangians
+
+    problem = build_problem(*heterogeneous(240, 80, 4, rate=0.25), 0.0)
+    monkeypatch.setattr(lagrangians, "DISTANCE_EXTEND", 1)
+    stopped = solve(problem)
+    monkeypatch.setattr(lagrangians, "DISTANCE_EXTEND", 3)
+    extended = solve(problem)  # verified (check=True)
+    assert (len(extended.rejected), extended.robots_used) == (len(stopped.rejected), stopped.robots_used)
+    assert extended.total_distance < 0.97 * stopped.total_distance
