@@ -13,10 +13,7 @@ A heterogeneous repair (up to REPLAN_IMPROVE_MAX tasks) is then improved within 
 per class: the fewest robots, then the least distance, for the tasks each class holds; never worse than
 the repaired chains, which are one of its solutions), then the shortest chains are dissolved by
 insertion (`_LabelSearch.dissolve`: a chain whose every task fits into other chains of classes able to
-do it saves its robot). When a task or a robot left the plan (a cancellation, a started task, a lost
-robot) the fleet may shrink only once other tasks change class, so the fleet phase on class covers
-(`_LabelSearch.reduce_fleet`, ImproveBudget.fleet_covers_shrunk maximum matchings) runs too: a pure
-arrival skips it. Each step keeps only a better score, so the plan is never worse than the
+do it saves its robot). Each step keeps only a better score, so the plan is never worse than the
 repair, which is never worse than the previous plan plus what the change needs. One class skips it:
 its windows are solved exactly already, and a whole-class solve is the full solve.
 
@@ -58,11 +55,7 @@ class ImproveBudget:
     machine's load): chains tried by the insertion dissolve, rounds of tail exchanges and relocations."""
 
     dissolve: int = 6
-    fleet_covers: int = 0  # class covers of the fleet phase when nothing left the plan (0: none; measured: no
-    #                        robot saved on the bench's stream at 60)
-    fleet_covers_shrunk: int = 200  # ... and when a task or a robot left it, which may free a robot (measured on
-    #                                 the bench's stream at 400 tasks: the full solve's fleet after every
-    #                                 cancellation, for 70-120 ms of CPU; 400 covers did no better, for 190 ms p99)
+    fleet_covers: int = 0  # (0: no cover-based fleet phase; measured: no robot saved on the bench's stream)
     polish: int = 0  # (0: none; measured: 2 of 200 events within 0.5 % more, for twice the CPU time)
     descend: int = 0  # (0: none; measured: 10 exact solves cost 60 ms and saved no robot)
 
@@ -90,8 +83,7 @@ def replan(problem: Problem, previous: Plan | None, method: str = "lexicographic
         ch.window(a, b, params)
     how = f"replan: {len(changed)} change(s) repaired from the previous plan"
     if improve and len(tasks) <= REPLAN_IMPROVE_MAX and ch.L > 1:
-        sols, solves = _improve(problem, ch, ch.solutions(), usable, weights, tasks, improve,
-                                _shrunk(problem, previous))
+        sols, solves = _improve(problem, ch, ch.solutions(), usable, weights, tasks, improve)
         plan = _plan_from(problem, sols, usable, method, solves, t0, pre)
     else:
         plan = _plan_of(ch, usable, method, t0, pre)
@@ -109,12 +101,10 @@ def replan(problem: Problem, previous: Plan | None, method: str = "lexicographic
 
 
 def _improve(problem: Problem, ch: _Chains, sols: list[ClassSolution], usable: BoolArray, weights: FloatArray,
-             tasks: IntArray, budget: ImproveBudget, shrunk: bool = False) -> tuple[list[ClassSolution], int]:
+             tasks: IntArray, budget: ImproveBudget) -> tuple[list[ClassSolution], int]:
     """The bounded improvement after the windows' repair (module docstring): every class solved
-    exactly on the repaired labels, chains dissolved by insertion, the fleet phase on class covers
-    (`budget.fleet_covers_shrunk` of them if `shrunk`: a task or robot left the plan, else
-    `budget.fleet_covers`), then tail exchanges and relocations across classes. Each step keeps only
-    what scores better, so the result is never worse than `sols`."""
+    exactly on the repaired labels, chains dissolved by insertion, then tail exchanges and relocations
+    across classes. Each step keeps only what scores better, so the result is never worse than `sols`."""
     K = _Classes(problem, usable, weights, CANDIDATES)
     sets: list[set[int]] = [set() for _ in range(ch.L)]
     for j in np.nonzero(ch.label >= 0)[0].tolist():
@@ -124,9 +114,8 @@ def _improve(problem: Problem, ch: _Chains, sols: list[ClassSolution], usable: B
         return sols, ch.solves + K.solves
     if budget.dissolve:
         search.dissolve(budget.dissolve)
-    covers = budget.fleet_covers_shrunk if shrunk else budget.fleet_covers
-    if covers and search.score[1]:
-        search.reduce_fleet(covers)
+    if budget.fleet_covers and search.score[1]:
+        search.reduce_fleet(budget.fleet_covers)
     if budget.polish:
         search.polish(budget.polish)
     if budget.descend:
@@ -191,13 +180,6 @@ def _expected(problem: Problem, previous: Plan) -> tuple[int, int]:
     rejected = sum(1 for r in previous.rejected if r.task in ids)
     robots = sum(1 for chain in previous.chains.values() if any(t in ids for t in chain))
     return rejected, robots
-
-
-def _shrunk(problem: Problem, previous: Plan) -> bool:
-    """Whether a task of `previous`'s chains, or a robot that had one, is no longer in `problem`."""
-    ids = {t.id for t in problem.tasks}
-    robots = {r.id for r in problem.robots}
-    return any(rid not in robots or any(t not in ids for t in chain) for rid, chain in previous.chains.items())
 
 
 def _windows(changed: list[int], block: int, M: int) -> list[tuple[int, int]]:

@@ -156,7 +156,6 @@ def test_windows_on_a_small_dense_problem_verify(sweeps):
 # 2. fleet reduction: a chain of the repaired plan (among the ImproveBudget.dissolve shortest, of at most
 #    DISSOLVE_MAX_LEN tasks) whose tasks all fit, one by one, into the other chains of classes able to do them
 #    has its robot saved: the plan uses at least one robot fewer than the repair left.
-# 3. after a task or robot left the plan, the fleet phase on class covers also moves tasks between classes.
 
 
 def _split(problem, plan, latest=np.inf):
@@ -253,36 +252,6 @@ def test_dissolve_empties_a_chain_whose_tasks_fit_into_other_classes_chains():
     plan = _plan_from(problem, search.sols, usable, "lexicographic", K.solves, 0.0, pre)
     assert verify(plan, problem).ok
     assert _task_ids(plan) == sorted(t.id for t in tasks)
-
-
-def test_after_a_cancellation_the_fleet_phase_saves_a_robot_the_dissolve_does_not():
-    """3. a task that left the plan may free a robot only once other tasks change class: the fleet phase on
-    class covers (ImproveBudget.fleet_covers_shrunk) finds it where the dissolve alone does not. Above
-    REPLAN_FULL_BELOW, so no full solve runs beside the replan."""
-    from coordinator.solver.incremental import ImproveBudget
-
-    robots, tasks = heterogeneous(160, 53, 0, rate=0.25)
-    previous = solve(build_problem(robots, tasks, 0.0))
-    tasks2 = tasks[:63] + tasks[64:]
-    problem = build_problem(robots, tasks2, 0.0)
-    assert len(problem.tasks) >= incremental.REPLAN_FULL_BELOW
-    without = replan(problem, previous, improve=ImproveBudget(fleet_covers_shrunk=0))
-    inc = replan(problem, previous)
-    assert verify(inc, problem).ok
-    assert _task_ids(inc) == sorted(t.id for t in tasks2)
-    assert len(inc.rejected) == len(without.rejected) == 0
-    assert inc.robots_used <= without.robots_used - 1
-
-
-@pytest.mark.parametrize("kind", KINDS)
-def test_the_fleet_phase_runs_when_a_task_or_robot_left_the_plan_not_on_an_arrival(kind):
-    robots, tasks = heterogeneous(41, 14, 2, rate=0.3)
-    previous = solve(build_problem(robots, tasks[:-1], 0.0))
-    robots2, tasks2 = _event(kind, robots, tasks, previous, 3)
-    planned = {t for chain in previous.chains.values() for t in chain}
-    if kind == "cancel":
-        assert (set(t.id for t in tasks[:-1]) - set(t.id for t in tasks2)) <= planned  # a planned task left
-    assert incremental._shrunk(build_problem(robots2, tasks2, 0.0), previous) == (kind != "arrive")
 
 
 @settings(max_examples=examples(8), deadline=None, suppress_health_check=[HealthCheck.too_slow])
