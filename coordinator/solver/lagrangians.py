@@ -25,8 +25,8 @@ DISTANCE_TRIALS = 2  # ... and solves exactly this many of them, those with the 
 DISTANCE_PRED = 24  # predecessors kept per task in its matchings (cheapest and latest-due, as in _prune)
 DISTANCE_ROBOTS = 6  # robots kept per task in its matchings (the nearest)
 DISTANCE_EXTEND = 3  # with its default steps, it goes on to up to this many times them while it has found no
-#                      better labels (measured on the bench's 400-task stream: 22 of 25 full solves that had
-#                      stopped 1-4 % above the repaired plan reach it, for ~0.3 s more; the rest are unchanged)
+#                      better labels (measured on the bench's 400-task stream: of 25 full solves that had
+#                      stopped 1-4 % above the repaired plan, 22 end 1-4 % lower, for ~0.3 s more each)
 DISTANCE_THETA = 1.0  # its first step, in Polyak units (deflected steps and 0.5 measured worse)
 
 
