@@ -22,7 +22,7 @@ class, each class is solved exactly on its own tasks (one assignment), and the l
   priced in distance units, the classes decoupled into sparse matchings; its labels close most of
   what the moves below leave (at 400 tasks 3-5 % above the MILP before it, 0.4-0.6 % with it); its
   steps go on while it has found nothing better (without that, 1 in 8 full solves of the bench's
-  400-task stream stopped 1-4 % above what more steps reach);
+  400-task stream stopped 1-4 % above the plan the repairs held; most now reach it);
 - cheap moves priced from the matrices and confirmed by exact class solves: fleet-reducing moves and
   ejections on the covers, relocation by cheapest insertion, and tail exchanges between chains of
   different classes (2-opt* across classes, which also merges two chains);
