@@ -13,6 +13,8 @@ Two tables, every figure measured in this run, side by side on the same instance
    solved from scratch in the round; `background`, every repaired round's problem solved from scratch
    beside the rounds and a round planned from it when it is better (`stream` says how it is replayed).
    Every plan passes the verifier.
+With `--only lagrangian`, a third: `solve` with the distance Lagrangian's longer steps (what it runs) beside
+its default steps alone, on instances of the same family.
 Times are CPU seconds of this process (`time.process_time`), wall time beside them.
 """
 
@@ -235,6 +237,39 @@ def table_stream(specs, log, seed: int = 7) -> tuple[list[str], list[str]]:
     return lines, missed
 
 
+def table_extend(cases, log) -> list[str]:
+    """The distance Lagrangian with its longer steps (lagrangians.DISTANCE_EXTEND, what `solve` runs) beside
+    its default steps alone (DISTANCE_EXTEND = 1), on the same instances (`scale_instance`); every plan verified."""
+    from coordinator.solver import lagrangians
+
+    lines = ["| tasks | instances (seeds) | plans that differ | distance where they differ, longer vs default | "
+             "fleet or rejections differ | CPU, longer / default |", "|---:|---:|---:|---|---:|---:|"]
+    extend = lagrangians.DISTANCE_EXTEND
+    for M, seeds in cases:
+        gains, fleet, cpu = [], 0, [0.0, 0.0]
+        for seed in seeds:
+            log(f"  distance Lagrangian steps: {M} tasks, seed {seed} ...")
+            problem = build_problem(*scale_instance(M, seed), 0.0)
+            scores = []
+            for k, x in enumerate((1, extend)):
+                lagrangians.DISTANCE_EXTEND = x
+                try:
+                    c0 = time.process_time()
+                    scores.append(_score(solve(problem)))  # verified (check=True)
+                    cpu[k] += time.process_time() - c0
+                finally:
+                    lagrangians.DISTANCE_EXTEND = extend
+            a, b = scores
+            if a[:3] != b[:3]:
+                fleet += 1
+            elif a != b:
+                gains.append((b[3] / a[3] - 1) * 100)
+        shown = ", ".join(f"{g:+.2f} %" for g in gains) or "-"
+        lines.append(f"| {M} | {len(seeds)} ({seeds[0]}-{seeds[-1]}) | {len(gains) + fleet} | {shown} | {fleet} | "
+                     f"{cpu[1] / cpu[0]:.2f} |")
+    return lines
+
+
 def tables(quick: bool, log, only: str | None = None, seed: int = 7) -> tuple[list[str], list[str]]:
     out = ["### Three robot classes at warehouse scale: windows beside the single search", "",
            f"Above {WINDOWS_ABOVE} tasks `solve` runs the heterogeneous label search window by window "
@@ -244,6 +279,14 @@ def tables(quick: bool, log, only: str | None = None, seed: int = 7) -> tuple[li
            "above 1000 tasks). Targets: 2000 tasks <= 0.6 s, 10,000 <= 5 s of CPU, fleet never above the "
            "single search's, distance within 1 % of it where the fleets are equal.", ""]
     cases = [(2000, 0)] if quick else [(2000, 0), (2000, 1), (2000, 2), (10000, 0)]
+    if only == "lagrangian":
+        return ["### The distance Lagrangian's longer steps beside its default steps", "",
+                "`solve` on instances of the bench's heterogeneous family (`scale_instance`: M // 3 robots of three "
+                "classes, Poisson deliveries at 0.25 per s), with the distance Lagrangian's steps going on while it "
+                "has found no better labels (up to `lagrangians.DISTANCE_EXTEND` times its default steps) and with "
+                "its default steps alone; CPU summed over the instances.", ""] + table_extend(
+                    [(240, [0, 1])] if quick else [(240, list(range(12))), (300, list(range(12))),
+                                                   (400, list(range(4)))], log), []
     if only == "stream":
         out, missed = [], []
     else:
@@ -284,9 +327,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer instances and events (a smoke run)")
     ap.add_argument("--seed", type=int, default=7,
                     help="the replayed stream's seed (instances, events and their gaps; default 7, the README's)")
-    ap.add_argument("--only", choices=("scale", "stream"),
-                    help="only the first table (windows beside the single search) or only the second (replans on "
-                         "a Poisson stream); default: both")
+    ap.add_argument("--only", choices=("scale", "stream", "lagrangian"),
+                    help="only the first table (windows beside the single search), only the second (replans on "
+                         "a Poisson stream), or only the distance Lagrangian's longer steps beside its default "
+                         "ones; default: the first two")
     args = ap.parse_args(argv)
     out, missed = tables(args.quick, lambda m: print(m, file=sys.stderr, flush=True), args.only, args.seed)
     print("\n".join(out))

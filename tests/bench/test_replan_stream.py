@@ -1,7 +1,8 @@
 """tests/bench/bench_replan.py's replay of the coordinator's two refresh policies, on a small stream: every
 plan it compares passes the verifier (asserted inside); the inline policy solves at least every REFRESH-th
 round from scratch in the round; the background one publishes the repair (or, checked, the better of it and
-the full solve) and adopts background full solves only from REPLAN_FULL_BELOW tasks up, as rounds.py does."""
+the full solve) and adopts background full solves only from REPLAN_FULL_BELOW tasks up, as rounds.py does.
+Also its table of the distance Lagrangian's longer steps beside its default ones (`table_extend`)."""
 
 from __future__ import annotations
 
@@ -32,3 +33,14 @@ def test_the_stream_replays_each_policy(refresh, m):
     else:
         assert len(refresh_cpu) >= sum(r[8] for r in rows)  # (two may land between the same two events)
         assert bool(refresh_cpu) == any(r[8] for r in rows)
+
+
+def test_the_lagrangian_table_compares_both_step_rules_and_puts_the_constant_back():
+    from coordinator.solver import lagrangians
+
+    before = lagrangians.DISTANCE_EXTEND
+    (row,) = br.table_extend([(240, [4])], lambda m: None)[2:]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:3] == ["240", "1 (4-4)", "1"]  # seed 4 plans differently (tests/coordinator/solver/test_solver.py)
+    assert float(cells[3].split()[0]) < -3.0 and cells[4] == "0"
+    assert lagrangians.DISTANCE_EXTEND == before
