@@ -24,9 +24,11 @@ DISTANCE_RECOVER = 2  # it recovers labels every this many steps (from its 5th o
 DISTANCE_TRIALS = 2  # ... and solves exactly this many of them, those with the fewest chains
 DISTANCE_PRED = 24  # predecessors kept per task in its matchings (cheapest and latest-due, as in _prune)
 DISTANCE_ROBOTS = 6  # robots kept per task in its matchings (the nearest)
-DISTANCE_EXTEND = 3  # with its default steps, it goes on to up to this many times them while it has found no
-#                      better labels (measured on the bench's 400-task stream: of 25 full solves that had
-#                      stopped 1-4 % above the repaired plan, 22 end 1-4 % lower, for ~0.3 s more each)
+DISTANCE_EXTEND = 3  # with its default steps, it goes on to up to this many times them, and at most
+#                      DISTANCE_STEPS_MAX steps, while it has found no better labels (measured on the bench's
+#                      400-task stream: of 25 full solves that had stopped 1-4 % above the repaired plan, 22 end
+#                      1-4 % lower, for ~0.3 s more each; at 110 tasks, 60 steps already, more changed no plan)
+DISTANCE_STEPS_MAX = 60  # (the default steps' own upper clip)
 DISTANCE_THETA = 1.0  # its first step, in Polyak units (deflected steps and 0.5 measured worse)
 
 
@@ -317,9 +319,9 @@ def _distance_lagrangian(problem: Problem, robot_ok: BoolArray, weights: FloatAr
     where z is ambiguous (no class or several cover a task, the incumbent's among them), or every
     priority order of the classes; the DISTANCE_TRIALS candidates with the fewest class chains (covers)
     within the incumbent's fleet are solved exactly. With the default `iters`, steps go on in as many
-    again, up to DISTANCE_EXTEND times them, while no labels have beaten the incumbent. Returns the best
-    labels if they beat the incumbent, else None. Rejected tasks keep their labels and stay out of the
-    relaxation."""
+    again, up to DISTANCE_EXTEND times them and DISTANCE_STEPS_MAX steps, while no labels have beaten the
+    incumbent. Returns the best labels if they beat the incumbent, else None. Rejected tasks keep their
+    labels and stay out of the relaxation."""
     L = len(problem.classes)
     rejected = _rejected_set(search.sols)
     T = np.array(sorted(set(search.cls_of) - rejected), dtype=np.int64)
@@ -331,7 +333,8 @@ def _distance_lagrangian(problem: Problem, robot_ok: BoolArray, weights: FloatAr
     if not flex.any():
         return None
     extend = DISTANCE_EXTEND if iters is None else 1  # (the windows give their own steps, and keep them)
-    iters = int(np.clip(DISTANCE_WORK // len(T), 20, 60)) if iters is None else iters
+    iters = int(np.clip(DISTANCE_WORK // len(T), 20, DISTANCE_STEPS_MAX)) if iters is None else iters
+    most = max(iters, min(extend * iters, DISTANCE_STEPS_MAX))
     kept = [frozenset(j for j in rejected if search.cls_of[j] == c) for c in range(L)]
     relax = _CoverMatchings(problem, robot_ok, weights, elig, T, K.cls, None if K.free is None else K.paid)
     fleet = search.score[1]
@@ -375,8 +378,8 @@ def _distance_lagrangian(problem: Problem, robot_ok: BoolArray, weights: FloatAr
                     best_sets, best_score, incumbent = sets, score, lab
                     if score[:3] == search.score[:3]:
                         target = min(target, score[3])
-        if it == limit - 1 and best_sets is None and limit < extend * iters:
-            limit += iters  # nothing better yet: the relaxation has not settled at this fleet, go on
+        if it == limit - 1 and best_sets is None and limit < most:
+            limit = min(limit + iters, most)  # nothing better yet: the relaxation has not settled at this fleet
         if target - best_lb <= 1e-6 * max(target, 1.0):
             break  # the relaxation proves the best labels optimal for it
         g = np.where(flex, 1.0 - cover, 0.0)

@@ -336,7 +336,7 @@ def test_heterogeneous_plans_on_sparse_candidate_matrices(seed):
 
 def test_the_distance_lagrangian_goes_on_while_it_has_found_nothing_better(monkeypatch):
     """On this instance its default steps (33 at 240 tasks) find no labels better than the incumbent, and the
-    full solve stops 5 % above what more steps reach (found by search over the bench's instance family: 4 of
+    full solve stops 5 % above what more steps reach (found by search over the bench's instance family: 3 of
     24 instances of 240 and 300 tasks change, each for the better). Steps that go on (DISTANCE_EXTEND) reach it."""
     import coordinator.solver.lagrangians as lagrangians
 
