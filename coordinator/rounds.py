@@ -90,6 +90,7 @@ class Rounds:
         self.refresher: Refresher | None = None  # set by the service (--refresh background)
         self._sent: dict[int, tuple[int, int, int, float]] = {}  # plan id -> score of the plan the refresh is for
         self._better: Plan | None = None  # a background full solve that beat its round's plan, for the next round
+        self._adopting: Plan | None = None  # the one the round in flight plans from: kept if that round is discarded
         self.refreshes = 0  # background full solves finished
         self.refreshes_adopted = 0  # ... that beat their round's plan (and started a round)
         self._repaired = False  # whether the last _solve's plan was a repair of the last plan
@@ -213,6 +214,13 @@ class Rounds:
         self.out.trigger(Trigger.REFRESH)
         return True
 
+    def _keep_adopting(self) -> None:
+        """The round that planned from a background full solve was not applied: keep that plan for the next
+        round, unless a newer one landed meanwhile (it was solved on a later problem)."""
+        if self._adopting is not None and self._better is None:
+            self._better = self._adopting
+        self._adopting = None
+
     # --- solving -----------------------------------------------------------------------------------------
     def _incremental(self, problem: Problem, rnd: Round) -> bool:
         """Whether this round may be planned from the last plan (FULL_REFRESH_EVERY)."""
@@ -237,6 +245,7 @@ class Rounds:
         better, self._better = self._better, None
         if better is not None:  # this round plans from it: a round it triggered is no longer needed
             self.out.triggers.discard(Trigger.REFRESH)
+            self._adopting = better
         try:
             if warm and self._incremental(problem, rnd):
                 assert self._last is not None
@@ -343,6 +352,7 @@ class Rounds:
             log.exception("plan %d failed", rnd.plan_id)
             result.error = f"planning failed: {e}"
             self.round = None
+            self._keep_adopting()
             for p in rnd.pending:
                 result.replies.append((p.token, SubmitReply(False, p.task.id, f"internal error: {e}",
                                                             ReplyCode.INTERNAL)))
@@ -353,6 +363,7 @@ class Rounds:
         if stale:
             self.round = None
             self.discarded_rounds += 1
+            self._keep_adopting()  # the next round (STALE_PLAN) plans from it instead
             self.book.requeue_first(rnd.pending)  # decided by the next round
             self.out.trigger(Trigger.STALE_PLAN)
             result.discarded, result.error = True, f"plan {rnd.plan_id} discarded: {stale}"
@@ -360,7 +371,7 @@ class Rounds:
             return result
         result.plan = plan
         result.assignment = self._apply(plan, problem, rnd, missing, now, result, wall)
-        self._last = plan
+        self._last, self._adopting = plan, None
         if (self._repaired and self.background() and rnd.triggers != {Trigger.REFRESH}
                 and len(problem.tasks) >= REPLAN_FULL_BELOW):
             # (a round that only adopted a refresh is not checked again: a full solve started it; below

@@ -213,6 +213,57 @@ def test_a_refresh_that_lands_while_a_round_is_in_flight_is_used_by_that_round_n
     assert Trigger.REFRESH not in st.triggers and st.rounds._better is None  # no second round for it
 
 
+def test_a_background_plan_whose_round_is_discarded_as_stale_is_planned_from_by_the_next_round(monkeypatch, small):
+    from shared.msgs_fleet import AgentReport
+
+    st = make(None, A, B, H)
+    bg = st.rounds.refresher = Standin()
+    _round(st, 0)
+    rnd, res = _round(st, 1)
+    key, problem, _ = bg.sent[-1]
+    better = dataclasses.replace(solve(problem, check=False), total_distance=res.plan.total_distance * 0.5)
+    bg.results.append((key, better, "", 5.0))
+    assert st.poll_refresh()
+    starts = []
+    real = rounds_mod.replan
+
+    def spy(problem, previous, *a, **kw):
+        starts.append(previous)
+        return real(problem, previous, *a, **kw)
+    monkeypatch.setattr(rounds_mod, "replan", spy)
+    rnd = st.begin_round(0.0, 0.0)
+    assert rnd is not None and rnd.triggers == {Trigger.REFRESH}
+    answer_all(st, rnd, [A, B, H])
+    holder = next(rid for rid, chain in res.plan.chains.items() if "t1" in chain)
+    other = next(rid for rid in ("A", "B") if rid != holder)
+    st.on_report(AgentReport(other, "started", 0.1, (3.0, 2.0), "t1"), 0.1)  # t1 changes hands meanwhile
+    assert finish(st, rnd, now=0.1).discarded
+    assert better in starts and st.rounds._better is better  # kept for the next round, not lost
+    starts.clear()
+    rnd = st.begin_round(0.1, 0.1)
+    assert rnd is not None and Trigger.STALE_PLAN in rnd.triggers
+    answer_all(st, rnd, [A, B, H])
+    res = finish(st, rnd, now=0.1)
+    assert res.plan is not None and not res.discarded
+    assert better in starts and st.rounds._better is None and st.rounds._adopting is None
+
+
+def test_a_newer_background_plan_is_not_replaced_by_the_one_of_a_discarded_round(small):
+    st = make(None, A, B, H)
+    bg = st.rounds.refresher = Standin()
+    _round(st, 0)
+    rnd, res = _round(st, 1)
+    key, problem, _ = bg.sent[-1]
+    old = dataclasses.replace(solve(problem, check=False), total_distance=res.plan.total_distance * 0.5)
+    bg.results.append((key, old, "", 5.0))
+    assert st.poll_refresh()
+    st.rounds._solve(problem, rnd, None, warm=True)  # a round takes it ...
+    newer = dataclasses.replace(old, total_distance=old.total_distance * 0.9)
+    st.rounds._better = newer  # ... while a newer one lands
+    st.rounds._keep_adopting()  # and that round is discarded
+    assert st.rounds._better is newer and st.rounds._adopting is None
+
+
 def test_a_round_whose_plan_failed_verification_is_not_sent(monkeypatch, small):
     from shared.verify import Verdict
 
