@@ -26,6 +26,7 @@ import queue
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
@@ -71,6 +72,12 @@ from shared.wire import decode, encode, error_payload
 log = logging.getLogger("jitfleet.coordinator")
 
 WARN_EVENTS = frozenset({EventKind.BAD_MESSAGE, EventKind.TASK_FAILED, EventKind.ROBOT_FAILED, EventKind.LATE})
+# bad_message events per key (or robot) per BAD_WINDOW_S wall seconds; beyond, the messages are counted and
+# told in one summary event per key and window, so a flood of junk is neither an event nor a ledger row each,
+# and every one is still counted (the events' `count`s add up to the messages)
+BAD_EVENTS_PER_WINDOW = 10
+BAD_WINDOW_S = 2.0
+HELD_MAX = 20000  # input kept before the world clock arrives; beyond, the oldest are dropped and counted
 
 
 @dataclass(slots=True)
@@ -182,6 +189,18 @@ class RoadAnswer:
 
 
 @dataclass(slots=True)
+class _BadWindow:
+    """One key's bad_message window (Service.bad): when it began, the events told in it, what is held back."""
+
+    start: float
+    robot: str | None
+    key: str | None
+    events: int = 0
+    held: int = 0  # messages beyond BAD_EVENTS_PER_WINDOW, told in the window's summary
+    last: str = ""
+
+
+@dataclass(slots=True)
 class Query:
     topic: Topic
     query: Any  # zenoh.Query, replied to (and dropped) by the loop
@@ -212,7 +231,10 @@ class Service:
         # Hello last and ignore the others: README, "Run across hosts (secured)"); the session id makes it unique
         self.coord_id = f"coordinator-{os.getpid()}" + (f"-{session.zid()}" if session is not None else "")
         self._decl: list[Any] = []
-        self._held: list[Alive | Sample | RoadAnswer] = []  # input taken before the world clock arrived (stamped then)
+        # input taken before the world clock arrived (stamped then), the newest HELD_MAX
+        self._held: deque[Alive | Sample | RoadAnswer] = deque(maxlen=HELD_MAX)
+        self.held_dropped = 0  # ... and how many older ones were dropped (told as one event at the clock)
+        self._bad_rate: dict[str, _BadWindow] = {}  # key (or robot) -> its bad_message window
         self._registered_wall: dict[str, float] = {}  # when each robot's last Register arrived (wall)
         # Reports of robots not registered yet (an agent's journal replay may overtake its Register and its
         # liveliness token): kept, in order, until it registers; after UNREGISTERED_WAIT they are bad.
@@ -333,6 +355,8 @@ class Service:
         if not isinstance(item, Query) and not self.clock.synced():
             # Without the world's clock every event would be stamped t = 0 (a restarted coordinator's
             # first events were): robots and reports wait until the first clock sample.
+            if len(self._held) == HELD_MAX:
+                self.held_dropped += 1
             self._held.append(item)
             return
         try:
@@ -355,11 +379,39 @@ class Service:
     def bad(self, what: str, robot: str | None = None, key: str | None = None, count: int = 1) -> None:
         """A bad_message event; `key` is the key it came on (in the event's data and its detail), `count`
         how many messages it stands for (reports of a robot that never registered are one event)."""
-        log.warning("bad message: %s", what)
-        data: dict[str, Any] = {"key": key, "count": count} if key is not None else {}
         if key is not None and key not in what:
             what = f"on {key}: {what}"
+        wall = time.monotonic()
+        name = key if key is not None else robot or ""
+        w = self._bad_rate.get(name)
+        if w is None or wall - w.start >= BAD_WINDOW_S:
+            if w is not None:
+                self._bad_summary(name, w)
+            w = self._bad_rate[name] = _BadWindow(wall, robot, key)
+        if w.events >= BAD_EVENTS_PER_WINDOW:  # told in the window's summary
+            w.held += count
+            w.last = what
+            return
+        w.events += 1
+        self._bad_event(what, robot, key, count)
+
+    def _bad_event(self, what: str, robot: str | None, key: str | None, count: int) -> None:
+        log.warning("bad message: %s", what)
+        data: dict[str, Any] = {"key": key, "count": count} if key is not None else {}
         self.st.event(self.now(), EventKind.BAD_MESSAGE, robot, detail=what, **data)
+
+    def _bad_summary(self, name: str, w: _BadWindow) -> None:
+        if w.held:
+            where = f" on {name}" if name else ""
+            self._bad_event(f"{w.held} more bad message(s){where} in {BAD_WINDOW_S:g} s (after {w.events} told "
+                            f"one by one); the last: {w.last}", w.robot, w.key, w.held)
+
+    def flush_bad(self, wall: float) -> None:
+        """Tell the summaries of the windows that have ended, and forget those windows."""
+        for name, w in list(self._bad_rate.items()):
+            if wall - w.start >= BAD_WINDOW_S:
+                self._bad_summary(name, w)
+                del self._bad_rate[name]
 
     def on_sample(self, item: Sample) -> None:
         if item.topic == Topic.WORLD_REPLY:
@@ -602,9 +654,17 @@ class Service:
     def tick(self) -> None:
         st, wall = self.st, time.monotonic()
         if self._held and self.clock.synced():
-            held, self._held = self._held, []
+            held, self._held = list(self._held), deque(maxlen=HELD_MAX)
+            if self.held_dropped:
+                log.warning("%d input(s) dropped while waiting for the world clock (%d kept)", self.held_dropped,
+                            len(held))
+                self.st.event(self.now(), EventKind.BAD_MESSAGE, detail=f"{self.held_dropped} message(s) dropped "
+                              f"while waiting for the world clock (the newest {HELD_MAX} were kept)",
+                              count=self.held_dropped)
+                self.held_dropped = 0
             for item in held:
                 self.handle(item)
+        self.flush_bad(wall)
         st.poll_refresh()
         if st.round is not None and st.round_ready(wall):
             t0 = time.perf_counter()

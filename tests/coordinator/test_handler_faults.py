@@ -92,6 +92,71 @@ def test_bad_message_events_name_their_key_and_count():
     assert len(bad) == 1 and bad[0].data == {"key": key, "count": 1} and key in bad[0].detail
 
 
+def test_a_flood_of_bad_messages_is_a_few_events_per_key_and_every_message_is_counted(monkeypatch):
+    from coordinator import service as service_mod
+    from coordinator.service import Sample
+
+    wall = [1000.0]
+    monkeypatch.setattr(service_mod.time, "monotonic", lambda: wall[0])
+    st = make(A)
+    svc, log = service(st)
+    keys = [f"jitfleet/{svc.cfg.ns}/agent/{r}/report" for r in ("A", "B")]
+    n = 500
+    for k in range(n):
+        for key in keys:
+            svc.handle(Sample(Topic.REPORT, key, b"\x93junk%d" % k))
+    svc.flush()
+
+    def bad_events():
+        out = [e for e in log if isinstance(e, FleetEvent) and e.kind == "bad_message"]
+        log.clear()
+        return out
+    told = bad_events()
+    per = service_mod.BAD_EVENTS_PER_WINDOW
+    assert sorted(e.data["key"] for e in told) == sorted(keys * per)  # the first of each key, one by one
+    wall[0] += service_mod.BAD_WINDOW_S / 2
+    svc.flush_bad(wall[0])
+    svc.flush()
+    assert bad_events() == []  # the window has not ended
+    wall[0] += service_mod.BAD_WINDOW_S / 2
+    svc.flush_bad(wall[0])
+    svc.flush()
+    summary = bad_events()
+    assert sorted(e.data["key"] for e in summary) == sorted(keys)
+    assert all(e.data["count"] == n - per and f"{n - per} more bad message(s) on {e.data['key']}" in e.detail
+               for e in summary)
+    assert sum(e.data["count"] for e in told + summary) == 2 * n  # none lost from the count
+    svc.handle(Sample(Topic.REPORT, keys[0], b"\x93junk"))  # a new window: told at once again
+    svc.flush()
+    (again,) = bad_events()
+    assert again.data == {"key": keys[0], "count": 1} and "more bad message" not in again.detail
+    assert set(svc._bad_rate) == {keys[0]}  # ended windows are forgotten
+
+
+def test_input_held_before_the_world_clock_is_bounded_and_what_was_dropped_is_told(monkeypatch):
+    from coordinator import service as service_mod
+    from coordinator.service import Alive
+    from coordinator.state import CoordinatorState
+
+    monkeypatch.setattr(service_mod, "HELD_MAX", 50)
+    st = CoordinatorState(None, initial_delay=0.0)
+    clock = WorldClock()
+    svc = Service(Config(ledger=":memory:"), None, st, Ledger(":memory:"), clock)  # type: ignore[arg-type]
+    log: list = []
+    for name in ("request", "assign", "events", "hold"):
+        setattr(svc, f"pub_{name}", Pub(log))
+    for k in range(80):
+        svc.handle(Alive(f"r{k}", True))
+    assert len(svc._held) == 50 and svc.held_dropped == 30
+    assert [a.robot for a in svc._held][:2] == ["r30", "r31"]  # the newest are kept
+    clock.update(5.0, 1.0)
+    svc.tick()
+    svc.flush()
+    (ev,) = [e for e in log if isinstance(e, FleetEvent) and e.kind == "bad_message"]
+    assert ev.data == {"count": 30} and "30 message(s) dropped while waiting for the world clock" in ev.detail
+    assert not svc._held and svc.held_dropped == 0 and set(st.robots) == {f"r{k}" for k in range(30, 80)}
+
+
 def test_unknown_robots_reports_are_bounded_and_all_counted():
     st = make(A)
     svc, log = service(st)
