@@ -2,7 +2,8 @@
 
 A secured fleet's router runs with `--config DIR/router.json5` (made by `jitfleet secrets` or `jitfleet up`):
 the credentials dictionary, the access-control rules and, with TLS, its certificate. Access control filters
-only links from other processes, so this process hosts nothing but the router.
+only links from other processes, so this process hosts nothing but the router. Secured routers of several
+sites link (`--connect`) only over mutual TLS, all with the same file (shared/access.py, acl_config).
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ def parse_args(argv):
                          f"{DEFAULT_NS})")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="another site's router to link to (repeatable): one router per site, linked, e.g. "
-                         "tcp/10.0.0.1:7447; a lost link is retried by itself")
+                         "tcp/10.0.0.1:7447; a lost link is retried by itself; a secured router links only "
+                         "with --tls secrets (every site's router with the same router.json5, tls/ endpoints)")
     ap.add_argument("--lease-ms", type=int, default=None,
                     help="lease announced on this router's links, ms (default Zenoh's 10000): how soon a "
                          "linked site notices a cut")

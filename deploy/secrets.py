@@ -5,7 +5,9 @@ derives them from the one key registry shared/keys.py):
 
     DIR/credentials.txt     the router's user:password dictionary (Zenoh's format), mode 0600
     DIR/router.json5        the router's config: listen endpoint, dictionary, access control (default deny),
-                            TLS (mutual) with --tls; run it with `jitfleet router --config DIR/router.json5`
+                            TLS (mutual) with --tls; run it with `jitfleet router --config DIR/router.json5`;
+                            with --tls it also lets one router link to another (`--connect`, one router
+                            per site, every site's router with the same file: shared/access.py says how)
     DIR/<user>.json5        one Zenoh client fragment per user (coordinator, world, operator, viewer and each
                             robot by its id), mode 0600: `--auth DIR/<user>.json5` or JITFLEET_AUTH
     DIR/ca.pem, DIR/<user>.pem, DIR/<user>-key.pem, DIR/router.pem, DIR/router-key.pem   with --tls:
@@ -25,7 +27,7 @@ import secrets as pysecrets
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from shared.access import acl_config, users
+from shared.access import ROUTER, acl_config, users
 
 PASSWORD_BYTES = 24
 
@@ -89,7 +91,8 @@ def make_secrets(out: str | Path, ns: str, robots: list[str], endpoint: str, tls
     os.chmod(d, 0o700)
     ep = tls_endpoint(endpoint) if tls else endpoint
     sec = Secrets(d, ep, everyone, tls)
-    passwords = {u: pysecrets.token_urlsafe(PASSWORD_BYTES) for u in everyone}
+    # with TLS the routers log in to each other as ROUTER (a router linked to another: `jitfleet router --connect`)
+    passwords = {u: pysecrets.token_urlsafe(PASSWORD_BYTES) for u in (*everyone, *((ROUTER,) if tls else ()))}
     _write(d / "credentials.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()), private=True)
     sec.files["credentials"] = d / "credentials.txt"
     router: dict[str, object] = {
@@ -100,14 +103,15 @@ def make_secrets(out: str | Path, ns: str, robots: list[str], endpoint: str, tls
         "access_control": acl_config(ns, robots, tls=tls),
     }
     if tls:
-        names = ("router", *everyone)
+        names = (ROUTER, *everyone)
         sans = tuple(dict.fromkeys((endpoint_host(ep), "localhost", "127.0.0.1", *hosts)))
         for name, data in _make_certs(names, sans).items():
             _write(d / name, data, private=name.endswith("-key.pem"))
         router["transport"] = {
-            "auth": {"usrpwd": {"dictionary_file": "credentials.txt"}},
+            "auth": {"usrpwd": {"dictionary_file": "credentials.txt", "user": ROUTER, "password": passwords[ROUTER]}},
             "link": {"tls": {"root_ca_certificate": "ca.pem", "listen_private_key": "router-key.pem",
-                             "listen_certificate": "router.pem", "enable_mtls": True}},
+                             "listen_certificate": "router.pem", "connect_private_key": "router-key.pem",
+                             "connect_certificate": "router.pem", "enable_mtls": True}},
         }
     _write(d / "router.json5", "// jitfleet router config (jitfleet secrets): jitfleet router --config FILE\n"
            + _json5(router), private=True)
@@ -124,7 +128,8 @@ def make_secrets(out: str | Path, ns: str, robots: list[str], endpoint: str, tls
 
 def _make_certs(names: tuple[str, ...], router_sans: tuple[str, ...]) -> dict[str, bytes]:
     """A CA and, for each name, a key and a certificate signed by it with the name as common name; the
-    first name is the router (a server certificate valid for `router_sans`), the others clients."""
+    first name is the router (a server certificate valid for `router_sans`, and a client one for its links to
+    other routers), the others clients."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -164,8 +169,8 @@ def _make_certs(names: tuple[str, ...], router_sans: tuple[str, ...]) -> dict[st
              .not_valid_before(start).not_valid_after(end)
              .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
              .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH if server
-                                                   else ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+                                                  if server else [ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
              .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
                             critical=False))
         cert = b.sign(ca_key, hashes.SHA256())

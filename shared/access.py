@@ -38,6 +38,7 @@ from shared.keys import Keys
 
 COORDINATOR, WORLD, OPERATOR, VIEWER = "coordinator", "world", "operator", "viewer"
 SERVICE_ROLES = (COORDINATOR, WORLD, OPERATOR, VIEWER)
+ROUTER = "router"  # the routers' own name (certificate common name, usrpwd user of their links): not a robot id
 SELF = "self"  # on a per-robot key: the robot the key names
 AGENTS = "agents"  # every robot (on a per-robot key: every robot for every robot's key)
 
@@ -113,7 +114,7 @@ def per_robot(name: str) -> bool:
 def users(robots: Iterable[str]) -> list[str]:
     """The fleet's users: the four service roles then each robot by its id; raises AccessError for bad ids."""
     robots = list(robots)
-    bad = [r for r in robots if r in SERVICE_ROLES or r in (SELF, AGENTS) or not r
+    bad = [r for r in robots if r in SERVICE_ROLES or r in (SELF, AGENTS, ROUTER) or not r
            or any(c in r for c in ":/*$?# \t\n")]
     dup = sorted({r for r in robots if robots.count(r) > 1})
     if bad or dup:
@@ -159,7 +160,14 @@ def acl_config(ns: str, robots: Iterable[str], tls: bool = False) -> dict[str, A
     """Zenoh's `access_control` section for the fleet: default deny, one policy per user.
 
     A user is matched by its user name (usrpwd) and, with `tls`, also by its certificate's common name
-    (both must hold)."""
+    (both must hold).
+
+    With `tls`, another router of the fleet (the same config, linked with `jitfleet router --connect`) is
+    matched by its certificate alone (common name ROUTER, signed by the fleet's CA) and may carry every
+    message of the namespace both ways: each router enforces these rules on its own clients, so what a
+    linked router forwards was allowed where it came in. The certificate alone, because on the link a
+    router opened the other side proved nothing else (user/password authenticates only the opener);
+    without TLS no router can prove who it is, and none is let in."""
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -188,6 +196,12 @@ def acl_config(ns: str, robots: Iterable[str], tls: bool = False) -> dict[str, A
         subjects.append(subject)
         if ids:
             policies.append({"id": f"policy.{user}", "rules": ids, "subjects": [subject["id"]]})
+    if tls:
+        every = sorted({m for ingress, egress in VERBS.values() for m in (*ingress, *egress)})
+        rules.append({"id": f"{ROUTER}.link", "messages": every,
+                      "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": [f"{Keys(ns).root}/**"]})
+        subjects.append({"id": ROUTER, "cert_common_names": [ROUTER]})
+        policies.append({"id": f"policy.{ROUTER}", "rules": [f"{ROUTER}.link"], "subjects": [ROUTER]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

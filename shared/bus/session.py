@@ -108,11 +108,37 @@ def router_config(endpoint: str | None = DEFAULT_ENDPOINT, config: str | None = 
     if endpoint is not None or not config:
         c.insert_json5("listen/endpoints", json.dumps([endpoint or DEFAULT_ENDPOINT]))
     if connect:
+        if config and _get(c, "access_control/enabled"):
+            _check_link(config, c, connect)
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if lease_ms is not None:
         c.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     c.insert_json5("scouting/multicast/enabled", "false")
     return apply_session_config(c)
+
+
+def _get(c: zenoh.Config, key: str) -> object:
+    try:
+        return json.loads(c.get_json(key))
+    except Exception:  # the key is absent in this config
+        return None
+
+
+def _check_link(config: str, c: zenoh.Config, connect: list[str]) -> None:
+    """A secured router links to another only as the fleet's secrets allow (shared/access.py, acl_config):
+    over mutual TLS, with the routers' own login. Raises BusError saying what to do otherwise."""
+    if not _get(c, "transport/link/tls/connect_certificate"):
+        why = ("its secrets have no TLS: a router proves who it is to another only by its certificate; make "
+               "them with `jitfleet secrets --tls` (every site's router runs the same router.json5)")
+        if _get(c, "transport/link/tls/listen_certificate"):
+            why = "its secrets were made before routers could link: make them again with `jitfleet secrets --tls`"
+        raise BusError(f"router config {config}: a secured router cannot --connect to another: {why}")
+    plain = [e for e in connect if not e.startswith(("tls/", "quic/"))]
+    if plain:
+        raise BusError(f"router config {config} is TLS: --connect to tls/HOST:PORT, not {', '.join(plain)}")
+    if not _get(c, "transport/auth/usrpwd/user"):
+        raise BusError(f"router config {config}: no login of its own for the other router (transport/auth/usrpwd "
+                       "user and password): make the secrets again with `jitfleet secrets --tls`")
 
 
 def open_session(bus: BusConfig) -> zenoh.Session:

@@ -68,6 +68,43 @@ def test_certificates_name_the_user_and_the_router_hosts(tmp_path):
     cert.verify_directly_issued_by(ca)
 
 
+def test_with_tls_the_routers_log_in_to_each_other_with_their_own_certificate_and_password(tmp_path):
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    sec = make_secrets(tmp_path / "s", "t", ["r1"], "tcp/127.0.0.1:7447", tls=True)
+    creds = dict(ln.split(":", 1) for ln in (sec.dir / "credentials.txt").read_text().splitlines())
+    r = router_config(None, str(sec.router_config), connect=["tls/10.0.0.1:7447"])
+    assert json.loads(r.get_json("transport/auth/usrpwd/user")) == "router"
+    assert json.loads(r.get_json("transport/auth/usrpwd/password")) == creds["router"]
+    assert json.loads(r.get_json("transport/link/tls/connect_certificate")) == str(sec.dir / "router.pem")
+    assert json.loads(r.get_json("connect/endpoints")) == ["tls/10.0.0.1:7447"]
+    cert = x509.load_pem_x509_certificate((sec.dir / "router.pem").read_bytes())
+    usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    assert set(usage) == {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH}
+    assert "router" not in sec.users  # not a client: its file is the router's config (a robot may not be called so)
+
+
+def test_a_secured_router_without_tls_or_to_a_plain_endpoint_refuses_to_link_and_says_why(tmp_path):
+    plain = make_secrets(tmp_path / "p", "t", ["r1"], "tcp/127.0.0.1:7447")
+    for connect, why in ((["tcp/10.0.0.1:7447"], "proves who it is to another only by its certificate"),):
+        try:
+            router_config(None, str(plain.router_config), connect=connect)
+        except BusError as e:
+            assert why in str(e) and "jitfleet secrets --tls" in str(e) and "\n" not in str(e)
+        else:
+            raise AssertionError("a secured router without TLS must not link")
+    router_config(None, str(plain.router_config))  # without --connect it runs as before
+    tls = make_secrets(tmp_path / "t", "t", ["r1"], "tcp/127.0.0.1:7447", tls=True)
+    try:
+        router_config(None, str(tls.router_config), connect=["tcp/10.0.0.1:7447"])
+    except BusError as e:
+        assert "--connect to tls/HOST:PORT, not tcp/10.0.0.1:7447" in str(e)
+    else:
+        raise AssertionError("a TLS router must link over TLS")
+    router_config("tcp/127.0.0.1:7000", None, connect=["tcp/10.0.0.1:7447"])  # open routers link as before
+
+
 def test_a_missing_auth_file_is_one_plain_line(tmp_path):
     try:
         client_config(auth=str(tmp_path / "nope.json5"))

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from deploy.launcher import commands, load_config, write_secrets, write_spec
-from deploy.process import Child, free_port
+from deploy.process import Child, free_port, python_module
 from tests.integration.fleet_probe import check, probe
 
 pytestmark = pytest.mark.integration
@@ -48,19 +48,21 @@ def fleet_config(tmp_path: Path, router: str, tls: bool = False):
     return cfg
 
 
-def start_fleet(cfg, prefix=lambda name: []) -> list[Child]:
+def start_fleet(cfg, prefix=lambda name: [], edit=lambda cmds: cmds) -> list[Child]:
     """Every process of `cfg` (secrets and spec written), each argv behind `prefix(name)`; waits for each
-    readiness line. The caller stops the returned children (also when this raises: it appends as it goes)."""
+    readiness line. The caller stops the returned children (also when this raises: it appends as it goes).
+    `edit` may change the launcher's commands (routers first, then world and coordinator, then agents)."""
     write_spec(cfg)
     write_secrets(cfg, lambda line: None)
     children: list[Child] = []
     start_fleet.children = children  # type: ignore[attr-defined]
-    cmds = commands(cfg)
-    for name, args in cmds[:3]:
+    cmds = edit(commands(cfg))
+    services = sum(1 for name, _ in cmds if not name.startswith("agent-"))
+    for name, args in cmds[:services]:
         c = Child(name, [*prefix(name), *args])
         children.append(c)
         c.wait_ready(60.0)
-    agents = [Child(name, [*prefix(name), *args]) for name, args in cmds[3:]]
+    agents = [Child(name, [*prefix(name), *args]) for name, args in cmds[services:]]
     children += agents
     for c in agents:
         c.wait_ready(90.0)
@@ -82,6 +84,32 @@ def test_forbidden_messages_never_reach_their_target_and_the_fleet_keeps_deliver
     try:
         children = start_fleet(cfg)
         res = probe(cfg.endpoint, cfg.ns, cfg.secrets)
+        print(json.dumps(res, indent=1))
+        assert check(res) == [], (res, _output(children))
+    finally:
+        stop_all(start_fleet.children)  # type: ignore[attr-defined]
+
+
+def test_two_sites_routers_linked_over_mutual_tls_carry_the_fleet_and_still_refuse_every_forbidden_message(tmp_path):
+    """Site A: its router and the coordinator; site B: a second router linked to A's (`--connect`, the same
+    router.json5), the world and the agents. The probe attacks and submits through B: B's rules stop what its
+    clients may not send, and the fleet delivers across the link."""
+    cfg = fleet_config(tmp_path, f"tcp/127.0.0.1:{free_port()}", tls=True)
+    site_b = f"tls/127.0.0.1:{free_port()}"
+
+    def two_sites(cmds):
+        router_b = ("router-b", python_module("deploy.router", "--listen", site_b, "--ns", cfg.ns, "--config",
+                                              str(cfg.secrets / "router.json5"), "--connect", cfg.endpoint))
+        on_b = [(name, [site_b if a == cfg.endpoint and name != "coordinator" else a for a in args])
+                for name, args in cmds[1:]]
+        return [cmds[0], router_b, *on_b]
+    start_fleet.children = []  # type: ignore[attr-defined]
+    try:
+        children = start_fleet(cfg, edit=two_sites)
+        connects = {c.name: c.args[c.args.index("--connect") + 1] for c in children if "--connect" in c.args}
+        assert connects.pop("coordinator") == cfg.endpoint and set(connects.values()) == {cfg.endpoint, site_b}
+        assert [n for n, ep in connects.items() if ep == cfg.endpoint] == ["router-b"]
+        res = probe(site_b, cfg.ns, cfg.secrets)
         print(json.dumps(res, indent=1))
         assert check(res) == [], (res, _output(children))
     finally:

@@ -92,8 +92,10 @@ def test_a_robot_may_use_only_its_own_per_robot_keys():
 def test_acl_config_is_default_deny_with_one_policy_and_subject_per_user():
     acl = acl_config("t", ROBOTS, tls=True)
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
-    assert [s["usernames"] for s in acl["subjects"]] == [[u] for u in users(ROBOTS)]
-    assert all(s["cert_common_names"] == s["usernames"] for s in acl["subjects"])
+    *people, router = acl["subjects"]
+    assert [s["usernames"] for s in people] == [[u] for u in users(ROBOTS)]
+    assert all(s["cert_common_names"] == s["usernames"] for s in people)
+    assert router == {"id": "router", "cert_common_names": ["router"]}  # another router: by its certificate
     ids = [r["id"] for r in acl["rules"]]
     assert len(ids) == len(set(ids))
     for p in acl["policies"]:
@@ -101,7 +103,17 @@ def test_acl_config_is_default_deny_with_one_policy_and_subject_per_user():
     assert "cert_common_names" not in acl_config("t", ROBOTS)["subjects"][0]
 
 
-@pytest.mark.parametrize("robots", [["operator"], ["r:1"], ["r 1"], ["r1", "r1"], [""]])
+def test_with_tls_a_linked_router_may_carry_every_message_of_the_namespace_and_nothing_else():
+    acl = acl_config("t", ROBOTS, tls=True)
+    (policy,) = [p for p in acl["policies"] if p["subjects"] == ["router"]]
+    (rule,) = [r for r in acl["rules"] if r["id"] in policy["rules"]]
+    assert rule["key_exprs"] == [f"{Keys('t').root}/**"] and set(rule["flows"]) == {"ingress", "egress"}
+    assert set(rule["messages"]) == {m for ingress, egress in VERBS.values() for m in (*ingress, *egress)}
+    plain = acl_config("t", ROBOTS)  # without TLS no router can prove who it is: none is let in
+    assert all("router" not in s["id"] for s in plain["subjects"]) and len(plain["policies"]) == len(users(ROBOTS))
+
+
+@pytest.mark.parametrize("robots", [["operator"], ["router"], ["r:1"], ["r 1"], ["r1", "r1"], [""]])
 def test_robot_ids_that_cannot_be_users_are_refused_with_a_reason(robots):
     with pytest.raises(AccessError, match="cannot be users"):
         users(robots)
