@@ -31,7 +31,7 @@ from coordinator.records import (
 )
 from coordinator.registry import Registry
 from coordinator.solver import replan, solve
-from coordinator.solver.incremental import REPLAN_FULL_BELOW, grew
+from coordinator.solver.incremental import REPLAN_FULL_BELOW, grew, saves_robot
 from coordinator.solver.incremental import plan_score as _score
 from coordinator.taskbook import TaskBook
 from shared.costs import Problem, build_problem
@@ -48,11 +48,13 @@ log = logging.getLogger("jitfleet.coordinator")
 # Rounds whose change since the last plan is at most one task (new or gone) and one robot (gone or new),
 # beyond the chain heads robots started, are planned from the last plan (coordinator.solver.replan);
 # a round whose repair used more robots or rejected more than the last plan also solves from scratch,
-# and the better plan is kept. The full solve as the periodic refresh: with a background solver
-# (coordinator/refresh.py, `--refresh background`) on every repaired round's problem off the loop, adopted
-# by a new round when it is better; without one (`--refresh inline`), every FULL_REFRESH_EVERY-th round
-# is solved from scratch in the round. Every plan is verified before it is applied.
+# and the better plan is kept; so does one after a task left the plan whose repair likely keeps a robot
+# that a full solve would free (incremental.saves_robot). The full solve as the periodic refresh: with a
+# background solver (coordinator/refresh.py, `--refresh background`) on every repaired round's problem off
+# the loop, adopted by a new round when it is better; without one (`--refresh inline`), every
+# FULL_REFRESH_EVERY-th round is solved from scratch in the round. Every plan is verified before it is applied.
 FULL_REFRESH_EVERY = 10
+GONE = frozenset({TaskState.CANCELLED, TaskState.FAILED, TaskState.REJECTED})  # left a plan, not by being started
 REFRESH_MIN_GAIN = 0.001  # a background full solve with the same fleet is adopted if 0.1 % shorter or more
 
 
@@ -239,6 +241,21 @@ class Rounds:
         before = set(last.chains) | set(last.rest)
         return tasks <= 1 and len(robots ^ before) <= 1
 
+    def _may_save_robot(self, plan: Plan, problem: Problem) -> bool:
+        """After a task of the last plan left it other than by being started (cancelled, failed, rejected):
+        whether the repair `plan` likely keeps a robot a full solve would free (`saves_robot`, ~0.1 s at 400
+        open tasks of three classes). Below REPLAN_FULL_BELOW tasks the replan ran the full solve itself."""
+        if len(problem.tasks) < REPLAN_FULL_BELOW or self._last is None:
+            return False
+        ids = {t.id for t in problem.tasks}
+        left = False
+        for chain in self._last.chains.values():
+            for tid in chain:
+                rec = self.book.tasks.get(tid)
+                if tid not in ids and (rec is None or rec.state in GONE):
+                    left = True
+        return left and saves_robot(plan, problem)
+
     def _solve(self, problem: Problem, rnd: Round, omap: OccupancyMap | None, warm: bool = False) -> Plan:
         """Solve and verify once; the verdict (its times) is kept for _apply, which needs the same walk.
         With `warm`, a round with a small change is planned from the last plan (`_incremental`)."""
@@ -256,7 +273,8 @@ class Rounds:
                         other.notes.append("planned from the background full solve")
                         plan = other
                 self._repaired = True
-                if grew(plan, problem, self._last):  # the check: a full solve, the better plan kept
+                if grew(plan, problem, self._last) or self._may_save_robot(plan, problem):
+                    # the check: a full solve, the better plan kept
                     full = solve(problem, self.cfg.method, check=False)
                     self._repaired = not _better(full, plan)
                     plan = plan if self._repaired else full

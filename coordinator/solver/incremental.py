@@ -32,8 +32,10 @@ import numpy as np
 
 from coordinator.solver.assignment import BoolArray, ClassSolution, FloatArray, IntArray, _valid
 from coordinator.solver.classsolve import _Classes
+from coordinator.solver.eligibility import _eligible
 from coordinator.solver.explanations import _busy
 from coordinator.solver.labelsearch import _LabelSearch
+from coordinator.solver.lagrangians import _coverage_lagrangian
 from coordinator.solver.params import CANDIDATES
 from coordinator.solver.planner import _plan_from, _prepare, solve
 from coordinator.solver.windows import NONE, WindowParams, _Chains
@@ -61,6 +63,9 @@ class ImproveBudget:
 
 
 REPLAN_IMPROVE = ImproveBudget()
+FLEET_PROBE_ITERS = 4  # coverage-Lagrangian iterations of `saves_robot` (measured on the bench's 400-task stream,
+#                        seeds 7 and 1, 125 cancellations: 2 iterations found none of the 4 robots a full solve
+#                        saved, 4 and 10 found all 4 and claimed none that it did not)
 REPLAN_IMPROVE_MAX = 1000  # tasks up to which the improvement step runs (above, class solves are sparse)
 REPLAN_FULL_BELOW = 120  # below this many tasks a full solve is cheap: both run, the better plan is kept
 
@@ -171,6 +176,33 @@ def grew(plan: Plan, problem: Problem, previous: Plan) -> bool:
     rejected, robots = _expected(problem, previous)
     ids = {t.id for t in problem.tasks}
     return (sum(1 for r in plan.rejected if r.task in ids), plan.robots_used) > (rejected, robots)
+
+
+def saves_robot(plan: Plan, problem: Problem, iters: int = FLEET_PROBE_ITERS) -> bool:
+    """Whether a full solve is likely to do with fewer robots than `plan` (a repair of `problem`, with as
+    many rejections): `iters` iterations of the coverage Lagrangian (lagrangians.py: the full solve's
+    own relabelling, which the repair's moves do not reach), its prices aimed at the plan's own score,
+    and its labels covered by fewer robots. The caller's cue, after a task left the plan, for a full solve
+    at once (about 0.1 s at 400 open tasks of three classes). One class: False (its repair is exact)."""
+    if len(problem.classes) < 2 or not plan.chains:
+        return False
+    usable, weights, tasks, _ = _prepare(problem)
+    K = _Classes(problem, usable, weights, CANDIDATES)
+    cls = problem.robot_class_index()
+    rindex = {r.id: i for i, r in enumerate(problem.robots)}
+    tindex = {t.id: j for j, t in enumerate(problem.tasks)}
+    sets: list[set[int]] = [set() for _ in problem.classes]
+    for rid, chain in plan.chains.items():
+        i = rindex.get(rid)
+        if i is None:
+            return False  # not a plan of this problem
+        sets[int(cls[i])].update(tindex[t] for t in chain if t in tindex)
+    known = [K.solve(c, frozenset(x)) for c, x in enumerate(sets)]
+    labels, _, _ = _coverage_lagrangian(problem, usable, weights, _eligible(problem, usable), tasks, K, known, iters)
+    if labels is None:
+        return False
+    score = K.score_sets(labels)
+    return (score[0], score[1]) < (len(plan.rejected), plan.robots_used)
 
 
 def _expected(problem: Problem, previous: Plan) -> tuple[int, int]:

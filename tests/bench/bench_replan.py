@@ -30,7 +30,7 @@ import numpy as np
 
 from coordinator.rounds import FULL_REFRESH_EVERY, adopts
 from coordinator.solver import replan, solve
-from coordinator.solver.incremental import REPLAN_FULL_BELOW, grew
+from coordinator.solver.incremental import REPLAN_FULL_BELOW, grew, saves_robot
 from coordinator.solver.incremental import plan_score as _score
 from coordinator.solver.windows import WINDOWS_ABOVE
 from shared.costs import build_problem
@@ -106,13 +106,15 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
     - background: the full solve of each repaired round runs beside the rounds (coordinator/refresh.py: one
       at a time, the newest waiting problem next), taking its measured CPU time; when it finishes and beats
       the plan of its round (`adopts`), a round is planned from it and from the last plan, the better kept.
-    Both: a repair that used more robots or rejected more than the plan before it is checked with a full
-    solve at once, the better kept. Per event: kind, replan CPU ms, wall ms, full CPU ms, the round's CPU ms
+    Both: a repair that used more robots or rejected more than the plan before it, or one after a cancellation
+    that likely keeps a robot a full solve would free (`saves_robot`), is checked with a full solve at once,
+    the better kept. Per event: kind, replan CPU ms, wall ms, full CPU ms, the round's CPU ms
     (what the coordinator spends before it publishes), robots and rejections of the published plan minus the
     full solve's, its distance drift (%, same fleet), whether a full solve was adopted since the event
     before, the replan's robots minus the previous plan's, and whether the full solve of the instance before
     had fewer robots than the published plan (a refresh in time would have brought them), and whether the
-    repair was checked with a full solve in the round. Also returns the CPU ms of each adopting round's replan.
+    repair was checked with a full solve in the round, and the CPU ms of the fleet probe (`saves_robot`) if it
+    ran. Also returns the CPU ms of each adopting round's replan.
     Not modelled: an adopting round's rows round (a request to every agent, ~50 ms of wall at 20 agents), and
     the child's wall time beyond its CPU time (it is niced: on a busy machine it takes longer)."""
     rng = np.random.default_rng(seed)
@@ -165,8 +167,14 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
         full_cpu = (time.process_time() - c0) * 1e3
         assert verify(full, problem).ok
         fulls.append((full, full_cpu / 1e3))
-        check = grew(inc, problem, previous)  # the coordinator's check: a full solve at once, the better kept
-        published, round_cpu = (_best(full, inc), cpu + full_cpu) if check else (inc, cpu)
+        # the coordinator's check (rounds.py): a repair that grew, or one after a cancellation that likely keeps
+        # a robot a full solve frees, is checked with a full solve at once, the better kept
+        check, probe_cpu = grew(inc, problem, previous), 0.0
+        if not check and kind == "cancellation" and len(problem.tasks) >= REPLAN_FULL_BELOW:
+            c0 = time.process_time()
+            check = saves_robot(inc, problem)
+            probe_cpu = (time.process_time() - c0) * 1e3
+        published, round_cpu = (_best(full, inc), cpu + probe_cpu + full_cpu) if check else (inc, cpu + probe_cpu)
         if refresh == "inline":  # every REFRESH-th round solved from scratch, in the round
             since += 1
             if since >= REFRESH:
@@ -183,7 +191,8 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
         drift = (published.total_distance / full.total_distance - 1) * 100 if same else float("nan")
         rows.append((kind, cpu, wall, full_cpu, round_cpu, published.robots_used - full.robots_used,
                      len(published.rejected) - len(full.rejected), drift, adopted,
-                     inc.robots_used - previous.robots_used, prev_full.robots_used < published.robots_used, check))
+                     inc.robots_used - previous.robots_used, prev_full.robots_used < published.robots_used, check,
+                     probe_cpu))
         previous, prev_full, current = published, full, problem
     return rows, refresh_cpu
 
@@ -194,7 +203,7 @@ def _best(a, b):
 
 def table_stream(specs, log, seed: int = 7) -> tuple[list[str], list[str]]:
     lines = ["| open tasks | classes | refresh | event | events | replan CPU p50 / p99 (ms) | wall p50 / p99 (ms) | "
-             "round CPU p99 (ms) | full solve CPU p50 (ms) | robots published vs full: fewer / same / more | "
+             "round CPU p50 / p99 (ms) | full solve CPU p50 (ms) | robots published vs full: fewer / same / more | "
              "of the more: the full solve before had fewer | more than the plan before | more rejections | "
              "drift, same fleet: median / p90 / max | within 0.5 % |",
              "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -215,7 +224,8 @@ def table_stream(specs, log, seed: int = 7) -> tuple[list[str], list[str]]:
                 ds = (f"{np.median(d):+.2f} % / {np.percentile(d, 90):+.2f} % / {d.max():+.2f} %" if len(d) else "-")
                 lines.append(f"| {M} | {classes} | {refresh} | {kind} | {len(rs)} | {np.percentile(cpu, 50):.1f} / "
                              f"{np.percentile(cpu, 99):.1f} | {np.percentile(wall, 50):.1f} / "
-                             f"{np.percentile(wall, 99):.1f} | {np.percentile([r[4] for r in rs], 99):.0f} | "
+                             f"{np.percentile(wall, 99):.1f} | {np.percentile([r[4] for r in rs], 50):.0f} / "
+                             f"{np.percentile([r[4] for r in rs], 99):.0f} | "
                              f"{np.median([r[3] for r in rs]):.0f} | {fewer} / {len(rs) - fewer - more} / {more} | "
                              f"{known} | {sum(r[9] > 0 for r in rs)} | "
                              f"{sum(r[6] > 0 for r in rs)} | {ds} | {within} |")

@@ -20,10 +20,11 @@ def test_the_stream_replays_each_policy(refresh, m):
     rows, refresh_cpu = br.stream(m, br.REFRESH + 2, 3, 3, MIX, lambda msg: None, refresh)
     assert len(rows) == br.REFRESH + 2 and {r[0] for r in rows} <= set(MIX)
     since = 0
-    for _kind, cpu, _wall, full_cpu, round_cpu, _dr, _dj, _drift, adopted, _grew, _known, checked in rows:
+    for kind, cpu, _wall, full_cpu, round_cpu, _dr, _dj, _drift, adopted, _grew, _known, checked, probe in rows:
         assert cpu > 0 and full_cpu > 0
-        if refresh == "background" or not adopted:  # the repair, plus the full solve when it was checked
-            assert round_cpu == (cpu + full_cpu if checked else cpu)
+        assert probe == 0 or (kind == "cancellation" and m >= REPLAN_FULL_BELOW)  # the fleet probe's rounds
+        if refresh == "background" or not adopted:  # the repair (and probe), plus the full solve when checked
+            assert round_cpu == (cpu + probe + full_cpu if checked else cpu + probe)
         elif not checked:  # inline, the periodic one: the full solve instead of the repair
             assert round_cpu == full_cpu
         since = 0 if adopted and refresh == "inline" else since + 1

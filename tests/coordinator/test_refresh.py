@@ -264,6 +264,42 @@ def test_a_newer_background_plan_is_not_replaced_by_the_one_of_a_discarded_round
     assert st.rounds._better is newer and st.rounds._adopting is None
 
 
+def test_after_a_cancellation_a_repair_the_fleet_probe_doubts_is_checked_with_a_full_solve_at_once(monkeypatch, small):
+    st = make(None, A, B, H)
+    bg = st.rounds.refresher = Standin()
+    probed, solved = [], []
+    verdict = {"value": False}
+
+    def probe(plan, problem):
+        probed.append([t.id for t in problem.tasks])
+        return verdict["value"]
+    real_solve = rounds_mod.solve
+
+    def spy_solve(problem, *a, **kw):
+        solved.append(1)
+        return real_solve(problem, *a, **kw)
+    monkeypatch.setattr(rounds_mod, "saves_robot", probe)
+    monkeypatch.setattr(rounds_mod, "solve", spy_solve)
+    for k in range(4):
+        _round(st, k)
+    assert probed == []  # arrivals only: no task left a plan
+    sent = len(bg.sent)
+
+    def cancel_one_and_plan(tid):
+        assert st.cancel(tid, 0.0).ok
+        rnd = st.begin_round(0.0, 0.0)
+        answer_all(st, rnd, [A, B, H])
+        return finish(st, rnd)
+    solved.clear()
+    res = cancel_one_and_plan("t1")
+    assert len(probed) == 1 and "t1" not in probed[0] and solved == []  # probed, it saw no robot to save
+    assert res.plan is not None and len(bg.sent) == sent + 1  # a repair: to the background solver as usual
+    verdict["value"] = True
+    res = cancel_one_and_plan("t2")
+    assert len(probed) == 2 and solved == [1]  # the full solve at once, the better plan kept
+    assert res.plan is not None
+
+
 def test_a_round_whose_plan_failed_verification_is_not_sent(monkeypatch, small):
     from shared.verify import Verdict
 

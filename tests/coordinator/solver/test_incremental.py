@@ -305,3 +305,16 @@ def test_the_plan_built_straight_from_the_chains_is_the_class_solutions_plan(het
     assert (fast.rejected, fast.activated, fast.rest) == (slow.rejected, slow.activated, slow.rest)
     assert fast.total_distance == slow.total_distance
     assert verify(fast, problem).ok
+
+
+def test_the_fleet_probe_finds_the_robot_a_full_solve_frees_after_a_cancellation_and_claims_none_of_its_own():
+    # 150 heterogeneous tasks, seed 0: after task 89 is cancelled the repair keeps 16 robots, a full solve 15
+    robots, pool = heterogeneous(150, 50, 0, rate=0.25)
+    plan = solve(build_problem(robots, pool, 0.0), check=False)
+    after = build_problem(robots, pool[:89] + pool[90:], 0.0)
+    repair, full = replan(after, plan, check=False), solve(after, check=False)
+    assert full.robots_used < repair.robots_used  # the instance still is what the probe is for
+    assert incremental.saves_robot(repair, after)
+    assert not incremental.saves_robot(full, after)  # the full solve's own fleet: nothing to save
+    one = build_problem(random_robots(8, np.random.default_rng(1)), random_tasks(40, np.random.default_rng(1)), 0.0)
+    assert not incremental.saves_robot(solve(one, check=False), one)  # one class: its repair is exact
