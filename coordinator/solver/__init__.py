@@ -40,6 +40,9 @@ for distance. Budgets are per window, so time grows linearly with the tasks.
 Incremental replans (`incremental.replan`): the previous plan's chains are taken onto the changed
 problem as far as its matrices allow, and only the windows around the change are re-solved, starting
 from the previous labels; a lost robot's chain goes whole to the nearest unused robot of its class.
+The caller checks a repair with a full solve at once when it grew (`grew`), or when, after a task left
+the plan, a few iterations of the coverage Lagrangian say a full solve would free a robot the repair's
+moves cannot (`saves_robot`).
 
 Modules, in import order: `params` (shared constants), `assignment` (one class's exact assignment,
 `ClassSolution`), `horizon` (rolling horizon), `classsolve` (`solve_class`, memoised per-class solves),

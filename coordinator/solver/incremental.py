@@ -17,6 +17,11 @@ do it saves its robot). Each step keeps only a better score, so the plan is neve
 repair, which is never worse than the previous plan plus what the change needs. One class skips it:
 its windows are solved exactly already, and a whole-class solve is the full solve.
 
+A repair keeps its fleet where a full solve may find a robot fewer by relabelling many tasks at once (after
+a cancellation, most often). `saves_robot` is the caller's cue for that: FLEET_PROBE_ITERS iterations of
+the full solve's coverage Lagrangian, started from the repair's labels (~0.13 s at 400 open tasks of three
+classes); rounds.py then solves from scratch at once and keeps the better plan, as for a repair that grew.
+
 When too much changed (more than REPLAN_MAX_SHARE of the
 tasks to plan again, and more than REPLAN_MAX_CHANGES; or no previous plan) it solves from scratch:
 a full `solve` is also what the caller runs as its periodic refresh. Below REPLAN_FULL_BELOW tasks a
