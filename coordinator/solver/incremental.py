@@ -69,8 +69,8 @@ class ImproveBudget:
 
 REPLAN_IMPROVE = ImproveBudget()
 FLEET_PROBE_ITERS = 4  # coverage-Lagrangian iterations of `saves_robot` (measured on the bench's 400-task stream,
-#                        seeds 7 and 1, 125 cancellations: 2 iterations found none of the 4 robots a full solve
-#                        saved, 4 and 10 found all 4 and claimed none that it did not)
+#                        seeds 7 and 1, 120 cancellations: 2 iterations found none of the 4 robots a full solve
+#                        saved, 4 and 10 found all 4 and claimed none that it did not; 150 tasks: 4 of 6)
 REPLAN_IMPROVE_MAX = 1000  # tasks up to which the improvement step runs (above, class solves are sparse)
 REPLAN_FULL_BELOW = 120  # below this many tasks a full solve is cheap: both run, the better plan is kept
 
@@ -188,7 +188,7 @@ def saves_robot(plan: Plan, problem: Problem, iters: int = FLEET_PROBE_ITERS) ->
     many rejections): `iters` iterations of the coverage Lagrangian (lagrangians.py: the full solve's
     own relabelling, which the repair's moves do not reach), its prices aimed at the plan's own score,
     and its labels covered by fewer robots. The caller's cue, after a task left the plan, for a full solve
-    at once (about 0.1 s at 400 open tasks of three classes). One class: False (its repair is exact)."""
+    at once (~0.13 s of CPU at 400 open tasks of three classes). One class: False (its repair is exact)."""
     if len(problem.classes) < 2 or not plan.chains:
         return False
     usable, weights, tasks, _ = _prepare(problem)
