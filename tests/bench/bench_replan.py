@@ -113,8 +113,9 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
     full solve's, its distance drift (%, same fleet), whether a full solve was adopted since the event
     before, the replan's robots minus the previous plan's, and whether the full solve of the instance before
     had fewer robots than the published plan (a refresh in time would have brought them), and whether the
-    repair was checked with a full solve in the round, and the CPU ms of the fleet probe (`saves_robot`) if it
-    ran. Also returns the CPU ms of each adopting round's replan.
+    repair was checked with a full solve in the round, the CPU ms of the fleet probe (`saves_robot`) if it
+    ran and its verdict (None: it did not run), and the repair's robots minus the full solve's. Also returns
+    the CPU ms of each adopting round's replan.
     Not modelled: an adopting round's rows round (a request to every agent, ~50 ms of wall at 20 agents), and
     the child's wall time beyond its CPU time (it is niced: on a busy machine it takes longer)."""
     rng = np.random.default_rng(seed)
@@ -169,10 +170,10 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
         fulls.append((full, full_cpu / 1e3))
         # the coordinator's check (rounds.py): a repair that grew, or one after a cancellation that likely keeps
         # a robot a full solve frees, is checked with a full solve at once, the better kept
-        check, probe_cpu = grew(inc, problem, previous), 0.0
+        check, probe_cpu, probed = grew(inc, problem, previous), 0.0, None
         if not check and kind == "cancellation" and len(problem.tasks) >= REPLAN_FULL_BELOW:
             c0 = time.process_time()
-            check = saves_robot(inc, problem)
+            check = probed = saves_robot(inc, problem)
             probe_cpu = (time.process_time() - c0) * 1e3
         published, round_cpu = (_best(full, inc), cpu + probe_cpu + full_cpu) if check else (inc, cpu + probe_cpu)
         if refresh == "inline":  # every REFRESH-th round solved from scratch, in the round
@@ -192,7 +193,7 @@ def stream(M: int, events: int, seed: int, classes: int, mix: dict[str, float], 
         rows.append((kind, cpu, wall, full_cpu, round_cpu, published.robots_used - full.robots_used,
                      len(published.rejected) - len(full.rejected), drift, adopted,
                      inc.robots_used - previous.robots_used, prev_full.robots_used < published.robots_used, check,
-                     probe_cpu))
+                     probe_cpu, probed, inc.robots_used - full.robots_used))
         previous, prev_full, current = published, full, problem
     return rows, refresh_cpu
 
@@ -247,6 +248,34 @@ def table_stream(specs, log, seed: int = 7) -> tuple[list[str], list[str]]:
     return lines, missed
 
 
+SEEDS = (7, 1, 2, 3, 11)  # the streams of `--only seeds`: the README's (7) and four more
+
+
+def table_seeds(seeds, log, M: int = 400, events: int = 200) -> list[str]:
+    """The background policy's heterogeneous stream (`stream`, 3 classes) at several seeds: the arrival targets
+    per seed, and the fleet probe after cancellations: how often it said yes, how often that was right (the
+    full solve had fewer robots than the repair), and the cancellations where it said no and the full solve
+    had fewer (missed)."""
+    lines = ["| seed | arrivals | with a robot more than the full solve | above 0.5 % | max drift | cancellations | "
+             "probe: yes / of them right / missed | cancellation round CPU p50 / p99 (ms) |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    mix = {"arrival": 0.6, "cancellation": 0.3, "robot lost": 0.1}
+    for seed in seeds:
+        log(f"  seeds: {M} open tasks, seed {seed}, {events} events, refresh background ...")
+        rows, _ = stream(M, events, seed, 3, mix, log, "background")
+        arr = [r for r in rows if r[0] == "arrival"]
+        d = np.array([r[7] for r in arr if r[7] == r[7]])
+        can = [r for r in rows if r[0] == "cancellation"]
+        yes = [r for r in can if r[13]]
+        right = sum(r[14] > 0 for r in yes)
+        missed = sum(r[14] > 0 for r in can if r[13] is False)
+        rc = [r[4] for r in can] or [0.0]
+        lines.append(f"| {seed} | {len(arr)} | {sum(r[5] > 0 for r in arr)} | {int((d > 0.5).sum())} | "
+                     f"{(f'{d.max():+.2f} %' if len(d) else '-')} | {len(can)} | {len(yes)} / {right} / {missed} | "
+                     f"{np.percentile(rc, 50):.0f} / {np.percentile(rc, 99):.0f} |")
+    return lines
+
+
 def table_extend(cases, log) -> list[str]:
     """The distance Lagrangian with its longer steps (lagrangians.DISTANCE_EXTEND, what `solve` runs) beside
     its default steps alone (DISTANCE_EXTEND = 1), on the same instances (`scale_instance`); every plan verified."""
@@ -297,6 +326,13 @@ def tables(quick: bool, log, only: str | None = None, seed: int = 7) -> tuple[li
                 "its default steps alone; CPU summed over the instances.", ""] + table_extend(
                     [(240, [0, 1])] if quick else [(240, list(range(12))), (300, list(range(12))),
                                                    (400, list(range(4)))], log), []
+    if only == "seeds":
+        return ["### The background policy's stream at more seeds", "",
+                "The 400-task heterogeneous stream of the table below (`stream`, refresh background) at seeds "
+                f"{', '.join(map(str, SEEDS[:2 if quick else None]))}. The fleet probe runs after a cancellation "
+                "unless the repair grew; \"right\": the full solve of that instance had fewer robots than the "
+                "repair; \"missed\": it had, and the probe said no.", ""] + table_seeds(
+                    SEEDS[:2] if quick else SEEDS, log, 130 if quick else 400, 20 if quick else 200), []
     if only == "stream":
         out, missed = [], []
     else:
@@ -339,10 +375,11 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer instances and events (a smoke run)")
     ap.add_argument("--seed", type=int, default=7,
                     help="the replayed stream's seed (instances, events and their gaps; default 7, the README's)")
-    ap.add_argument("--only", choices=("scale", "stream", "lagrangian"),
+    ap.add_argument("--only", choices=("scale", "stream", "lagrangian", "seeds"),
                     help="only the first table (windows beside the single search), only the second (replans on "
-                         "a Poisson stream), or only the distance Lagrangian's longer steps beside its default "
-                         "ones; default: the first two")
+                         "a Poisson stream), only the distance Lagrangian's longer steps beside its default "
+                         "ones, or only the background policy's stream at seeds "
+                         f"{', '.join(map(str, SEEDS))} (~20 min); default: the first two")
     args = ap.parse_args(argv)
     out, missed = tables(args.quick, lambda m: print(m, file=sys.stderr, flush=True), args.only, args.seed)
     print("\n".join(out))

@@ -20,9 +20,11 @@ def test_the_stream_replays_each_policy(refresh, m):
     rows, refresh_cpu = br.stream(m, br.REFRESH + 2, 3, 3, MIX, lambda msg: None, refresh)
     assert len(rows) == br.REFRESH + 2 and {r[0] for r in rows} <= set(MIX)
     since = 0
-    for kind, cpu, _wall, full_cpu, round_cpu, _dr, _dj, _drift, adopted, _grew, _known, checked, probe in rows:
+    for (kind, cpu, _wall, full_cpu, round_cpu, _dr, _dj, _drift, adopted, _grew, _known, checked, probe, said,
+         _extra) in rows:
         assert cpu > 0 and full_cpu > 0
         assert probe == 0 or (kind == "cancellation" and m >= REPLAN_FULL_BELOW)  # the fleet probe's rounds
+        assert (said is None) == (probe == 0) and (not said or checked)  # a yes checks the repair at once
         if refresh == "background" or not adopted:  # the repair (and probe), plus the full solve when checked
             assert round_cpu == (cpu + probe + full_cpu if checked else cpu + probe)
         elif not checked:  # inline, the periodic one: the full solve instead of the repair
@@ -45,3 +47,13 @@ def test_the_lagrangian_table_compares_both_step_rules_and_puts_the_constant_bac
     assert cells[:3] == ["240", "1 (4-4)", "1"]  # seed 4 plans differently (tests/coordinator/solver/test_solver.py)
     assert float(cells[3].split()[0]) < -3.0 and cells[4] == "0"
     assert lagrangians.DISTANCE_EXTEND == before
+
+
+def test_the_seeds_table_counts_the_probes_verdicts_against_the_full_solves():
+    lines = br.table_seeds([3], lambda msg: None, REPLAN_FULL_BELOW + 10, br.REFRESH + 2)
+    assert len(lines) == 3 and lines[2].startswith("| 3 | ")
+    cells = [c.strip() for c in lines[2].strip("|").split("|")]
+    arrivals, more, above, cancellations = int(cells[1]), int(cells[2]), int(cells[3]), int(cells[5])
+    yes, right, missed = (int(x) for x in cells[6].split(" / "))
+    assert arrivals + cancellations <= br.REFRESH + 2 and more <= arrivals and above <= arrivals
+    assert right <= yes <= cancellations and missed <= cancellations - yes

@@ -213,9 +213,9 @@ def test_a_refresh_that_lands_while_a_round_is_in_flight_is_used_by_that_round_n
     assert Trigger.REFRESH not in st.triggers and st.rounds._better is None  # no second round for it
 
 
-def test_a_background_plan_whose_round_is_discarded_as_stale_is_planned_from_by_the_next_round(monkeypatch, small):
-    from shared.msgs_fleet import AgentReport
-
+def _landed_better():
+    """Two rounds, then a background plan for the second that beats it (half its distance) taken by poll_refresh:
+    (state, that round, its result, its problem, the background plan)."""
     st = make(None, A, B, H)
     bg = st.rounds.refresher = Standin()
     _round(st, 0)
@@ -224,6 +224,13 @@ def test_a_background_plan_whose_round_is_discarded_as_stale_is_planned_from_by_
     better = dataclasses.replace(solve(problem, check=False), total_distance=res.plan.total_distance * 0.5)
     bg.results.append((key, better, "", 5.0))
     assert st.poll_refresh()
+    return st, rnd, res, problem, better
+
+
+def test_a_background_plan_whose_round_is_discarded_as_stale_is_planned_from_by_the_next_round(monkeypatch, small):
+    from shared.msgs_fleet import AgentReport
+
+    st, rnd, res, problem, better = _landed_better()
     starts = []
     real = rounds_mod.replan
 
@@ -249,14 +256,7 @@ def test_a_background_plan_whose_round_is_discarded_as_stale_is_planned_from_by_
 
 
 def test_a_newer_background_plan_is_not_replaced_by_the_one_of_a_discarded_round(small):
-    st = make(None, A, B, H)
-    bg = st.rounds.refresher = Standin()
-    _round(st, 0)
-    rnd, res = _round(st, 1)
-    key, problem, _ = bg.sent[-1]
-    old = dataclasses.replace(solve(problem, check=False), total_distance=res.plan.total_distance * 0.5)
-    bg.results.append((key, old, "", 5.0))
-    assert st.poll_refresh()
+    st, rnd, _, problem, old = _landed_better()
     st.rounds._solve(problem, rnd, None, warm=True)  # a round takes it ...
     newer = dataclasses.replace(old, total_distance=old.total_distance * 0.9)
     st.rounds._better = newer  # ... while a newer one lands
