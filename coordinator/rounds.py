@@ -243,17 +243,13 @@ class Rounds:
 
     def _may_save_robot(self, plan: Plan, problem: Problem) -> bool:
         """After a task of the last plan left it other than by being started (cancelled, failed, rejected):
-        whether the repair `plan` likely keeps a robot a full solve would free (`saves_robot`, ~0.1 s at 400
+        whether the repair `plan` likely keeps a robot a full solve would free (`saves_robot`, ~0.13 s at 400
         open tasks of three classes). Below REPLAN_FULL_BELOW tasks the replan ran the full solve itself."""
         if len(problem.tasks) < REPLAN_FULL_BELOW or self._last is None:
             return False
         ids = {t.id for t in problem.tasks}
-        left = False
-        for chain in self._last.chains.values():
-            for tid in chain:
-                rec = self.book.tasks.get(tid)
-                if tid not in ids and (rec is None or rec.state in GONE):
-                    left = True
+        left = any(tid not in ids and ((rec := self.book.tasks.get(tid)) is None or rec.state in GONE)
+                   for chain in self._last.chains.values() for tid in chain)
         return left and saves_robot(plan, problem)
 
     def _solve(self, problem: Problem, rnd: Round, omap: OccupancyMap | None, warm: bool = False) -> Plan:

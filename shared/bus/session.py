@@ -70,10 +70,7 @@ def load_fragment(path: str | Path) -> zenoh.Config:
     except Exception as e:  # zenoh raises ZError for bad JSON5 or an unknown key
         raise BusError(f"auth file {p}: not a Zenoh config: {str(e).splitlines()[0]}") from None
     for key in PATH_KEYS:
-        try:
-            v = json.loads(c.get_json(key))  # get_json gives the value as JSON text
-        except Exception:  # the key is absent in this config
-            continue
+        v = _get(c, key)
         if isinstance(v, str) and v and not Path(v).is_absolute():
             c.insert_json5(key, json.dumps(str((p.parent / v).resolve())))
     return c
@@ -118,8 +115,9 @@ def router_config(endpoint: str | None = DEFAULT_ENDPOINT, config: str | None = 
 
 
 def _get(c: zenoh.Config, key: str) -> object:
+    """The value at `key` of a Zenoh config, or None when the key is absent."""
     try:
-        return json.loads(c.get_json(key))
+        return json.loads(c.get_json(key))  # get_json gives the value as JSON text
     except Exception:  # the key is absent in this config
         return None
 
