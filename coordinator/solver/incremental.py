@@ -193,7 +193,6 @@ def saves_robot(plan: Plan, problem: Problem, iters: int = FLEET_PROBE_ITERS) ->
         return False
     usable, weights, tasks, _ = _prepare(problem)
     K = _Classes(problem, usable, weights, CANDIDATES)
-    cls = problem.robot_class_index()
     rindex = {r.id: i for i, r in enumerate(problem.robots)}
     tindex = {t.id: j for j, t in enumerate(problem.tasks)}
     sets: list[set[int]] = [set() for _ in problem.classes]
@@ -201,7 +200,7 @@ def saves_robot(plan: Plan, problem: Problem, iters: int = FLEET_PROBE_ITERS) ->
         i = rindex.get(rid)
         if i is None:
             return False  # not a plan of this problem
-        sets[int(cls[i])].update(tindex[t] for t in chain if t in tindex)
+        sets[int(K.cls[i])].update(tindex[t] for t in chain if t in tindex)
     known = [K.solve(c, frozenset(x)) for c, x in enumerate(sets)]
     labels, _, _ = _coverage_lagrangian(problem, usable, weights, _eligible(problem, usable), tasks, K, known, iters)
     if labels is None:
